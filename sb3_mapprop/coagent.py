@@ -1,0 +1,403 @@
+"""The mathematics of MAP propagation, in pure torch (no Stable-Baselines3 here).
+
+A coagent network is a stack of stochastic layers (section 2 of the paper)::
+
+    H^0 = S,   H^l ~ pi_l(H^{l-1}, . ; W^l) = N(g(H^{l-1} W^l + b^l), sigma_l^2)   for l < L,
+    H^L = A ~ pi_L(H^{L-1}, . ; W^L)                                      (the output head).
+
+Every rule the algorithm needs is written here with the number of the paper's equation:
+
+* the local REINFORCE gradient ``grad_W log pi_l(H^{l-1}, H^l; W^l)`` in closed form (eq. 3 and 5),
+  built from :meth:`CoagentNetwork.unit_signals` (``d log pi_l / d potential``) and the layer's input;
+* the settling step, MAP gradient ascent on the hidden values with the output clamped (eq. 7, 8, 9);
+* the critic's signal, eq. 16/17 ``(A* - A_bar)(A - A_bar)``, and the reference code's variant.
+
+Convention: ``potential`` is ``H^{l-1} W^l + b^l``; a layer's *unit signal* is the derivative of
+``log pi_l`` with respect to its potential, so that ``grad_W log pi_l = (H^{l-1})^T signal`` and
+``grad_b log pi_l = signal``. The same quantity, multiplied by ``(W^l)^T``, is the feedback term of
+eq. 9 seen by the layer below.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+ACTIVATIONS = ("softplus", "relu")
+
+
+def activation(name: str, potential: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """
+    The hidden units' mean function g and its derivative g'.
+
+    :param name: ``"softplus"`` (the paper's choice) or ``"relu"``
+    :param potential: ``H^{l-1} W^l + b^l``
+    :return: ``(g(potential), g'(potential))``
+    """
+    if name == "softplus":
+        return F.softplus(potential), torch.sigmoid(potential)
+    if name == "relu":
+        return F.relu(potential), (potential > 0).to(potential.dtype)
+    raise ValueError(f"activation must be one of {ACTIVATIONS}, got {name!r}")
+
+
+class OutputHead:
+    """
+    The output layer's distribution ``pi_L(H^{L-1}, A; W^L)``, seen through its potential.
+
+    :param n_potentials: width of the output layer's potential
+    """
+
+    def __init__(self, n_potentials: int) -> None:
+        self.n_potentials = n_potentials
+
+    def sample(self, potential: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def mode(self, potential: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def signal(self, potential: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """``d log pi_L(A | H^{L-1}) / d potential``, per sample, shape ``(batch, n_potentials)``."""
+        raise NotImplementedError
+
+    def log_prob(self, potential: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """``log pi_L(A | H^{L-1})`` per sample, shape ``(batch,)``."""
+        raise NotImplementedError
+
+
+class CategoricalHead(OutputHead):
+    """
+    Softmax with temperature: ``Pr(A = a) = softmax(potential / T)_a`` (as in the reference code).
+
+    :param n_actions: number of actions
+    :param temperature: T > 0; higher is more random
+    """
+
+    def __init__(self, n_actions: int, temperature: float) -> None:
+        super().__init__(n_actions)
+        self.temperature = temperature
+
+    def probs(self, potential: torch.Tensor) -> torch.Tensor:
+        return torch.softmax(potential / self.temperature, dim=-1)
+
+    def sample(self, potential: torch.Tensor) -> torch.Tensor:
+        return torch.multinomial(self.probs(potential), 1).squeeze(-1)
+
+    def mode(self, potential: torch.Tensor) -> torch.Tensor:
+        return potential.argmax(dim=-1)
+
+    def signal(self, potential: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        onehot = F.one_hot(action.reshape(-1).long(), self.n_potentials).to(potential.dtype)
+        return (onehot - self.probs(potential)) / self.temperature
+
+    def log_prob(self, potential: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        logp = torch.log_softmax(potential / self.temperature, dim=-1)
+        return logp.gather(-1, action.reshape(-1, 1).long()).squeeze(-1)
+
+
+class MultiCategoricalHead(OutputHead):
+    """
+    Independent softmax groups, one per sub-action of a MultiDiscrete space.
+
+    :param nvec: number of choices of each sub-action
+    :param temperature: T > 0, shared by the groups
+    """
+
+    def __init__(self, nvec: Sequence[int], temperature: float) -> None:
+        super().__init__(int(sum(nvec)))
+        self.nvec = [int(n) for n in nvec]
+        self.heads = [CategoricalHead(n, temperature) for n in self.nvec]
+
+    def _split(self, potential: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        return torch.split(potential, self.nvec, dim=-1)
+
+    def sample(self, potential: torch.Tensor) -> torch.Tensor:
+        return torch.stack([h.sample(p) for h, p in zip(self.heads, self._split(potential))], dim=-1)
+
+    def mode(self, potential: torch.Tensor) -> torch.Tensor:
+        return torch.stack([p.argmax(dim=-1) for p in self._split(potential)], dim=-1)
+
+    def signal(self, potential: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        parts = self._split(potential)
+        return torch.cat([h.signal(p, action[..., i]) for i, (h, p) in enumerate(zip(self.heads, parts))], dim=-1)
+
+    def log_prob(self, potential: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        parts = self._split(potential)
+        return sum(h.log_prob(p, action[..., i]) for i, (h, p) in enumerate(zip(self.heads, parts)))  # type: ignore[return-value]
+
+
+class BernoulliHead(OutputHead):
+    """
+    Independent Bernoulli-logistic units (MultiBinary): ``Pr(A_i = 1) = sigmoid(potential_i / T)``.
+
+    :param n: number of binary units
+    :param temperature: T > 0
+    """
+
+    def __init__(self, n: int, temperature: float) -> None:
+        super().__init__(n)
+        self.temperature = temperature
+
+    def sample(self, potential: torch.Tensor) -> torch.Tensor:
+        return torch.bernoulli(torch.sigmoid(potential / self.temperature))
+
+    def mode(self, potential: torch.Tensor) -> torch.Tensor:
+        return (potential > 0).to(potential.dtype)
+
+    def signal(self, potential: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return (action.to(potential.dtype) - torch.sigmoid(potential / self.temperature)) / self.temperature
+
+    def log_prob(self, potential: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        logits = potential / self.temperature
+        return -F.binary_cross_entropy_with_logits(logits, action.to(logits.dtype), reduction="none").sum(-1)
+
+
+class GaussianHead(OutputHead):
+    """
+    Linear Gaussian units with a fixed variance: ``A ~ N(potential, sigma_L^2)`` (Box actions, the critic).
+
+    :param dim: number of units
+    :param variance: sigma_L^2 > 0
+    """
+
+    def __init__(self, dim: int, variance: float) -> None:
+        super().__init__(dim)
+        self.variance = variance
+
+    def sample(self, potential: torch.Tensor) -> torch.Tensor:
+        return potential + math.sqrt(self.variance) * torch.randn_like(potential)
+
+    def mode(self, potential: torch.Tensor) -> torch.Tensor:
+        return potential
+
+    def signal(self, potential: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return (action.reshape(potential.shape).to(potential.dtype) - potential) / self.variance
+
+    def log_prob(self, potential: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return gaussian_log_prob(action.reshape(potential.shape), potential, self.variance)
+
+
+def gaussian_log_prob(value: torch.Tensor, mean: torch.Tensor, variance: float) -> torch.Tensor:
+    """``log N(value; mean, variance)`` summed over the last dimension."""
+    return (-0.5 * (value - mean) ** 2 / variance - 0.5 * math.log(2 * math.pi * variance)).sum(-1)
+
+
+@dataclass
+class Settled:
+    """
+    The state of a network after settling, everything the local updates need.
+
+    :param hiddens: settled hidden values ``H^1 .. H^{L-1}``
+    :param signals: unit signals of every layer at the settled values (eq. 3's gradient factor)
+    :param output_potential: the output layer's potential at the settled ``H^{L-1}``
+    :param residual: per sample, the norm of ``grad_H log Pr(H | S, A)`` at the settled values
+    """
+
+    hiddens: list[torch.Tensor]
+    signals: list[torch.Tensor]
+    output_potential: torch.Tensor
+    residual: torch.Tensor
+
+
+class CoagentNetwork(nn.Module):
+    """
+    A network of stochastic Gaussian units with an output head (section 2, section 5).
+
+    :param input_dim: size of ``H^0 = S``
+    :param hidden_sizes: widths of the hidden layers ``H^1 .. H^{L-1}``
+    :param head: the output distribution
+    :param hidden_variances: sigma_l^2 of each hidden layer
+    :param activation_fn: the mean function g of the hidden units
+    """
+
+    def __init__(
+        self,
+        input_dim: int,
+        hidden_sizes: Sequence[int],
+        head: OutputHead,
+        hidden_variances: Sequence[float],
+        activation_fn: str = "softplus",
+    ) -> None:
+        super().__init__()
+        if len(hidden_variances) != len(hidden_sizes):
+            raise ValueError(
+                f"hidden_variances has {len(hidden_variances)} entries for {len(hidden_sizes)} hidden layers"
+            )
+        activation(activation_fn, torch.zeros(1))  # validates the name
+        self.activation_fn = activation_fn
+        self.head = head
+        self.hidden_sizes = [int(h) for h in hidden_sizes]
+        self.hidden_variances = [float(v) for v in hidden_variances]
+        sizes = [int(input_dim), *self.hidden_sizes, head.n_potentials]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
+            # Glorot-uniform, zero bias: the reference code's initialisation.
+            limit = math.sqrt(6.0 / (fan_in + fan_out))
+            self.weights.append(nn.Parameter(torch.empty(fan_in, fan_out).uniform_(-limit, limit)))
+            self.biases.append(nn.Parameter(torch.zeros(fan_out)))
+
+    @property
+    def n_layers(self) -> int:
+        """L, the number of layers including the output layer."""
+        return len(self.weights)
+
+    def potential(self, layer: int, inputs: torch.Tensor) -> torch.Tensor:
+        """``H^{l-1} W^l + b^l`` for the 0-based ``layer`` = l - 1."""
+        return torch.addmm(self.biases[layer], inputs, self.weights[layer])
+
+    def sample(self, obs: torch.Tensor, deterministic: bool = False) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor]:
+        """
+        Feed-forward sampling, layer by layer (Algorithm 2, line 10).
+
+        :param obs: ``H^0``, shape ``(batch, input_dim)``
+        :param deterministic: propagate the means and take the output's mode instead of sampling
+        :return: hidden samples, the output sample, and the output potential
+        """
+        hiddens = []
+        h = obs
+        for layer, variance in enumerate(self.hidden_variances):
+            mean, _ = activation(self.activation_fn, self.potential(layer, h))
+            h = mean if deterministic else mean + math.sqrt(variance) * torch.randn_like(mean)
+            hiddens.append(h)
+        potential = self.potential(self.n_layers - 1, h)
+        output = self.head.mode(potential) if deterministic else self.head.sample(potential)
+        return hiddens, output, potential
+
+    def unit_signals(
+        self, obs: torch.Tensor, hiddens: Sequence[torch.Tensor], output: torch.Tensor
+    ) -> tuple[list[torch.Tensor], list[torch.Tensor], torch.Tensor]:
+        """
+        ``d log pi_l / d potential_l`` for every layer, at the given values.
+
+        Hidden layer (Gaussian unit): ``(H^l - g(pot)) * g'(pot) / sigma_l^2``; output: the head's signal.
+
+        :return: the signals, the hidden layers' means ``g(pot)``, and the output potential
+        """
+        signals, means = [], []
+        inputs = obs
+        for layer, (h, variance) in enumerate(zip(hiddens, self.hidden_variances)):
+            mean, slope = activation(self.activation_fn, self.potential(layer, inputs))
+            signals.append((h - mean) * slope / variance)
+            means.append(mean)
+            inputs = h
+        out_potential = self.potential(self.n_layers - 1, inputs)
+        signals.append(self.head.signal(out_potential, output))
+        return signals, means, out_potential
+
+    def hidden_gradient(
+        self, hiddens: Sequence[torch.Tensor], signals: Sequence[torch.Tensor], means: Sequence[torch.Tensor]
+    ) -> list[torch.Tensor]:
+        """
+        ``grad_{H^l} log Pr(H | S, A)`` for each hidden layer, eq. 8 and 9:
+        ``(g(W^l H^{l-1}) - H^l) / sigma_l^2 + signal^{l+1} (W^{l+1})^T``.
+        """
+        return [
+            (mean - h) / variance + signals[layer + 1] @ self.weights[layer + 1].T
+            for layer, (h, mean, variance) in enumerate(zip(hiddens, means, self.hidden_variances))
+        ]
+
+    def settle(
+        self,
+        obs: torch.Tensor,
+        hiddens: Sequence[torch.Tensor],
+        output: torch.Tensor,
+        n_steps: int,
+        step_sizes: Sequence[float],
+        noise_std: float = 0.0,
+    ) -> Settled:
+        """
+        MAP gradient ascent on the hidden values with the output clamped (eq. 7-9).
+
+        Each step is synchronous: every hidden layer moves by ``step_size * grad`` computed from the
+        current values of its neighbours. ``n_steps = 0`` returns the sampled values unchanged, so the
+        local updates become plain REINFORCE on every unit (eq. 3).
+
+        :param obs: ``H^0``
+        :param hiddens: the starting values, those sampled when the action was taken
+        :param output: the clamped output (the taken action, or the critic's sampled value)
+        :param n_steps: N, number of steps
+        :param step_sizes: alpha_h of each hidden layer
+        :param noise_std: standard deviation of Gaussian noise added at each step (stochastic ascent)
+        """
+        hiddens = list(hiddens)
+        signals, means, out_potential = self.unit_signals(obs, hiddens, output)
+        for _ in range(n_steps):
+            grads = self.hidden_gradient(hiddens, signals, means)
+            hiddens = [h + alpha * g for h, alpha, g in zip(hiddens, step_sizes, grads)]
+            if noise_std > 0:
+                hiddens = [h + noise_std * torch.randn_like(h) for h in hiddens]
+            signals, means, out_potential = self.unit_signals(obs, hiddens, output)
+        grads = self.hidden_gradient(hiddens, signals, means)
+        residual = torch.sqrt(sum((g**2).sum(-1) for g in grads)) if grads else torch.zeros(obs.shape[0])
+        return Settled(hiddens, signals, out_potential, residual)  # type: ignore[arg-type]
+
+    def layer_inputs(self, obs: torch.Tensor, hiddens: Sequence[torch.Tensor]) -> list[torch.Tensor]:
+        """``H^{l-1}`` for every layer l: the observation, then the hidden values."""
+        return [obs, *hiddens]
+
+    def log_prob_layers(
+        self, obs: torch.Tensor, hiddens: Sequence[torch.Tensor], output: torch.Tensor
+    ) -> list[torch.Tensor]:
+        """``log pi_l(H^{l-1}, H^l; W^l)`` of every layer, per sample (differentiable; for tests and diagnostics)."""
+        logps = []
+        inputs = obs
+        for layer, (h, variance) in enumerate(zip(hiddens, self.hidden_variances)):
+            mean, _ = activation(self.activation_fn, self.potential(layer, inputs))
+            logps.append(gaussian_log_prob(h, mean, variance))
+            inputs = h
+        logps.append(self.head.log_prob(self.potential(self.n_layers - 1, inputs), output))
+        return logps
+
+
+def weight_gradients(
+    inputs: Sequence[torch.Tensor], signals: Sequence[torch.Tensor], coefficients: torch.Tensor
+) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """
+    The batch mean of ``coefficient * grad_W log pi_l`` for every layer (eq. 3 and 5, with the MAP
+    estimate of eq. 6 when ``inputs``/``signals`` are taken at settled values).
+
+    :param inputs: ``H^{l-1}`` per layer, each ``(batch, fan_in)``
+    :param signals: unit signals per layer, each ``(batch, fan_out)``
+    :param coefficients: per-sample reinforcement signal (return, advantage, TD error...), ``(batch,)``
+    :return: ``(dW, db)`` for every layer
+    """
+    batch = coefficients.shape[0]
+    weighted = [s * coefficients.reshape(-1, 1) for s in signals]
+    return [(x.T @ w / batch, w.mean(0)) for x, w in zip(inputs, weighted)]
+
+
+def per_sample_weight_gradients(
+    inputs: Sequence[torch.Tensor], signals: Sequence[torch.Tensor]
+) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """``grad_W log pi_l`` and ``grad_b log pi_l`` of every sample (for eligibility traces), ``(batch, fan_in, fan_out)``."""
+    return [(x.unsqueeze(-1) * s.unsqueeze(-2), s) for x, s in zip(inputs, signals)]
+
+
+def critic_coefficients(
+    rule: str, output: torch.Tensor, mean_before: torch.Tensor, mean_settled: torch.Tensor, eps: float = 1e-6
+) -> torch.Tensor:
+    """
+    The factor the critic multiplies its local gradients by, besides the TD error.
+
+    * ``"paper"``: eq. 16/17, ``(A - A_bar)`` with ``A_bar`` the output mean of the forward pass.
+    * ``"reference"``: the authors' code, ``1 / (A - A_bar_settled)``; on the output layer this is a
+      semi-gradient TD step on the mean. The denominator is kept at least ``eps`` in size.
+
+    :param rule: ``"paper"`` or ``"reference"``
+    :param output: the critic's sampled value A, ``(batch,)``
+    :param mean_before: ``A_bar`` from the forward pass, ``(batch,)``
+    :param mean_settled: ``A_bar`` after settling, ``(batch,)``
+    """
+    if rule == "paper":
+        return output - mean_before
+    if rule == "reference":
+        diff = output - mean_settled
+        return 1.0 / torch.where(diff >= 0, diff.clamp(min=eps), diff.clamp(max=-eps))
+    raise ValueError(f"critic_rule must be 'paper' or 'reference', got {rule!r}")

@@ -1,0 +1,275 @@
+"""The SB3 policy: an actor and a critic coagent network (no autograd is used to train them)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.preprocessing import is_image_space
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+
+from sb3_mapprop.coagent import (
+    ACTIVATIONS,
+    BernoulliHead,
+    CategoricalHead,
+    CoagentNetwork,
+    GaussianHead,
+    MultiCategoricalHead,
+    OutputHead,
+)
+from sb3_mapprop.kernel import KernelNetwork
+
+SUPPORTED_ACTION_SPACES = (spaces.Discrete, spaces.Box, spaces.MultiDiscrete, spaces.MultiBinary)
+
+
+def check_positive_list(name: str, values: Sequence[float], length: int) -> list[float]:
+    """Validate a per-layer list: ``length`` entries, all finite and > 0."""
+    values = [float(v) for v in values]
+    if len(values) != length:
+        raise ValueError(f"{name} must have {length} entries (one per layer, output last), got {len(values)}: {values}")
+    if not all(np.isfinite(v) and v > 0 for v in values):
+        raise ValueError(f"{name} must be finite and > 0, got {values}")
+    return values
+
+
+def make_head(action_space: spaces.Space, temperature: float, output_variance: float) -> OutputHead:
+    """The actor's output distribution for an action space."""
+    if isinstance(action_space, spaces.Discrete):
+        return CategoricalHead(int(action_space.n), temperature)
+    if isinstance(action_space, spaces.MultiDiscrete):
+        return MultiCategoricalHead(action_space.nvec.ravel().tolist(), temperature)
+    if isinstance(action_space, spaces.MultiBinary):
+        return BernoulliHead(int(np.prod(action_space.shape)), temperature)
+    if isinstance(action_space, spaces.Box):
+        return GaussianHead(int(np.prod(action_space.shape)), output_variance)
+    names = ", ".join(s.__name__ for s in SUPPORTED_ACTION_SPACES)
+    raise ValueError(f"action space {action_space} is not supported; supported: {names}")
+
+
+@dataclass
+class PolicySample:
+    """One forward sample of both networks, as numpy arrays (what the rollout buffer stores)."""
+
+    actions: np.ndarray
+    values: np.ndarray
+    log_probs: np.ndarray
+    actor_hidden: np.ndarray
+    critic_hidden: np.ndarray
+    critic_output: np.ndarray
+
+
+class MAPPropPolicy(BasePolicy):
+    """
+    Actor and critic as separate networks of stochastic Gaussian units.
+
+    * ``forward``/``predict`` sample: every hidden layer draws ``N(g(H W + b), sigma^2)``.
+    * ``predict(deterministic=True)`` propagates the means (no noise in any layer) and takes the
+      output's mode (argmax of the softmax, the mean of a Gaussian action).
+    * ``predict_values`` is the critic's output mean ``A_bar`` after a sampled forward pass, the
+      quantity the TD errors are made of.
+    * the log-probabilities returned are ``log pi_L(A | H^{L-1})`` given the sampled hidden layer
+      (the marginal ``Pr(A | S)`` is intractable).
+
+    :param observation_space: Observation space
+    :param action_space: Action space
+    :param lr_schedule: learning rate schedule (the optimizer's initial rate; MAPProp sets per-layer rates)
+    :param net_arch: hidden sizes, shared by actor and critic (``[64, 32]``) or ``dict(pi=[...], vf=[...])``
+    :param actor_variances: sigma^2 of each actor layer, output last (unused by a softmax or Bernoulli head)
+    :param critic_variances: sigma^2 of each critic layer, output last
+    :param temperature: T of the softmax / Bernoulli output
+    :param activation_fn: hidden mean function, ``"softplus"`` or ``"relu"``
+    :param features_extractor_class: turns observations into the input vector (no trainable parameters)
+    :param features_extractor_kwargs: its keyword arguments
+    :param normalize_images: divide image observations by 255
+    :param optimizer_class: the optimizer that applies the local updates
+    :param optimizer_kwargs: its keyword arguments
+    :param use_fast_kernel: use the compiled CPU kernel when the networks allow it
+    :param use_sde: not supported, must be False
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        lr_schedule: Schedule,
+        net_arch: list[int] | dict[str, list[int]] | None = None,
+        actor_variances: Sequence[float] = (0.03, 0.1, 0.1),
+        critic_variances: Sequence[float] = (0.03, 0.1, 0.1),
+        temperature: float = 2.0,
+        activation_fn: str = "softplus",
+        features_extractor_class: type[BaseFeaturesExtractor] = FlattenExtractor,
+        features_extractor_kwargs: dict[str, Any] | None = None,
+        normalize_images: bool = True,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        use_fast_kernel: bool = True,
+        use_sde: bool = False,
+    ) -> None:
+        if use_sde:
+            raise ValueError("use_sde is not supported by MAPPropPolicy (exploration comes from its stochastic units)")
+        if optimizer_kwargs is None:
+            # The reference code's Adam: beta 0.9/0.999, eps 1e-9 (upper layers use rates near 1e-6).
+            optimizer_kwargs = {"eps": 1e-9}
+        super().__init__(
+            observation_space,
+            action_space,
+            features_extractor_class,
+            features_extractor_kwargs,
+            normalize_images=normalize_images,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
+            squash_output=False,
+        )
+        if not isinstance(action_space, SUPPORTED_ACTION_SPACES):
+            make_head(action_space, 1.0, 1.0)  # raises with the list of supported spaces
+        if net_arch is None:
+            net_arch = [64, 32]
+        pi_arch, vf_arch = (net_arch["pi"], net_arch["vf"]) if isinstance(net_arch, dict) else (net_arch, net_arch)
+        for name, arch in (("net_arch pi", pi_arch), ("net_arch vf", vf_arch)):
+            if len(arch) == 0 or any(int(h) <= 0 for h in arch):
+                raise ValueError(f"{name} must list at least one hidden layer of positive width, got {arch}")
+        if activation_fn not in ACTIVATIONS:
+            raise ValueError(f"activation_fn must be one of {ACTIVATIONS}, got {activation_fn!r}")
+        if not (np.isfinite(temperature) and temperature > 0):
+            raise ValueError(f"temperature must be > 0, got {temperature}")
+        self.net_arch = net_arch
+        self.actor_variances = check_positive_list("actor_variances", actor_variances, len(pi_arch) + 1)
+        self.critic_variances = check_positive_list("critic_variances", critic_variances, len(vf_arch) + 1)
+        self.temperature = float(temperature)
+        self.activation_fn = activation_fn
+        self.use_fast_kernel = use_fast_kernel
+
+        self.features_extractor = self.make_features_extractor()
+        self.features_dim = self.features_extractor.features_dim
+        head = make_head(action_space, self.temperature, self.actor_variances[-1])
+        self.actor = CoagentNetwork(self.features_dim, pi_arch, head, self.actor_variances[:-1], activation_fn)
+        self.critic = CoagentNetwork(
+            self.features_dim, vf_arch, GaussianHead(1, self.critic_variances[-1]), self.critic_variances[:-1], activation_fn
+        )
+        self.optimizer = self.optimizer_class(self.param_groups(lr_schedule(1)), **self.optimizer_kwargs)
+        self._kernels: tuple[KernelNetwork, KernelNetwork] | None = None
+        # Plain vector observations skip torch entirely on the fast path.
+        self._flat_box_obs = (
+            isinstance(observation_space, spaces.Box)
+            and not is_image_space(observation_space)
+            and isinstance(self.features_extractor, FlattenExtractor)
+        )
+        self._rng = np.random.default_rng(int(th.randint(0, 2**31 - 1, (1,)).item()))
+
+    def param_groups(self, lr: float) -> list[dict[str, Any]]:
+        """One optimizer group per layer of each network, so that every layer has its own rate."""
+        groups = []
+        for name, net in (("actor", self.actor), ("critic", self.critic)):
+            for layer, (w, b) in enumerate(zip(net.weights, net.biases)):
+                groups.append({"params": [w, b], "lr": lr, "network": name, "layer": layer})
+        return groups
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(
+            dict(
+                net_arch=self.net_arch,
+                actor_variances=self.actor_variances,
+                critic_variances=self.critic_variances,
+                temperature=self.temperature,
+                activation_fn=self.activation_fn,
+                use_fast_kernel=self.use_fast_kernel,
+            )
+        )
+        return data
+
+    def set_training_mode(self, mode: bool) -> None:
+        # No dropout or batch norm here; skip nn.Module.train's recursion, it costs more than a settle.
+        self.training = mode
+
+    def kernels(self) -> tuple[KernelNetwork, KernelNetwork] | None:
+        """The compiled CPU kernels for actor and critic, or None where the torch path must be used."""
+        if not self.use_fast_kernel:
+            return None
+        if self._kernels is None or not all(k.is_current() for k in self._kernels):
+            if not (KernelNetwork.supports(self.actor) and KernelNetwork.supports(self.critic)):
+                return None
+            self._kernels = (KernelNetwork(self.actor), KernelNetwork(self.critic))
+        return self._kernels
+
+    def features(self, obs: PyTorchObs) -> th.Tensor:
+        """The networks' input ``H^0`` for a preprocessed-to-tensor batch of observations."""
+        return self.extract_features(obs, self.features_extractor)  # type: ignore[arg-type]
+
+    def features_numpy(self, obs: np.ndarray) -> np.ndarray:
+        """The networks' input ``H^0`` for a batch of raw observations, as float32 numpy."""
+        if self._flat_box_obs:
+            return np.ascontiguousarray(obs.reshape(obs.shape[0], -1), dtype=np.float32)
+        with th.no_grad():
+            return self.features(self.obs_to_tensor(obs)[0]).cpu().numpy().astype(np.float32)
+
+    def sample(self, obs: np.ndarray) -> PolicySample:
+        """
+        Sample actor and critic for a batch of observations (vectorised env layout).
+
+        :param obs: observations as the VecEnv returns them
+        """
+        kernels = self.kernels()
+        if kernels is not None:
+            x = self.features_numpy(obs)
+            actor, critic = kernels
+            a_h, _, a_idx, a_val = actor.sample(x, self._rng)
+            c_h, c_pot, _, c_val = critic.sample(x, self._rng)
+            if actor.head == 0:  # softmax: a_val holds the probabilities
+                actions = a_idx
+                log_probs = np.log(a_val[np.arange(len(a_idx)), a_idx] + 1e-30)
+            else:
+                actions = a_val.reshape((-1, *self.action_space.shape))
+                log_probs = self._gaussian_log_prob_np(actor, a_h, a_val)
+            return PolicySample(actions, c_pot[:, 0].copy(), log_probs.astype(np.float32), a_h, c_h, c_val[:, 0].copy())
+        return self._sample_torch(obs)
+
+    @staticmethod
+    def _gaussian_log_prob_np(actor: KernelNetwork, a_h: np.ndarray, a_val: np.ndarray) -> np.ndarray:
+        last = actor.split(a_h)[-1]
+        mean = last @ actor.Ws[-1] + actor.bs[-1]
+        var = actor.out_var
+        return (-0.5 * (a_val - mean) ** 2 / var - 0.5 * np.log(2 * np.pi * var)).sum(-1)
+
+    def _sample_torch(self, obs: np.ndarray) -> PolicySample:
+        with th.no_grad():
+            x = self.features(self.obs_to_tensor(obs)[0])
+            a_hs, action, a_pot = self.actor.sample(x)
+            c_hs, c_out, c_pot = self.critic.sample(x)
+            log_probs = self.actor.head.log_prob(a_pot, action)
+        actions = action.cpu().numpy()
+        if isinstance(self.action_space, spaces.Box):
+            actions = actions.reshape((-1, *self.action_space.shape))
+        return PolicySample(
+            actions,
+            c_pot[:, 0].cpu().numpy(),
+            log_probs.cpu().numpy().astype(np.float32),
+            th.cat(a_hs, dim=1).cpu().numpy(),
+            th.cat(c_hs, dim=1).cpu().numpy(),
+            c_out[:, 0].cpu().numpy(),
+        )
+
+    def forward(self, obs: th.Tensor, deterministic: bool = False) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """:return: actions, values (the critic's ``A_bar``) and ``log pi_L(A | H^{L-1})``"""
+        x = self.features(obs)
+        _, action, a_pot = self.actor.sample(x, deterministic=deterministic)
+        _, _, c_pot = self.critic.sample(x)
+        return action, c_pot, self.actor.head.log_prob(a_pot, action)
+
+    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        _, action, _ = self.actor.sample(self.features(observation), deterministic=deterministic)  # type: ignore[arg-type]
+        return action
+
+    def predict_values(self, obs: PyTorchObs) -> th.Tensor:
+        """The critic's output mean after a sampled forward pass, shape ``(batch, 1)``."""
+        _, _, c_pot = self.critic.sample(self.features(obs))  # type: ignore[arg-type]
+        return c_pot
+
+
+MlpPolicy = MAPPropPolicy
