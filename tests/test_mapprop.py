@@ -1,0 +1,198 @@
+"""MAPProp as an SB3 algorithm: learning runs, save/load, no backprop, SB3 tooling, bad input."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.vec_env import SubprocVecEnv, VecNormalize
+
+from sb3_mapprop import MAPProp, NonFiniteUpdateError
+
+TRAIN_KEYS = {
+    "train/actor_update_norm",
+    "train/critic_update_norm",
+    "train/mean_advantage",
+    "train/explained_variance",
+    "train/learning_rate",
+    "train/settle_residual_actor",
+    "train/settle_residual_critic",
+}
+
+
+def params_of(model):
+    return [p.detach().clone() for p in model.policy.parameters()]
+
+
+@pytest.mark.parametrize("env_id", ["CartPole-v1", "Pendulum-v1"])
+@pytest.mark.parametrize("n_envs", [1, 4])
+@pytest.mark.parametrize("mode", ["online", "gae"])
+def test_short_learn(env_id, n_envs, mode):
+    env = make_vec_env(env_id, n_envs=n_envs, seed=0)
+    model = MAPProp("MlpPolicy", env, mode=mode, n_steps=4, seed=0)
+    before = params_of(model)
+    model.learn(200)
+    assert model.num_timesteps >= 200
+    after = params_of(model)
+    assert all(torch.isfinite(p).all() for p in after)
+    assert any(not torch.equal(a, b) for a, b in zip(before, after))
+    assert TRAIN_KEYS <= set(model.logger.name_to_value)
+
+
+@pytest.mark.parametrize("action_space", ["MultiDiscrete", "MultiBinary"])
+def test_other_action_spaces(action_space):
+    space = gym.spaces.MultiDiscrete([2, 3]) if action_space == "MultiDiscrete" else gym.spaces.MultiBinary(3)
+
+    class Env(gym.Env):
+        observation_space = gym.spaces.Box(-1, 1, (3,))
+
+        def __init__(self):
+            self.action_space = space
+
+        def reset(self, seed=None, options=None):
+            super().reset(seed=seed)
+            return self.observation_space.sample(), {}
+
+        def step(self, action):
+            return self.observation_space.sample(), float(np.sum(action)), False, False, {}
+
+    model = MAPProp("MlpPolicy", Env(), n_steps=4, seed=0).learn(40)
+    assert all(torch.isfinite(p).all() for p in model.policy.parameters())
+    assert model.action_space.contains(model.predict(model.observation_space.sample())[0])
+
+
+def test_train_uses_no_backward(monkeypatch):
+    def forbidden(*args, **kwargs):
+        raise AssertionError("backward pass during training")
+
+    monkeypatch.setattr(torch.autograd, "backward", forbidden)
+    monkeypatch.setattr(torch.Tensor, "backward", forbidden)
+    for kwargs in ({"mode": "online"}, {"mode": "gae"}, {"policy_kwargs": {"use_fast_kernel": False}}):
+        model = MAPProp("MlpPolicy", "CartPole-v1", n_steps=4, seed=0, **kwargs)
+        before = params_of(model)
+        model.learn(40)
+        assert any(not torch.equal(a, b) for a, b in zip(before, params_of(model)))
+
+
+def test_torch_path_and_kernel_path_give_the_same_update():
+    fast, slow = (
+        # SGD keeps the update linear in the gradients, so float32 rounding is not amplified as by Adam
+        MAPProp(
+            "MlpPolicy", "CartPole-v1", n_steps=3, seed=3,
+            policy_kwargs={"use_fast_kernel": kernel, "optimizer_class": torch.optim.SGD, "optimizer_kwargs": {}},
+        )
+        for kernel in (True, False)
+    )  # fmt: skip
+    slow.policy.load_state_dict(fast.policy.state_dict())
+    start = params_of(fast)
+    fast.learn(3)  # one rollout of 3 steps, then 3 online updates through the kernel
+    for name in ("observations", "actions", "rewards", "episode_starts", "values", "advantages", "returns",
+                 "actor_hidden", "critic_hidden", "critic_output"):  # fmt: skip
+        setattr(slow.rollout_buffer, name, getattr(fast.rollout_buffer, name).copy())
+    slow.rollout_buffer.full = True
+    slow.set_logger(Logger(folder=None, output_formats=[]))
+    slow.train()  # the same rollout through the torch path
+    for a, b, s in zip(params_of(fast), params_of(slow), start):
+        assert not torch.equal(a, s)
+        assert torch.allclose(a, b, atol=1e-6)
+
+
+def test_save_load_same_deterministic_predictions(tmp_path):
+    model = MAPProp("MlpPolicy", "CartPole-v1", n_steps=2, seed=0).learn(100)
+    path = tmp_path / "mapprop"
+    model.save(path)
+    loaded = MAPProp.load(path, device="cpu")
+    obs = np.random.default_rng(0).standard_normal((16, 4)).astype(np.float32)
+    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
+    opt_a, opt_b = model.policy.optimizer.state_dict(), loaded.policy.optimizer.state_dict()
+    for key, state in opt_a["state"].items():
+        assert torch.equal(state["exp_avg"], opt_b["state"][key]["exp_avg"])
+    assert [g["lr"] for g in opt_a["param_groups"]] == [g["lr"] for g in opt_b["param_groups"]]
+    # training continues after loading
+    loaded.set_env(make_vec_env("CartPole-v1", n_envs=1))
+    loaded.learn(20)
+
+
+def test_deterministic_predict_is_repeatable_and_stochastic_is_not():
+    model = MAPProp("MlpPolicy", "Pendulum-v1", seed=0)
+    obs = np.zeros((1, 3), dtype=np.float32)
+    det = {float(model.predict(obs, deterministic=True)[0].item()) for _ in range(5)}
+    sto = {float(model.predict(obs, deterministic=False)[0].item()) for _ in range(5)}
+    assert len(det) == 1 and len(sto) > 1
+
+
+def test_sb3_tooling(tmp_path):
+    env = VecNormalize(make_vec_env("CartPole-v1", n_envs=2, seed=0))
+    eval_env = VecNormalize(make_vec_env("CartPole-v1", n_envs=1, seed=1), training=False)
+    callbacks = [
+        EvalCallback(eval_env, eval_freq=50, n_eval_episodes=2, log_path=str(tmp_path)),
+        CheckpointCallback(save_freq=50, save_path=str(tmp_path / "ckpt")),
+    ]
+    model = MAPProp("MlpPolicy", env, n_steps=5, seed=0).learn(200, callback=callbacks, progress_bar=True)
+    assert (tmp_path / "evaluations.npz").exists()
+    assert list((tmp_path / "ckpt").glob("*.zip"))
+    mean, std = evaluate_policy(model, model.get_env(), n_eval_episodes=3)
+    assert np.isfinite(mean) and mean > 0
+
+
+def test_subproc_vec_env():
+    env = make_vec_env("CartPole-v1", n_envs=2, seed=0, vec_env_cls=SubprocVecEnv)
+    try:
+        model = MAPProp("MlpPolicy", env, n_steps=4, seed=0).learn(64)
+        assert model.num_timesteps >= 64
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"actor_variances": (0.03, 0.0, 0.1)}, "actor_variances"),
+        ({"critic_variances": (0.03, -1.0, 0.1)}, "critic_variances"),
+        ({"actor_variances": (0.03, 0.1)}, "actor_variances must have 3"),
+        ({"critic_lr_scales": (1.0, 1e-3)}, "critic_lr_scales must have 3"),
+        ({"actor_lr_scales_end": (1.0, 1e-3, 1e-4, 1e-5)}, "actor_lr_scales_end"),
+        ({"actor_settle_lr": (0.1, 0.1, 0.1)}, "actor_settle_lr must have 2"),
+        ({"n_settle_steps": -1}, "n_settle_steps"),
+        ({"n_settle_steps": 1.5}, "n_settle_steps"),
+        ({"temperature": 0.0}, "temperature"),
+        ({"temperature": -2.0}, "temperature"),
+        ({"mode": "offline"}, "mode"),
+        ({"critic_rule": "mine"}, "critic_rule"),
+        ({"n_steps": 0}, "n_steps"),
+        ({"gae_lambda": 1.5}, "gae_lambda"),
+        ({"policy_kwargs": {"net_arch": []}}, "net_arch"),
+        ({"policy_kwargs": {"activation_fn": "tanh"}}, "activation_fn"),
+        ({"policy_kwargs": {"actor_variances": (1, 1, 1)}}, "pass actor_variances to MAPProp"),
+    ],
+)
+def test_bad_hyperparameters(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        MAPProp("MlpPolicy", "CartPole-v1", **kwargs)
+
+
+def test_unsupported_action_space_lists_supported():
+    class DictActionEnv(gym.Env):
+        observation_space = gym.spaces.Box(-1, 1, (2,))
+        action_space = gym.spaces.Dict({"a": gym.spaces.Discrete(2)})
+
+    with pytest.raises((ValueError, AssertionError), match="Box"):
+        MAPProp("MlpPolicy", DictActionEnv())
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_non_finite_update_is_refused_and_weights_kept(fast):
+    # a settling step far above 2 * variance diverges: the hidden values, and the update, blow up
+    model = MAPProp(
+        "MlpPolicy", "CartPole-v1", n_steps=2, seed=0, actor_settle_lr=(1e8, 1e8), policy_kwargs={"use_fast_kernel": fast}
+    )
+    before = params_of(model)
+    opt_before = {k: {n: t.clone() for n, t in v.items()} for k, v in model.policy.optimizer.state_dict()["state"].items()}
+    with pytest.raises(NonFiniteUpdateError, match=r"actor's layer \d.*lower"):
+        model.learn(4)
+    for a, b in zip(before, params_of(model)):
+        assert torch.equal(a, b)
+    assert model.policy.optimizer.state_dict()["state"].keys() == opt_before.keys()
