@@ -391,13 +391,16 @@ def critic_coefficients(
       semi-gradient TD step on the mean. The denominator is kept at least ``eps`` in size.
 
     :param rule: ``"paper"`` or ``"reference"``
-    :param output: the critic's sampled value A, ``(batch,)``
+    :param output: the critic's sampled value A, ``(batch,)`` (torch or numpy, all three alike)
     :param mean_before: ``A_bar`` from the forward pass, ``(batch,)``
     :param mean_settled: ``A_bar`` after settling, ``(batch,)``
     """
     if rule == "paper":
         return output - mean_before
     if rule == "reference":
+        # written with operators numpy and torch share, so the CPU kernel path calls it too
         diff = output - mean_settled
-        return 1.0 / torch.where(diff >= 0, diff.clamp(min=eps), diff.clamp(max=-eps))
+        size = abs(diff)
+        size = size + (size < eps) * (eps - size)
+        return 1.0 / (((diff >= 0) * 2 - 1) * size)
     raise ValueError(f"critic_rule must be 'paper' or 'reference', got {rule!r}")

@@ -355,3 +355,33 @@ class KernelNetwork:
         return settle(obs, self.Ws, self.bs, h, self.offs, self.uoffs, self.variances,
                       np.asarray(step_sizes, dtype=np.float32), self.act, self.head, idx, val,
                       self.temperature, self.out_var, n_steps, noise)
+
+
+@njit(cache=True)
+def squared_norms(arrays):
+    """Sum of squares of each array (non-finite when any entry is)."""
+    out = np.empty(len(arrays), dtype=np.float64)
+    for a in range(len(arrays)):
+        flat = arrays[a].ravel()
+        acc = 0.0
+        for i in range(flat.size):
+            acc += flat[i] * flat[i]
+        out[a] = acc
+    return out
+
+
+@njit(cache=True)
+def adam_step(params, grads, exp_avgs, exp_avg_sqs, lrs, step, beta1, beta2, eps):
+    """torch.optim.Adam's update (no weight decay, amsgrad or maximize) over many arrays in one call."""
+    bias1 = 1.0 - beta1**step
+    bias2_sqrt = np.sqrt(1.0 - beta2**step)
+    for a in range(len(params)):
+        p = params[a].ravel()
+        g = grads[a].ravel()
+        m = exp_avgs[a].ravel()
+        v = exp_avg_sqs[a].ravel()
+        step_size = lrs[a] / bias1
+        for i in range(p.size):
+            m[i] += (g[i] - m[i]) * (1.0 - beta1)
+            v[i] = v[i] * beta2 + (1.0 - beta2) * g[i] * g[i]
+            p[i] -= step_size * m[i] / (np.sqrt(v[i]) / bias2_sqrt + eps)

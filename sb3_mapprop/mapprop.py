@@ -212,9 +212,14 @@ class MAPProp(OnPolicyAlgorithm):
         )
         for p in self.policy.parameters():
             p.grad = th.zeros_like(p)
-        self._grads_np = [p.grad.numpy() if p.device.type == "cpu" else None for p in self._ordered_params()]  # type: ignore[union-attr]
+        params = self._ordered_params()
+        on_cpu = all(p.device.type == "cpu" and p.dtype == th.float32 for p in params)
+        # numpy views of the gradients: the kernel writes the local updates straight into them
+        self._grads_np = [p.grad.numpy() for p in params] if on_cpu else None  # type: ignore[union-attr]
+        self._flat_grads = tuple(g.reshape(-1) for g in self._grads_np) if on_cpu else None
         self._reset_traces()
         self._pending: tuple[np.ndarray, PolicySample] | None = None
+        self._ev_window: np.ndarray | None = None
 
     def _validate_layer_lists(self, actor: CoagentNetwork, critic: CoagentNetwork) -> None:
         for name, net in (("actor", actor), ("critic", critic)):
@@ -239,6 +244,10 @@ class MAPProp(OnPolicyAlgorithm):
             )
             for name, net in (("actor", self.policy.actor), ("critic", self.policy.critic))
         }
+        cpu = th.device(self.device).type == "cpu"
+        self._trace_views = {
+            name: (tuple(z.numpy() for z in zw), tuple(z.numpy() for z in zb)) for name, (zw, zb) in self._traces.items()
+        } if cpu else None  # fmt: skip
 
     def settle_step_sizes(self, network: str) -> list[float]:
         """alpha_h of each hidden layer of ``"actor"`` or ``"critic"``: given, or 0.5 * its variance."""
@@ -263,7 +272,7 @@ class MAPProp(OnPolicyAlgorithm):
         self.logger.record("train/learning_rate", self.lr_schedule(self._current_progress_remaining))
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_traces", "_pending", "_grads_np"]
+        return [*super()._excluded_save_params(), "_traces", "_trace_views", "_pending", "_grads_np", "_flat_grads", "_ev_window"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer"], []
@@ -334,26 +343,42 @@ class MAPProp(OnPolicyAlgorithm):
         with th.no_grad():
             stats = self._train_online() if self.mode == "online" else self._train_gae()
         self._n_updates += stats.pop("n_updates")
-        buf = self.rollout_buffer
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        self.logger.record("train/explained_variance", float(explained_variance(buf.values.flatten(), buf.returns.flatten())))
+        self.logger.record("train/explained_variance", self._explained_variance())
         for key, value in stats.items():
             self.logger.record(f"train/{key}", value)
 
+    def _explained_variance(self, window: int = 1000) -> float:
+        """Explained variance of the critic's values over the last ``window`` stored steps (a rollout
+        of a single step has no variance to explain)."""
+        buf = self.rollout_buffer
+        n = buf.values.size
+        if self._ev_window is None or self._ev_window.shape[1] != max(window, n):
+            self._ev_window, self._ev_filled, self._ev_pos = np.zeros((2, max(window, n)), dtype=np.float32), 0, 0
+        size = self._ev_window.shape[1]
+        idx = (self._ev_pos + np.arange(n)) % size
+        self._ev_window[0, idx] = buf.values.reshape(-1)
+        self._ev_window[1, idx] = buf.returns.reshape(-1)
+        self._ev_pos = (self._ev_pos + n) % size
+        self._ev_filled = min(size, self._ev_filled + n)
+        values, returns = self._ev_window[:, : self._ev_filled]
+        return float(explained_variance(values, returns))
+
     def _apply_update(self, norms_out: dict[str, float]) -> None:
         """Validate the gradients the local rules wrote, then take one optimizer step."""
-        params = self._ordered_params()
-        grads = [p.grad for p in params]
-        norms = th.stack(th._foreach_norm(grads))  # type: ignore[arg-type]
-        if not bool(th.isfinite(norms).all()):
-            self._refuse(norms)
+        if self._flat_grads is not None:
+            squares = kernel.squared_norms(self._flat_grads)
+        else:
+            squares = th.stack(th._foreach_norm([p.grad for p in self._ordered_params()])).cpu().double().numpy() ** 2  # type: ignore[misc]
+        if not np.isfinite(squares).all():
+            self._refuse(squares)
         self.policy.optimizer.step()
         n_actor = 2 * self.policy.actor.n_layers
-        norms_out["actor_update_norm"] += float(norms[:n_actor].norm())
-        norms_out["critic_update_norm"] += float(norms[n_actor:].norm())
+        norms_out["actor_update_norm"] += float(np.sqrt(squares[:n_actor].sum()))
+        norms_out["critic_update_norm"] += float(np.sqrt(squares[n_actor:].sum()))
 
-    def _refuse(self, norms: th.Tensor) -> None:
-        bad = int(th.nonzero(~th.isfinite(norms))[0, 0])
+    def _refuse(self, squares: np.ndarray) -> None:
+        bad = int(np.flatnonzero(~np.isfinite(squares))[0])
         group = self.policy.optimizer.param_groups[bad // 2]
         network, layer = group["network"], group["layer"] + 1
         for p in self._ordered_params():
@@ -404,9 +429,7 @@ class MAPProp(OnPolicyAlgorithm):
         h_c = buf.critic_hidden[t].copy()
         critic_out = buf.critic_output[t]
         pot_c, sig_c, res_c = self._settle_numpy(critic_k, "critic", x, h_c, critic_out)
-        coef_c = critic_coefficients(
-            self.critic_rule, th.from_numpy(critic_out), th.from_numpy(buf.values[t]), th.from_numpy(pot_c[:, -1].copy())
-        ).numpy().astype(np.float32)
+        coef_c = critic_coefficients(self.critic_rule, critic_out, buf.values[t], pot_c[:, -1]).astype(np.float32)
         ones = np.ones_like(delta)
         n_actor = 2 * len(actor_k.Ws)
         grads = self._grads_np
@@ -414,11 +437,10 @@ class MAPProp(OnPolicyAlgorithm):
             (actor_k, "actor", h_a, sig_a, ones, 0),
             (critic_k, "critic", h_c, sig_c, coef_c, n_actor),
         ):
-            zw, zb = self._traces[name]
+            zw, zb = self._trace_views[name]  # type: ignore[index]
             n_layers = len(k.Ws)
             kernel.trace_step(
-                x, h, k.offs, k.uoffs, sig, coef, decay, delta,
-                tuple(z.numpy() for z in zw), tuple(z.numpy() for z in zb),
+                x, h, k.offs, k.uoffs, sig, coef, decay, delta, zw, zb,
                 tuple(grads[offset + 2 * l] for l in range(n_layers)),
                 tuple(grads[offset + 2 * l + 1] for l in range(n_layers)),
             )  # fmt: skip

@@ -24,6 +24,7 @@ from sb3_mapprop.coagent import (
     OutputHead,
 )
 from sb3_mapprop.kernel import KernelNetwork
+from sb3_mapprop.optim import KernelAdam
 
 SUPPORTED_ACTION_SPACES = (spaces.Discrete, spaces.Box, spaces.MultiDiscrete, spaces.MultiBinary)
 
@@ -87,7 +88,7 @@ class MAPPropPolicy(BasePolicy):
     :param features_extractor_class: turns observations into the input vector (no trainable parameters)
     :param features_extractor_kwargs: its keyword arguments
     :param normalize_images: divide image observations by 255
-    :param optimizer_class: the optimizer that applies the local updates
+    :param optimizer_class: the optimizer that applies the local updates (Adam, with a compiled CPU step)
     :param optimizer_kwargs: its keyword arguments
     :param use_fast_kernel: use the compiled CPU kernel when the networks allow it
     :param use_sde: not supported, must be False
@@ -106,7 +107,7 @@ class MAPPropPolicy(BasePolicy):
         features_extractor_class: type[BaseFeaturesExtractor] = FlattenExtractor,
         features_extractor_kwargs: dict[str, Any] | None = None,
         normalize_images: bool = True,
-        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_class: type[th.optim.Optimizer] = KernelAdam,
         optimizer_kwargs: dict[str, Any] | None = None,
         use_fast_kernel: bool = True,
         use_sde: bool = False,
