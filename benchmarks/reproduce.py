@@ -1,0 +1,176 @@
+"""Reproduce the paper's RL results (Table 1, Fig. 2): MAPProp against its N = 0 REINFORCE
+baseline and SB3's A2C and PPO with the RL Zoo's tuned hyperparameters, at the paper's episode budgets.
+
+Every run goes through the RL Zoo's ExperimentManager (so the zoo's env wrappers, normalisation and
+schedules apply) and stops at the episode budget. Finished runs are kept in ``--results`` and skipped
+when the command is run again, so it can be interrupted and resumed.
+
+    python -m benchmarks.reproduce --tasks CartPole-v1 Acrobot-v1 --algos mapprop a2c ppo --seeds 0 1 2 3 4
+    python -m benchmarks.reproduce --report   # table (markdown) and learning-curve PNGs
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from benchmarks.common import EpisodeBudget, paper_metric, write_json_atomic
+
+ROOT = Path(__file__).resolve().parent.parent
+EPISODES = {"CartPole-v1": 1000, "Acrobot-v1": 500, "LunarLander-v3": 2500, "MountainCarContinuous-v0": 500}
+ALGOS = {
+    # name: (zoo algo, hyperparameter overrides)
+    "mapprop": ("mapprop", {}),
+    "mapprop_n0": ("mapprop", {"n_settle_steps": 0}),
+    "a2c": ("a2c", {}),
+    "ppo": ("ppo", {}),
+}
+DEFAULT_RESULTS = ROOT / "benchmarks" / "results"
+
+
+def result_path(results: Path, task: str, algo: str, seed: int) -> Path:
+    return results / task / f"{algo}_seed{seed}.json"
+
+
+def run_one(task: str, algo: str, seed: int, results: str, episodes: int | None = None) -> str:
+    """Train one run to its episode budget and write its result file; returns the file's path."""
+    import torch as th
+
+    from sb3_mapprop.zoo import register
+
+    th.set_num_threads(1)
+    register()
+    import rl_zoo3.train
+
+    zoo_algo, overrides = ALGOS[algo]
+    budget = EpisodeBudget(episodes or EPISODES[task])
+    max_steps = gym.spec(task).max_episode_steps or 1000
+    with tempfile.TemporaryDirectory() as log_folder:
+        args = argparse.Namespace(algo=zoo_algo, env=task, seed=seed)
+        config = str(ROOT / "hyperparams" / "mapprop.yml") if zoo_algo == "mapprop" else None
+        manager = rl_zoo3.train.ExperimentManager(
+            args, zoo_algo, task, log_folder, n_timesteps=0, eval_freq=-1, seed=seed, verbose=0, device="cpu",
+            config=config, hyperparams=dict(overrides), log_interval=-2,
+        )  # fmt: skip
+        model, _ = manager.setup_experiment()
+        # The budget is in episodes: allow enough steps for it (a longer horizon stretches the zoo's
+        # linear schedules, noted in docs/results.md).
+        manager.n_timesteps = max(manager.n_timesteps, budget.n_episodes * max_steps)
+        manager.callbacks.append(budget)
+        start = time.time()
+        manager.learn(model)
+        wall = time.time() - start
+    returns = budget.returns
+    path = result_path(Path(results), task, algo, seed)
+    write_json_atomic(
+        path,
+        dict(task=task, algo=algo, seed=seed, returns=returns, lengths=budget.lengths, steps=int(model.num_timesteps),
+             wall_s=wall, complete=len(returns) >= budget.n_episodes),
+    )  # fmt: skip
+    return str(path)
+
+
+def _run_star(job: tuple) -> str:
+    try:
+        return run_one(*job)
+    except Exception as e:  # noqa: BLE001 - one failed run must not stop the others
+        return f"FAILED {job}: {type(e).__name__}: {e}"
+
+
+def load_results(results: Path) -> dict[tuple[str, str], list[dict[str, Any]]]:
+    import json
+
+    table: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for path in sorted(results.glob("*/*.json")):
+        data = json.loads(path.read_text())
+        table.setdefault((data["task"], data["algo"]), []).append(data)
+    return table
+
+
+def report(results: Path, figures: Path) -> str:
+    """Markdown table of the paper's metric per task and algorithm, and one learning-curve PNG per task."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    table = load_results(results)
+    lines = [
+        "| task | algorithm | runs | mean return over all episodes, mean (std) | final-100 mean | env steps per run | wall s per run |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    figures.mkdir(parents=True, exist_ok=True)
+    for task in EPISODES:
+        fig, ax = plt.subplots(figsize=(6, 4))
+        plotted = False
+        for algo in ALGOS:
+            runs = [r for r in table.get((task, algo), []) if r["complete"]]
+            if not runs:
+                continue
+            mean, std = paper_metric([r["returns"] for r in runs])
+            final = np.mean([np.mean(r["returns"][-100:]) for r in runs])
+            lines.append(
+                f"| {task} | {algo} | {len(runs)} | {mean:.2f} ({std:.2f}) | {final:.2f} | "
+                f"{np.mean([r['steps'] for r in runs]):.0f} | {np.mean([r['wall_s'] for r in runs]):.0f} |"
+            )
+            n = min(len(r["returns"]) for r in runs)
+            curves = np.array([running_mean(r["returns"][:n], 100) for r in runs])
+            x = np.arange(1, n + 1)
+            ax.plot(x, curves.mean(0), label=f"{algo} ({len(runs)} runs)")
+            ax.fill_between(x, curves.mean(0) - curves.std(0), curves.mean(0) + curves.std(0), alpha=0.2)
+            plotted = True
+        if plotted:
+            ax.set_xlabel("episode")
+            ax.set_ylabel("return, running mean of last 100 episodes")
+            ax.set_title(task)
+            ax.legend()
+            fig.tight_layout()
+            fig.savefig(figures / f"rl_{task}.png", dpi=100)
+        plt.close(fig)
+    return "\n".join(lines)
+
+
+def running_mean(values: list[float], window: int) -> np.ndarray:
+    """Mean of the last ``window`` values at each episode (fewer at the start)."""
+    cumsum = np.cumsum(np.insert(np.asarray(values, dtype=np.float64), 0, 0.0))
+    idx = np.arange(1, len(values) + 1)
+    lo = np.maximum(0, idx - window)
+    return (cumsum[idx] - cumsum[lo]) / (idx - lo)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--tasks", nargs="+", default=list(EPISODES), choices=list(EPISODES))
+    parser.add_argument("--algos", nargs="+", default=list(ALGOS), choices=list(ALGOS))
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--episodes", type=int, default=None, help="override the paper's budget (smoke tests)")
+    parser.add_argument("--results", type=Path, default=DEFAULT_RESULTS)
+    parser.add_argument("--report", action="store_true", help="print the table and write the plots, run nothing")
+    parser.add_argument("--figures", type=Path, default=ROOT / "docs" / "figures")
+    args = parser.parse_args()
+    if args.report:
+        print(report(args.results, args.figures))
+        return
+    jobs = [
+        (task, algo, seed, str(args.results), args.episodes)
+        for task in args.tasks
+        for seed in args.seeds
+        for algo in args.algos
+        if not result_path(args.results, task, algo, seed).exists()
+    ]
+    print(f"{len(jobs)} runs to do", flush=True)
+    with mp.get_context("spawn").Pool(args.workers, maxtasksperchild=1) as pool:
+        for line in pool.imap_unordered(_run_star, jobs):
+            print(line, flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,86 @@
+# MAPProp hyperparameters, RL-Zoo format. Taken from the paper (Table 3) and the authors' reference
+# code (../shared/paper/NOTES.md): gamma 0.98, N 20, batch 1 (n_envs 1, n_steps 1, online traces).
+# Per-layer learning rates are learning_rate * *_lr_scales, annealed linearly to *_lr_scales_end
+# over lr_anneal_steps env steps (the reference's end_t), then constant.
+# n_timesteps is an upper bound; benchmarks/reproduce.py stops at the paper's episode budgets.
+
+CartPole-v1:
+  n_timesteps: !!float 5e5
+  policy: 'MlpPolicy'
+  n_envs: 1
+  n_steps: 1
+  gamma: 0.98
+  gae_lambda: 0.95
+  n_settle_steps: 20
+  temperature: 2.0
+  actor_variances: [0.03, 0.1, 0.1]
+  critic_variances: [0.03, 0.1, 0.1]
+  learning_rate: !!float 1e-2
+  actor_lr_scales: [1.0, 1.0e-3, 1.0e-4]
+  actor_lr_scales_end: [0.1, 1.0e-4, 1.0e-6]
+  critic_lr_scales: [2.0, 2.0e-3, 2.0e-4]
+  critic_lr_scales_end: [0.2, 2.0e-4, 2.0e-5]
+  lr_anneal_steps: 50000
+
+Acrobot-v1:
+  n_timesteps: !!float 2.5e5
+  policy: 'MlpPolicy'
+  n_envs: 1
+  n_steps: 1
+  gamma: 0.98
+  gae_lambda: 0.97
+  n_settle_steps: 20
+  temperature: 4.0
+  actor_variances: [0.03, 0.1, 0.1]
+  critic_variances: [0.06, 0.2, 0.2]
+  learning_rate: !!float 1e-2
+  actor_lr_scales: [1.0, 1.0e-3, 1.0e-4]
+  actor_lr_scales_end: [0.1, 1.0e-4, 1.0e-6]
+  critic_lr_scales: [2.0, 2.0e-3, 2.0e-4]
+  critic_lr_scales_end: [0.2, 2.0e-4, 2.0e-5]
+  lr_anneal_steps: 100000
+
+LunarLander-v3:
+  n_timesteps: !!float 2.5e6
+  policy: 'MlpPolicy'
+  n_envs: 1
+  n_steps: 1
+  gamma: 0.98
+  gae_lambda: 0.97
+  n_settle_steps: 20
+  temperature: 8.0
+  actor_variances: [0.06, 0.2, 0.2]
+  critic_variances: [0.003, 0.01, 0.01]
+  learning_rate: !!float 1e-2
+  actor_lr_scales: [0.4, 4.0e-4, 4.0e-6]
+  critic_lr_scales: [1.0, 1.0e-3, 1.0e-5]
+
+MountainCarContinuous-v0:
+  n_timesteps: !!float 5e5
+  policy: 'MlpPolicy'
+  n_envs: 1
+  n_steps: 1
+  gamma: 0.98
+  gae_lambda: 0.97
+  n_settle_steps: 20
+  actor_variances: [0.03, 0.1, 0.5]
+  critic_variances: [0.003, 0.01, 0.05]
+  learning_rate: !!float 1e-2
+  actor_lr_scales: [0.4, 4.0e-4, 4.0e-6]
+  critic_lr_scales: [1.0, 1.0e-3, 1.0e-4]
+  # the reference bounds the reward to +-5 (paper, appendix B)
+  env_wrapper:
+    - gymnasium.wrappers.ClipReward:
+        min_reward: -5.0
+        max_reward: 5.0
+
+Pendulum-v1:
+  n_timesteps: !!float 2e5
+  policy: 'MlpPolicy'
+  n_envs: 1
+  n_steps: 1
+  actor_variances: [0.03, 0.1, 0.5]
+  critic_variances: [0.003, 0.01, 0.05]
+  learning_rate: !!float 1e-2
+  actor_lr_scales: [0.4, 4.0e-4, 4.0e-6]
+  critic_lr_scales: [1.0, 1.0e-3, 1.0e-4]

@@ -1,0 +1,177 @@
+"""The online mode (Algorithm 2): traces, one step against an independent computation, schedules."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from stable_baselines3.common.logger import Logger
+
+from sb3_mapprop import MAPProp
+from sb3_mapprop.optim import KernelAdam
+
+
+def autograd_layer_grads(net, obs, hiddens, output):
+    """grad_W log pi_l and grad_b log pi_l of each layer for one sample, by autograd (independent of the closed form)."""
+    grads = []
+    with torch.enable_grad():
+        logps = net.log_prob_layers(obs, hiddens, output)
+        for layer, logp in enumerate(logps):
+            grads.append(torch.autograd.grad(logp.sum(), [net.weights[layer], net.biases[layer]]))
+    return grads
+
+
+def settled_values(model, name, obs, t):
+    net = getattr(model.policy, name)
+    buf = model.rollout_buffer
+    hidden = torch.as_tensor(getattr(buf, f"{name}_hidden")[t])
+    out = torch.as_tensor(buf.actions[t] if name == "actor" else buf.critic_output[t])
+    with torch.no_grad():
+        settled = net.settle(obs, list(torch.split(hidden, net.hidden_sizes, 1)), out, model.n_settle_steps,
+                             model.settle_step_sizes(name))  # fmt: skip
+    return net, settled, out
+
+
+def fill_buffer(model, episode_starts):
+    """A rollout of chosen steps: random observations, the policy's own samples."""
+    buf = model.rollout_buffer
+    buf.reset()
+    rng = np.random.default_rng(0)
+    for start in episode_starts:
+        obs = rng.standard_normal((1, 4)).astype(np.float32)
+        s = model.policy.sample(obs)
+        buf.add_sample(obs, s.actions, np.ones(1, dtype=np.float32), np.array([start], dtype=np.float32), s.values,
+                       s.log_probs, s.actor_hidden, s.critic_hidden, s.critic_output)  # fmt: skip
+    buf.compute_returns_and_advantage(torch.zeros(1), np.zeros(1))
+
+
+@pytest.mark.parametrize("second_start, decay", [(1.0, 0.0), (0.0, 0.98 * 0.95)])
+def test_trace_bookkeeping_across_an_episode_boundary(second_start, decay):
+    # learning rate 0: the weights stay put, so both steps' gradients are taken at the same weights
+    model = MAPProp("MlpPolicy", "CartPole-v1", n_steps=2, learning_rate=0.0, seed=0, critic_rule="paper")
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    fill_buffer(model, [1.0, second_start])
+    model.train()
+    buf = model.rollout_buffer
+    for name in ("actor", "critic"):
+        per_step = []
+        for t in range(2):
+            obs = torch.as_tensor(buf.observations[t])
+            net, settled, out = settled_values(model, name, obs, t)
+            coef = 1.0 if name == "actor" else float(buf.critic_output[t, 0] - buf.values[t, 0])
+            grads = autograd_layer_grads(net, obs, settled.hiddens, out)
+            per_step.append([(coef * gw, coef * gb) for gw, gb in grads])
+        zw, zb = model._traces[name]
+        for layer in range(net.n_layers):
+            want_w = decay * per_step[0][layer][0] + per_step[1][layer][0]
+            want_b = decay * per_step[0][layer][1] + per_step[1][layer][1]
+            assert torch.allclose(zw[layer][0], want_w, atol=1e-4, rtol=1e-4)
+            assert torch.allclose(zb[layer][0], want_b, atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.parametrize("critic_rule", ["paper", "reference"])
+def test_one_step_equals_algorithm_2(critic_rule):
+    """n_envs=1, n_steps=1: one environment step and one update of Algorithm 2, recomputed here."""
+    model = MAPProp("MlpPolicy", "CartPole-v1", n_steps=1, seed=1, critic_rule=critic_rule)
+    before = {name: [(w.detach().clone(), b.detach().clone()) for w, b in zip(net.weights, net.biases)]
+              for name, net in (("actor", model.policy.actor), ("critic", model.policy.critic))}  # fmt: skip
+    model.learn(1)
+    buf = model.rollout_buffer
+    # TD error from the critic means of the forward passes at s and s'
+    next_value = model._pending[1].values[0]
+    done = model._last_episode_starts[0]
+    delta = buf.rewards[0, 0] + model.gamma * next_value * (1.0 - done) - buf.values[0, 0]
+    obs = torch.as_tensor(buf.observations[0])
+    for name, scales in (("actor", model.actor_lr_scales), ("critic", model.critic_lr_scales)):
+        net = getattr(model.policy, name)
+        # Algorithm 2 settles with the weights before this step's update: a copy holding them
+        net_old = type(net)(4, net.hidden_sizes, net.head, net.hidden_variances)
+        for (w0, b0), w, b in zip(before[name], net_old.weights, net_old.biases):
+            w.data.copy_(w0)
+            b.data.copy_(b0)
+        hidden = torch.as_tensor(getattr(buf, f"{name}_hidden")[0])
+        out = torch.as_tensor(buf.actions[0] if name == "actor" else buf.critic_output[0])
+        with torch.no_grad():
+            settled = net_old.settle(obs, list(torch.split(hidden, net.hidden_sizes, 1)), out, 20,
+                                     [0.5 * v for v in net.hidden_variances])  # fmt: skip
+        if name == "actor":
+            coef = 1.0
+        elif critic_rule == "paper":
+            coef = float(buf.critic_output[0, 0] - buf.values[0, 0])
+        else:
+            coef = 1.0 / float(buf.critic_output[0, 0] - settled.output_potential[0, 0])
+        grads = autograd_layer_grads(net_old, obs, settled.hiddens, out)
+        after = getattr(model.policy, name)
+        for layer, (gw, gb) in enumerate(grads):
+            lr = model.learning_rate * scales[layer]
+            # Adam's first step moves each weight by lr * g / (|g| + eps), g the ascent direction delta * z
+            for old, grad, new in ((before[name][layer][0], gw, after.weights[layer]), (before[name][layer][1], gb, after.biases[layer])):
+                g = delta * coef * grad
+                want = old + lr * g / (g.abs() + 1e-9)
+                # where |g| is near Adam's eps, float32 rounding of g decides the step: only bound those
+                clear = g.abs() > 1e-7
+                assert torch.allclose(new.detach()[clear], want[clear], atol=1e-6, rtol=1e-5)
+                assert ((new.detach() - old).abs() <= lr * 1.001 + 1e-7).all()  # float32 spacing near 0.3
+                assert clear.float().mean() > 0.5
+
+
+def test_lr_schedule_gives_the_reference_values():
+    """The reference's CartPole actor rates: [1e-2, 1e-5, 1e-6] -> [1e-3, 1e-6, 1e-8] over 50k steps."""
+    model = MAPProp(
+        "MlpPolicy", "CartPole-v1", learning_rate=1e-2, actor_lr_scales=[1.0, 1e-3, 1e-4],
+        actor_lr_scales_end=[0.1, 1e-4, 1e-6], lr_anneal_steps=50_000,
+    )  # fmt: skip
+    model._current_progress_remaining = 1.0
+    for steps, want in ((0, [1e-2, 1e-5, 1e-6]), (25_000, [5.5e-3, 5.5e-6, 5.05e-7]), (50_000, [1e-3, 1e-6, 1e-8]),
+                        (80_000, [1e-3, 1e-6, 1e-8])):  # fmt: skip
+        model.num_timesteps = steps
+        assert np.allclose(model.layer_learning_rates("actor"), want, rtol=1e-9)
+    # the optimizer's groups receive them
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    model._update_learning_rate()
+    assert [g["lr"] for g in model.policy.optimizer.param_groups if g["network"] == "actor"] == pytest.approx([1e-3, 1e-6, 1e-8])
+
+
+def test_traces_persist_across_rollouts_and_clear_on_episode_start():
+    model = MAPProp("MlpPolicy", "CartPole-v1", n_steps=1, seed=0)
+    model.learn(3)
+    z_after_3 = model._traces["actor"][0][0].clone()
+    assert z_after_3.abs().sum() > 0
+    model.learn(1, reset_num_timesteps=False)
+    assert not torch.equal(model._traces["actor"][0][0], z_after_3)
+
+
+def test_clip_reward_wrapper_from_the_yaml():
+    """MountainCarContinuous's +-5 reward bound is gymnasium's ClipReward, named in the YAML."""
+    from rl_zoo3.utils import get_wrapper_class
+
+    wrapper = get_wrapper_class({"env_wrapper": [{"gymnasium.wrappers.ClipReward": {"min_reward": -5.0, "max_reward": 5.0}}]})
+    env = wrapper(gym.make("MountainCarContinuous-v0"))
+    env.reset(seed=0)
+    rewards = [env.step(np.array([1.0]))[1] for _ in range(5)]
+    assert all(-5.0 <= r <= 5.0 for r in rewards)
+    env.unwrapped.state = np.array([0.44, 0.07])  # one push from the goal: raw reward is +100 - cost
+    assert env.step(np.array([1.0]))[1] == 5.0
+
+
+def test_kernel_adam_equals_torch_adam():
+    torch.manual_seed(0)
+    shapes = [(4, 8), (8,), (8, 2), (2,)]
+    params_a = [torch.nn.Parameter(torch.randn(*s)) for s in shapes]
+    params_b = [torch.nn.Parameter(p.detach().clone()) for p in params_a]
+    groups = lambda ps: [{"params": ps[:2], "lr": 1e-2}, {"params": ps[2:], "lr": 1e-4}]  # noqa: E731
+    opt_a, opt_b = KernelAdam(groups(params_a), eps=1e-8), torch.optim.Adam(groups(params_b), eps=1e-8)
+    for pa, pb in zip(params_a, params_b):
+        pa.grad, pb.grad = torch.zeros_like(pa), torch.zeros_like(pb)
+    for _ in range(5):
+        for pa, pb in zip(params_a, params_b):
+            g = torch.randn_like(pa)
+            pa.grad.copy_(g)
+            pb.grad.copy_(g)
+        opt_a.step()
+        opt_b.step()
+    for pa, pb in zip(params_a, params_b):
+        assert torch.allclose(pa, pb, atol=1e-6)
+    state_b = opt_b.state_dict()["state"]
+    for key, state in opt_a.state_dict()["state"].items():
+        assert torch.allclose(state["exp_avg_sq"], state_b[key]["exp_avg_sq"], atol=1e-7)
+        assert float(state["step"]) == float(state_b[key]["step"]) == 5.0
