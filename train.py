@@ -1,8 +1,10 @@
-"""Train, tune or compare with the RL Zoo's own trainer, MAPProp registered as ``--algo mapprop``.
+"""Train, tune, evaluate and plot with the RL Zoo's own scripts, MAPProp registered as ``--algo mapprop``.
 
     python train.py --env CartPole-v1                      # MAPProp, defaults from hyperparams/mapprop.yml
     python train.py --algo ppo --env CartPole-v1           # the zoo's baselines, from the same script
     python train.py --env CartPole-v1 -optimize --n-trials 20 --n-jobs 2 --sampler tpe --pruner median
+    python train.py enjoy --env CartPole-v1 -f logs/ --no-render -n 1000       # rl_zoo3.enjoy
+    python train.py plot -a mapprop -e CartPole-v1 -f logs/ --output curve.png # rl_zoo3 plot_train
 """
 
 import sys
@@ -10,19 +12,54 @@ from pathlib import Path
 
 from sb3_mapprop.zoo import ALGO_NAME, register
 
+HYPERPARAMS = Path(__file__).resolve().parent / "hyperparams" / "mapprop.yml"
+
+
+def _with_default_algo(args: list[str]) -> list[str]:
+    return args if "--algo" in args or "-a" in args else ["--algo", ALGO_NAME, *args]
+
+
+def train(args: list[str]) -> None:
+    import rl_zoo3.train
+
+    args = _with_default_algo(args)
+    algo = args[args.index("--algo") + 1]
+    if algo == ALGO_NAME and "--conf-file" not in args and "-conf" not in args:
+        args += ["--conf-file", str(HYPERPARAMS)]
+    sys.argv = [sys.argv[0], *args]
+    rl_zoo3.train.train()
+
+
+def enjoy(args: list[str]) -> None:
+    import rl_zoo3.enjoy
+
+    sys.argv = [sys.argv[0], *_with_default_algo(args)]
+    rl_zoo3.enjoy.enjoy()
+
+
+def plot(args: list[str]) -> None:
+    """rl_zoo3's plot_train; ``--output FILE`` saves the figure instead of showing it."""
+    import matplotlib
+
+    output = None
+    if "--output" in args:
+        i = args.index("--output")
+        output = args[i + 1]
+        del args[i : i + 2]
+        matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from rl_zoo3.plots.plot_train import plot_train
+
+    sys.argv = [sys.argv[0], *args]
+    plot_train()
+    if output is not None:
+        plt.savefig(output)
+
 
 def main() -> None:
     register()
-    import rl_zoo3.train
-
-    args = sys.argv[1:]
-    if "--algo" not in args:
-        args = ["--algo", ALGO_NAME, *args]
-    algo = args[args.index("--algo") + 1]
-    if algo == ALGO_NAME and "--conf-file" not in args and "-conf" not in args:
-        args += ["--conf-file", str(Path(__file__).resolve().parent / "hyperparams" / "mapprop.yml")]
-    sys.argv = [sys.argv[0], *args]
-    rl_zoo3.train.train()
+    command, args = (sys.argv[1], sys.argv[2:]) if sys.argv[1:2] in (["enjoy"], ["plot"]) else ("train", sys.argv[1:])
+    {"train": train, "enjoy": enjoy, "plot": plot}[command](args)
 
 
 if __name__ == "__main__":

@@ -12,6 +12,7 @@ CartPole-v1:
   gamma: 0.98
   gae_lambda: 0.95
   n_settle_steps: 20
+  critic_rule: reference
   temperature: 2.0
   actor_variances: [0.03, 0.1, 0.1]
   critic_variances: [0.03, 0.1, 0.1]
@@ -30,6 +31,7 @@ Acrobot-v1:
   gamma: 0.98
   gae_lambda: 0.97
   n_settle_steps: 20
+  critic_rule: reference
   temperature: 4.0
   actor_variances: [0.03, 0.1, 0.1]
   critic_variances: [0.06, 0.2, 0.2]
@@ -48,6 +50,7 @@ LunarLander-v3:
   gamma: 0.98
   gae_lambda: 0.97
   n_settle_steps: 20
+  critic_rule: reference
   temperature: 8.0
   actor_variances: [0.06, 0.2, 0.2]
   critic_variances: [0.003, 0.01, 0.01]
@@ -63,6 +66,7 @@ MountainCarContinuous-v0:
   gamma: 0.98
   gae_lambda: 0.97
   n_settle_steps: 20
+  critic_rule: reference
   actor_variances: [0.03, 0.1, 0.5]
   critic_variances: [0.003, 0.01, 0.05]
   learning_rate: !!float 1e-2
