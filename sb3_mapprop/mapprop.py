@@ -24,7 +24,7 @@ from sb3_mapprop.policies import SUPPORTED_ACTION_SPACES, MAPPropPolicy, PolicyS
 SelfMAPProp = TypeVar("SelfMAPProp", bound="MAPProp")
 
 MODES = ("online", "gae")
-CRITIC_RULES = ("reference", "paper")
+CRITIC_RULES = ("paper", "reference")
 
 
 class NonFiniteUpdateError(FloatingPointError):
@@ -71,8 +71,9 @@ class MAPProp(OnPolicyAlgorithm):
         (linear from ``actor_lr_scales``, then constant); None keeps them constant
     :param critic_lr_scales_end: the same for the critic
     :param lr_anneal_steps: env steps of the linear annealing (the reference's ``end_t``)
-    :param critic_rule: ``"reference"`` (the authors' code: semi-gradient TD on the output mean) or
-        ``"paper"`` (eq. 17, the gradient times ``A - A_bar``)
+    :param critic_rule: ``"paper"`` (eq. 17, the gradient times ``A - A_bar``; the default, it learned
+        CartPole faster in docs/results.md) or ``"reference"`` (the authors' code: semi-gradient TD on
+        the output mean)
     :param normalize_advantage: normalize the advantages of a batch (gae mode)
     :param n_epochs: passes over each rollout (gae mode)
     :param batch_size: minibatch size (gae mode); None uses the whole rollout
@@ -110,7 +111,7 @@ class MAPProp(OnPolicyAlgorithm):
         actor_lr_scales_end: Sequence[float] | None = None,
         critic_lr_scales_end: Sequence[float] | None = None,
         lr_anneal_steps: int = 0,
-        critic_rule: str = "reference",
+        critic_rule: str = "paper",
         normalize_advantage: bool = False,
         n_epochs: int = 1,
         batch_size: int | None = None,

@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import os
+import time
 from collections.abc import Iterator
 from typing import Any
 
@@ -26,8 +27,10 @@ from optuna.storages import RDBStorage, RetryFailedTrialCallback
 from sb3_mapprop.mapprop import MAPProp, NonFiniteUpdateError
 
 ALGO_NAME = "mapprop"
-HEARTBEAT_INTERVAL = 10
-HEARTBEAT_GRACE = 30
+# Seconds; a killed worker's trial is marked failed once its heartbeat is older than the grace period.
+# The environment variables exist so tests need not wait long.
+HEARTBEAT_INTERVAL = int(os.environ.get("MAPPROP_OPTUNA_HEARTBEAT_INTERVAL", "10"))
+HEARTBEAT_GRACE = int(os.environ.get("MAPPROP_OPTUNA_HEARTBEAT_GRACE", "30"))
 N_ENVS_CHOICES = [1, 2, 4]
 
 
@@ -80,6 +83,30 @@ def convert_mapprop_params(sampled: dict[str, Any]) -> dict[str, Any]:
     return params
 
 
+def rdb_storage(url: str, attempts: int = 5) -> RDBStorage:
+    """
+    An RDBStorage with a heartbeat and a retry of trials whose worker died.
+
+    Workers started together on a new database race to create its tables; the losers see an
+    integrity error, so creation is retried (the tables exist by then).
+    """
+    from sqlalchemy.exc import IntegrityError, OperationalError, ProgrammingError
+
+    for attempt in range(attempts):
+        try:
+            return RDBStorage(
+                url,
+                heartbeat_interval=HEARTBEAT_INTERVAL,
+                grace_period=HEARTBEAT_GRACE,
+                failed_trial_callback=RetryFailedTrialCallback(max_retry=1),
+            )
+        except (IntegrityError, OperationalError, ProgrammingError):
+            if attempt == attempts - 1:
+                raise
+            time.sleep(0.5 * (attempt + 1))
+    raise AssertionError("unreachable")
+
+
 @contextlib.contextmanager
 def heartbeat_storage() -> Iterator[None]:
     """While active, ``optuna.create_study`` given a database URL uses an RDBStorage with a heartbeat."""
@@ -87,12 +114,7 @@ def heartbeat_storage() -> Iterator[None]:
 
     def create_study(*args: Any, storage: Any = None, **kwargs: Any) -> optuna.Study:
         if isinstance(storage, str) and storage.split(":", 1)[0].split("+", 1)[0] in ("sqlite", "postgresql", "mysql"):
-            storage = RDBStorage(
-                storage,
-                heartbeat_interval=HEARTBEAT_INTERVAL,
-                grace_period=HEARTBEAT_GRACE,
-                failed_trial_callback=RetryFailedTrialCallback(max_retry=1),
-            )
+            storage = rdb_storage(storage)
         return original(*args, storage=storage, **kwargs)
 
     optuna.create_study = create_study  # type: ignore[assignment]
@@ -136,7 +158,17 @@ def make_experiment_manager_class() -> type:
 
         def hyperparameters_optimization(self) -> None:
             with heartbeat_storage():
-                super().hyperparameters_optimization()
+                try:
+                    super().hyperparameters_optimization()
+                except ValueError:
+                    # the zoo's report needs a best trial; without one, list what happened instead
+                    study = optuna.load_study(study_name=self.study_name, storage=self.storage)
+                    if any(t.state == optuna.trial.TrialState.COMPLETE for t in study.trials):
+                        raise
+                    print(f"No trial of study {self.study_name!r} completed:")
+                    for t in study.trials:
+                        reason = t.user_attrs.get("pruned_reason") or t.user_attrs.get("fail_reason", "")
+                        print(f"  trial {t.number}: {t.state.name} {reason}")
 
     return MAPPropExperimentManager
 

@@ -1,0 +1,141 @@
+"""train.py and the RL Zoo: training flags, TensorBoard, enjoy, plots, Optuna tuning (sqlite and PostgreSQL)."""
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import optuna
+import pytest
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+ROOT = Path(__file__).resolve().parent.parent
+TRAIN = [sys.executable, str(ROOT / "train.py")]
+POSTGRES_URL = os.environ.get("MAPPROP_TEST_POSTGRES_URL")
+
+
+def run(args, cwd, timeout=300, env=None):
+    proc = subprocess.run([*TRAIN, *args], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return proc.stdout + proc.stderr
+
+
+def test_train_with_zoo_flags_then_tensorboard_enjoy_and_plot(tmp_path):
+    out = run(
+        ["--env", "CartPole-v1", "-n", "600", "--seed", "3", "-f", "logs", "--tensorboard-log", "tb",
+         "--eval-freq", "300", "--eval-episodes", "2", "--save-freq", "300", "-P",
+         "-params", "n_settle_steps:5", "--env-kwargs", "sutton_barto_reward:False"],
+        tmp_path,
+    )  # fmt: skip
+    assert "n_settle_steps" in out
+    run_dir = tmp_path / "logs" / "mapprop" / "CartPole-v1_1"
+    assert (run_dir / "CartPole-v1.zip").exists() and (run_dir / "evaluations.npz").exists()
+    assert list(run_dir.glob("rl_model_*_steps.zip"))
+    config = (run_dir / "CartPole-v1" / "config.yml").read_text()
+    assert "n_settle_steps" in config and "actor_variances" in config
+
+    # TensorBoard: SB3's scalars and MAPProp's own train/ keys, read back with tensorboard's reader
+    events = next((tmp_path / "tb" / "CartPole-v1").glob("MAPProp_*"))
+    acc = EventAccumulator(str(events))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    expected = {"rollout/ep_rew_mean", "time/fps", "train/actor_update_norm", "train/critic_update_norm",
+                "train/mean_advantage", "train/explained_variance", "train/learning_rate",
+                "train/settle_residual_actor", "train/settle_residual_critic"}  # fmt: skip
+    assert expected <= tags, expected - tags
+    for tag in expected - {"train/explained_variance"}:
+        assert all(math.isfinite(e.value) for e in acc.Scalars(tag)), tag
+
+    out = run(["enjoy", "--env", "CartPole-v1", "-f", "logs", "--no-render", "-n", "200"], tmp_path)
+    assert "Mean reward" in out or "Atari Episode Score" in out or "Episode Reward" in out
+    run(["plot", "-a", "mapprop", "-e", "CartPole-v1", "-f", "logs", "-x", "episodes", "--output", "curve.png"], tmp_path)
+    assert (tmp_path / "curve.png").stat().st_size > 1000
+
+
+def test_zoo_baseline_from_the_same_script(tmp_path):
+    run(["--algo", "a2c", "--env", "CartPole-v1", "-n", "400", "-f", "logs", "--eval-freq", "-1"], tmp_path)
+    assert (tmp_path / "logs" / "a2c" / "CartPole-v1_1" / "CartPole-v1.zip").exists()
+
+
+def _study(storage, name):
+    return optuna.load_study(study_name=name, storage=storage)
+
+
+def test_optimize_local_sqlite_by_default(tmp_path):
+    run(["--env", "CartPole-v1", "-optimize", "--n-trials", "3", "--n-jobs", "2", "--sampler", "tpe",
+         "--pruner", "median", "-n", "400", "--n-evaluations", "2", "--eval-episodes", "2", "-f", "logs"], tmp_path)  # fmt: skip
+    db = tmp_path / "logs" / "optuna.db"
+    study = _study(f"sqlite:///{db}", "mapprop-CartPole-v1")
+    assert len(study.trials) == 3
+    assert all(t.state.is_finished() for t in study.trials)
+    assert any(t.state == optuna.trial.TrialState.COMPLETE for t in study.trials)
+    params = study.trials[0].params
+    assert {"var1", "lr", "n_settle_steps", "temperature", "gae_lambda", "gamma", "n_steps", "n_envs"} <= set(params)
+
+
+def test_diverging_trials_are_pruned_with_their_reason_and_the_study_goes_on(tmp_path):
+    run(["--env", "CartPole-v1", "-optimize", "--n-trials", "2", "--sampler", "random", "--pruner", "none",
+         "-n", "200", "--n-evaluations", "1", "--eval-episodes", "1", "-f", "logs",
+         "-params", "actor_settle_lr:[100000000.0,100000000.0]"], tmp_path)  # fmt: skip
+    study = _study(f"sqlite:///{tmp_path / 'logs' / 'optuna.db'}", "mapprop-CartPole-v1")
+    assert len(study.trials) == 2
+    for trial in study.trials:
+        assert trial.state == optuna.trial.TrialState.PRUNED
+        assert "non-finite" in trial.user_attrs["pruned_reason"]
+
+
+@pytest.fixture
+def postgres_url():
+    if POSTGRES_URL is None:
+        if os.environ.get("CI"):
+            pytest.fail("MAPPROP_TEST_POSTGRES_URL must be set in CI (.ci/run starts PostgreSQL)")
+        pytest.skip("no PostgreSQL server: set MAPPROP_TEST_POSTGRES_URL")
+    return POSTGRES_URL
+
+
+def _worker(storage, study_name, n_trials, n_timesteps, cwd, env):
+    args = ["--env", "CartPole-v1", "-optimize", "--n-trials", str(n_trials), "--storage", storage,
+            "--study-name", study_name, "-n", str(n_timesteps), "--n-evaluations", "1", "--eval-episodes", "1",
+            "--sampler", "random", "--pruner", "none", "-f", "logs"]  # fmt: skip
+    return subprocess.Popen([*TRAIN, *args], cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def test_two_postgres_workers_share_a_study_and_survive_a_killed_worker(tmp_path, postgres_url):
+    env = {**os.environ, "MAPPROP_OPTUNA_HEARTBEAT_INTERVAL": "1", "MAPPROP_OPTUNA_HEARTBEAT_GRACE": "3"}
+    name = f"test-{os.getpid()}-{int(time.time())}"
+    workers = [_worker(postgres_url, name, 2, 300, tmp_path, env) for _ in range(2)]
+    for w in workers:
+        out, _ = w.communicate(timeout=300)
+        assert w.returncode == 0, out[-3000:]
+    study = _study(postgres_url, name)
+    assert len(study.trials) == 4
+    assert all(t.state == optuna.trial.TrialState.COMPLETE for t in study.trials)
+
+    # a worker killed in the middle of a long trial
+    victim = _worker(postgres_url, name, 1, 10**7, tmp_path, env)
+    deadline = time.time() + 120
+    while time.time() < deadline and not any(t.state == optuna.trial.TrialState.RUNNING for t in _study(postgres_url, name).trials):
+        time.sleep(0.5)
+    time.sleep(2)
+    victim.send_signal(signal.SIGKILL)
+    victim.wait()
+    killed = [t.number for t in _study(postgres_url, name).trials if t.state == optuna.trial.TrialState.RUNNING]
+    assert len(killed) == 1
+    time.sleep(4)  # past the heartbeat grace period
+
+    # a restarted worker marks the stale trial failed, retries it and continues the study
+    restarted = _worker(postgres_url, name, 2, 300, tmp_path, env)
+    out, _ = restarted.communicate(timeout=300)
+    assert restarted.returncode == 0, out[-3000:]
+    trials = _study(postgres_url, name).trials
+    states = {t.number: t.state for t in trials}
+    assert states[killed[0]] == optuna.trial.TrialState.FAIL
+    assert len(trials) == 4 + 1 + 2
+    assert sum(s == optuna.trial.TrialState.COMPLETE for s in states.values()) == 6
+    retried = [t for t in trials if t.system_attrs.get("failed_trial") == killed[0]]
+    assert retried and retried[0].state == optuna.trial.TrialState.COMPLETE
+    assert np.isfinite([t.value for t in trials if t.state == optuna.trial.TrialState.COMPLETE]).all()
