@@ -24,19 +24,19 @@ ACT_SOFTPLUS = 0
 ACT_RELU = 1
 
 
-@njit(cache=True, fastmath=False)
-def _potential(inp, W, b, out, col):
-    # out[:, col:col+fan_out] = inp @ W + b, loops ordered for contiguous rows of W
-    n_batch, fan_in = inp.shape
-    fan_out = W.shape[1]
+@njit(cache=True, fastmath=True)
+def _potential(src, src_col, W, b, out, col):
+    # out[:, col:col+fan_out] = src[:, src_col:src_col+fan_in] @ W + b; indexing whole C-contiguous
+    # arrays (not slices) with the inner loop over contiguous j lets the compiler vectorise
+    n_batch = src.shape[0]
+    fan_in, fan_out = W.shape
     for n in range(n_batch):
         for j in range(fan_out):
             out[n, col + j] = b[j]
         for i in range(fan_in):
-            xi = inp[n, i]
-            if xi != 0.0:
-                for j in range(fan_out):
-                    out[n, col + j] += xi * W[i, j]
+            xi = src[n, src_col + i]
+            for j in range(fan_out):
+                out[n, col + j] += xi * W[i, j]
 
 
 @njit(cache=True)
@@ -87,10 +87,10 @@ def _signals(x, Ws, bs, h, offs, uoffs, variances, act, head, action_idx, action
     for l in range(n_layers):
         if l == 0:
             if not skip_first:
-                _potential(x, Ws[0], bs[0], pot, uoffs[0])
+                _potential(x, 0, Ws[0], bs[0], pot, uoffs[0])
                 _activate(pot, mean, slope, uoffs[0], uoffs[1], act)
         else:
-            _potential(h[:, offs[l - 1]:offs[l]], Ws[l], bs[l], pot, uoffs[l])
+            _potential(h, offs[l - 1], Ws[l], bs[l], pot, uoffs[l])
             if l < n_hidden:
                 _activate(pot, mean, slope, uoffs[l], uoffs[l + 1], act)
         if l < n_hidden:
@@ -113,7 +113,7 @@ def _signals(x, Ws, bs, h, offs, uoffs, variances, act, head, action_idx, action
                 sig[n, k] = (action_val[n, k - start] - pot[n, k]) / out_var
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=True)
 def _hidden_gradient(h, Ws, offs, uoffs, variances, mean, sig, grad):
     # eq. 9: (g(pot) - H^l) / sigma_l^2 + signal^{l+1} (W^{l+1})^T, for every hidden layer
     n_hidden = len(Ws) - 1
@@ -196,14 +196,14 @@ def sample(x, Ws, bs, offs, uoffs, stds, act, head, temperature, out_std, normal
     h = np.empty((n_batch, n_h), dtype=np.float32)
     for l in range(n_hidden):
         if l == 0:
-            _potential(x, Ws[0], bs[0], pot, uoffs[0])
+            _potential(x, 0, Ws[0], bs[0], pot, uoffs[0])
         else:
-            _potential(h[:, offs[l - 1]:offs[l]], Ws[l], bs[l], pot, uoffs[l])
+            _potential(h, offs[l - 1], Ws[l], bs[l], pot, uoffs[l])
         _activate(pot, mean, slope, uoffs[l], uoffs[l + 1], act)
         for n in range(n_batch):
             for k in range(offs[l], offs[l + 1]):
                 h[n, k] = mean[n, k] if deterministic else mean[n, k] + stds[l] * normal[n, k]
-    _potential(h[:, offs[n_hidden - 1]:offs[n_hidden]], Ws[n_hidden], bs[n_hidden], pot, uoffs[n_hidden])
+    _potential(h, offs[n_hidden - 1], Ws[n_hidden], bs[n_hidden], pot, uoffs[n_hidden])
     start = uoffs[n_hidden]
     n_out = n_units - start
     out_pot = pot[:, start:].copy()
@@ -237,7 +237,7 @@ def sample(x, Ws, bs, offs, uoffs, stds, act, head, temperature, out_std, normal
     return h, out_pot, action_idx, action_val
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=True)
 def trace_step(x, h, offs, uoffs, sig, coef, decay, delta, Zw, Zb, Gw, Gb):
     """
     One step of Algorithm 2's trace phase and the update it implies, for every layer.

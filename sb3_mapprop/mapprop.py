@@ -18,7 +18,13 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_mapprop import kernel
 from sb3_mapprop.buffers import MAPPropRolloutBuffer
-from sb3_mapprop.coagent import CoagentNetwork, critic_coefficients, per_sample_weight_gradients, weight_gradients
+from sb3_mapprop.coagent import (
+    CoagentNetwork,
+    Settled,
+    critic_coefficients,
+    per_sample_weight_gradients,
+    weight_gradients,
+)
 from sb3_mapprop.policies import SUPPORTED_ACTION_SPACES, MAPPropPolicy, PolicySample, check_positive_list
 
 SelfMAPProp = TypeVar("SelfMAPProp", bound="MAPProp")
@@ -475,6 +481,19 @@ class MAPProp(OnPolicyAlgorithm):
             residuals.append(float(settled.residual.mean()))
         return residuals[0], residuals[1]
 
+    def _settle_batch(self, name: str, x: th.Tensor, hidden: th.Tensor, out: th.Tensor) -> Settled:
+        """Settle a batch of one network, through the compiled kernel where it applies."""
+        net: CoagentNetwork = getattr(self.policy, name)
+        kernels = self.policy.kernels()
+        if kernels is None:
+            hiddens = list(th.split(hidden, net.hidden_sizes, dim=1))
+            return net.settle(x, hiddens, out, self.n_settle_steps, self.settle_step_sizes(name), self.settle_noise)
+        k = kernels[0] if name == "actor" else kernels[1]
+        h = np.ascontiguousarray(hidden.numpy())
+        pot, sig, residual = self._settle_numpy(k, name, np.ascontiguousarray(x.numpy()), h, out.numpy())
+        split = lambda a, offs: [th.from_numpy(a[:, i:j].copy()) for i, j in zip(offs[:-1], offs[1:])]  # noqa: E731
+        return Settled(split(h, k.offs), split(sig, k.uoffs), th.from_numpy(pot[:, k.uoffs[-2]:].copy()), th.from_numpy(residual))
+
     def _train_gae(self) -> dict[str, float]:
         stats = {"actor_update_norm": 0.0, "critic_update_norm": 0.0}
         residual_a = residual_c = 0.0
@@ -493,8 +512,7 @@ class MAPProp(OnPolicyAlgorithm):
                     ("critic", data.critic_hidden, data.critic_output),
                 ):
                     net: CoagentNetwork = getattr(self.policy, name)
-                    hiddens = list(th.split(hidden, net.hidden_sizes, dim=1))
-                    settled = net.settle(x, hiddens, out, self.n_settle_steps, self.settle_step_sizes(name), self.settle_noise)
+                    settled = self._settle_batch(name, x, hidden, out)
                     if name == "actor":
                         coefs = advantages
                         residual_a += float(settled.residual.mean())

@@ -77,22 +77,24 @@ def test_train_uses_no_backward(monkeypatch):
         assert any(not torch.equal(a, b) for a, b in zip(before, params_of(model)))
 
 
-def test_torch_path_and_kernel_path_give_the_same_update():
+@pytest.mark.parametrize("mode", ["online", "gae"])
+def test_torch_path_and_kernel_path_give_the_same_update(mode):
     fast, slow = (
         # SGD keeps the update linear in the gradients, so float32 rounding is not amplified as by Adam
         MAPProp(
-            "MlpPolicy", "CartPole-v1", n_steps=3, seed=3,
+            "MlpPolicy", "CartPole-v1", n_steps=3, seed=3, mode=mode,
             policy_kwargs={"use_fast_kernel": kernel, "optimizer_class": torch.optim.SGD, "optimizer_kwargs": {}},
         )
         for kernel in (True, False)
     )  # fmt: skip
     slow.policy.load_state_dict(fast.policy.state_dict())
     start = params_of(fast)
-    fast.learn(3)  # one rollout of 3 steps, then 3 online updates through the kernel
+    fast.learn(3)  # one rollout of 3 steps, then its updates through the kernel
     for name in ("observations", "actions", "rewards", "episode_starts", "values", "advantages", "returns",
                  "actor_hidden", "critic_hidden", "critic_output"):  # fmt: skip
         setattr(slow.rollout_buffer, name, getattr(fast.rollout_buffer, name).copy())
     slow.rollout_buffer.full = True
+    slow.rollout_buffer.generator_ready = fast.rollout_buffer.generator_ready  # gae's get() flattened them
     slow.set_logger(Logger(folder=None, output_formats=[]))
     slow.train()  # the same rollout through the torch path
     for a, b, s in zip(params_of(fast), params_of(slow), start):
