@@ -50,4 +50,5 @@ def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
     with os.fdopen(fd, "w") as f:
         json.dump(data, f)
+    os.chmod(tmp, 0o644)
     os.replace(tmp, path)

@@ -60,8 +60,12 @@ def run_one(task: str, algo: str, seed: int, results: str, episodes: int | None 
             config=config, hyperparams=dict(overrides), log_interval=-2,
         )  # fmt: skip
         model, _ = manager.setup_experiment()
-        # The budget is in episodes: allow enough steps for it (a longer horizon stretches the zoo's
-        # linear schedules, noted in docs/results.md).
+        # The budget is in episodes. The zoo's schedules (lin_...) keep the horizon they were tuned for,
+        # the zoo's n_timesteps; past it they stay at their final value while the run goes on to the budget.
+        horizon = manager.n_timesteps
+        model._update_current_progress_remaining = lambda num, total: setattr(  # type: ignore[method-assign]
+            model, "_current_progress_remaining", max(0.0, 1.0 - num / horizon)
+        )
         manager.n_timesteps = max(manager.n_timesteps, budget.n_episodes * max_steps)
         manager.callbacks.append(budget)
         start = time.time()
