@@ -404,3 +404,28 @@ def critic_coefficients(
         size = size + (size < eps) * (eps - size)
         return 1.0 / (((diff >= 0) * 2 - 1) * size)
     raise ValueError(f"critic_rule must be 'paper' or 'reference', got {rule!r}")
+
+
+def critic_weight_gradients(
+    net: CoagentNetwork,
+    obs: torch.Tensor,
+    settled: Settled,
+    output: torch.Tensor,
+    mean_before: torch.Tensor,
+    error: torch.Tensor,
+    rule: str,
+) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """
+    The regression rule of a Gaussian-output network, eq. 16 (and eq. 17 for a critic):
+    ``W += alpha * (A* - A_bar) * (A - A_bar) * grad_W log pi_l`` at the settled values, batch mean.
+
+    :param net: the network (its output is a scalar Gaussian unit)
+    :param obs: its input
+    :param settled: the network settled with its output clamped to ``output``
+    :param output: the sampled output A, ``(batch,)``
+    :param mean_before: ``A_bar``, the output mean of the forward pass, ``(batch,)``
+    :param error: ``A* - A_bar``: a regression target's error, or a TD error / advantage, ``(batch,)``
+    :param rule: ``"paper"`` or ``"reference"``, see :func:`critic_coefficients`
+    """
+    coefs = error * critic_coefficients(rule, output, mean_before, settled.output_potential[:, 0])
+    return weight_gradients(net.layer_inputs(obs, settled.hiddens), settled.signals, coefs)

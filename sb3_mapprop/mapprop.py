@@ -22,6 +22,7 @@ from sb3_mapprop.coagent import (
     CoagentNetwork,
     Settled,
     critic_coefficients,
+    critic_weight_gradients,
     per_sample_weight_gradients,
     weight_gradients,
 )
@@ -514,15 +515,12 @@ class MAPProp(OnPolicyAlgorithm):
                     net: CoagentNetwork = getattr(self.policy, name)
                     settled = self._settle_batch(name, x, hidden, out)
                     if name == "actor":
-                        coefs = advantages
+                        updates = weight_gradients(net.layer_inputs(x, settled.hiddens), settled.signals, advantages)
                         residual_a += float(settled.residual.mean())
                     else:
-                        # eq. 16 with the lambda-return as target A*
-                        coefs = targets * critic_coefficients(
-                            self.critic_rule, out, data.old_values, settled.output_potential[:, 0]
-                        )
+                        # eq. 16/17 with the lambda-return as the target A*
+                        updates = critic_weight_gradients(net, x, settled, out, data.old_values, targets, self.critic_rule)
                         residual_c += float(settled.residual.mean())
-                    updates = weight_gradients(net.layer_inputs(x, settled.hiddens), settled.signals, coefs)
                     for layer, (dw, db) in enumerate(updates):
                         net.weights[layer].grad.copy_(-dw)  # type: ignore[union-attr]
                         net.biases[layer].grad.copy_(-db)  # type: ignore[union-attr]

@@ -1,0 +1,72 @@
+"""The paper's single-step tasks and MAP-propagation regression on arrays."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from stable_baselines3.common.env_util import make_vec_env
+
+import sb3_mapprop  # noqa: F401  (registers the environments)
+from sb3_mapprop.envs import MultiplexerEnv, ScalarRegressionEnv
+from sb3_mapprop.regression import MAPPropRegressor
+
+
+def test_multiplexer_spaces_and_rewards():
+    env = gym.make("sb3_mapprop/Multiplexer-v0", k=5)
+    assert env.observation_space.shape == (37,) and env.action_space.n == 2
+    base: MultiplexerEnv = env.unwrapped
+    for seed in range(20):
+        obs, _ = env.reset(seed=seed)
+        assert set(np.unique(obs)) <= {-1.0, 1.0}
+        address = int(sum(2**i for i in range(5) if obs[i] > 0))
+        right = int(obs[5 + address] > 0)
+        assert base.answer(obs) == right
+        _, reward, terminated, truncated, _ = env.step(right)
+        assert reward == 1.0 and terminated and not truncated
+        env.reset(seed=seed)
+        assert env.step(1 - right)[1] == -1.0
+    with pytest.raises(ValueError, match="k must be"):
+        MultiplexerEnv(k=0)
+
+
+def test_scalar_regression_rewards_and_fixed_target():
+    env = gym.make("sb3_mapprop/ScalarRegression-v0")
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (8,)
+    _, reward, terminated, _, info = env.step(np.array([0.5], dtype=np.float32))
+    assert terminated and reward == pytest.approx(-((0.5 - info["target"]) ** 2))
+    other = ScalarRegressionEnv(target_seed=0)
+    assert other.target(obs) == pytest.approx(info["target"])
+    assert ScalarRegressionEnv(target_seed=1).target(obs) != pytest.approx(info["target"])
+
+
+def test_single_step_envs_vectorise():
+    for env_id in ("sb3_mapprop/Multiplexer-v0", "sb3_mapprop/ScalarRegression-v0"):
+        venv = make_vec_env(env_id, n_envs=4, seed=0)
+        obs = venv.reset()
+        _, rewards, dones, _ = venv.step(np.array([venv.action_space.sample() for _ in range(4)]))
+        assert obs.shape[0] == 4 and dones.all() and rewards.shape == (4,)
+
+
+@pytest.mark.parametrize("rule", ["paper", "reference"])
+def test_regression_learns_a_tiny_target(rule):
+    env = ScalarRegressionEnv(input_dim=3, hidden=4, target_seed=0)
+    rng = np.random.default_rng(0)
+    X_test = rng.standard_normal((512, 3)).astype(np.float32)
+    y_test = env.target(X_test)
+    reg = MAPPropRegressor(3, (16,), variances=(0.01, 0.03), learning_rates=(1e-2, 1e-3), n_settle_steps=10, rule=rule, seed=0)
+    before = np.mean((reg.predict(X_test) - y_test) ** 2)
+    for _ in range(600):
+        X = rng.standard_normal((32, 3)).astype(np.float32)
+        reg.fit_batch(X, env.target(X))
+    after = np.mean((reg.predict(X_test) - y_test) ** 2)
+    assert after < 0.3 * before and after < 0.5 * np.var(y_test)
+
+
+def test_regression_bad_input():
+    with pytest.raises(ValueError, match="signal"):
+        MAPPropRegressor(3, signal="l1")
+    with pytest.raises(ValueError, match="variances must have 3"):
+        MAPPropRegressor(3, variances=(0.1, 0.1))
+    reg = MAPPropRegressor(3, (4,), variances=(0.1, 0.1), learning_rates=(1e-2, 1e-3))
+    with pytest.raises(ValueError, match="rows"):
+        reg.fit_batch(np.zeros((4, 3)), np.zeros(5))
