@@ -18,7 +18,7 @@ class MultiplexerEnv(gym.Env):
     :param k: number of address bits (k = 5 gives the paper's 37 inputs)
     """
 
-    metadata: dict[str, Any] = {"render_modes": ["rgb_array"]}
+    metadata: dict[str, Any] = {"render_modes": []}
 
     def __init__(self, k: int = 5) -> None:
         if int(k) != k or k < 1:
@@ -55,7 +55,7 @@ class ScalarRegressionEnv(gym.Env):
     :param target_seed: seed of the target network's weights (the same seed, the same task)
     """
 
-    metadata: dict[str, Any] = {"render_modes": ["rgb_array"]}
+    metadata: dict[str, Any] = {"render_modes": []}
 
     def __init__(self, input_dim: int = 8, hidden: int = 16, target_seed: int = 0) -> None:
         rng = np.random.default_rng(target_seed)
