@@ -64,7 +64,8 @@ def reparam_forward(net: CoagentNetwork, x: th.Tensor) -> th.Tensor:
     return net.potential(net.n_layers - 1, h)
 
 
-def run_multiplexer(method: str, seed: int, samples: int, log_every: int) -> dict:
+def run_multiplexer(method: str, seed: int, samples: int, log_every: int, hook=None, hook_at=()) -> dict:
+    """Train on the multiplexer; ``hook(net, samples_seen)`` is called before the batches listed in ``hook_at``."""
     th.manual_seed(seed)
     rng = np.random.default_rng(seed)
     env = MultiplexerEnv(5)
@@ -80,6 +81,8 @@ def run_multiplexer(method: str, seed: int, samples: int, log_every: int) -> dic
         kernel = KernelNetwork(net)
     curve, window = [], []
     for batch in range(samples // BATCH):
+        if hook is not None and batch * BATCH in hook_at:
+            hook(net, batch * BATCH)
         obs, answers = multiplexer_batch(env, rng)
         if method == "backprop":
             potential = reparam_forward(net, th.from_numpy(obs))
