@@ -22,6 +22,7 @@ CASES = [
     ("8 envs, n_steps 5, MAPProp gae", 8, 5, {"mode": "gae"}),
     ("8 envs, n_steps 5, MAPProp online", 8, 5, {"mode": "online"}),
     ("1 env, n_steps 1, MAPProp online", 1, 1, {"mode": "online"}),
+    ("1 env, n_steps 1, MAPProp online, torch path (no kernel)", 1, 1, {"mode": "online", "policy_kwargs": {"use_fast_kernel": False}}),
 ]
 
 

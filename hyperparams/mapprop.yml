@@ -78,6 +78,7 @@ MountainCarContinuous-v0:
         min_reward: -5.0
         max_reward: 5.0
 
+# Not in the paper: MountainCarContinuous's variances and rates, untuned, for a quick Box-action run.
 Pendulum-v1:
   n_timesteps: !!float 2e5
   policy: 'MlpPolicy'

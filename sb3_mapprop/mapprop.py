@@ -130,6 +130,8 @@ class MAPProp(OnPolicyAlgorithm):
         device: th.device | str = "cpu",
         _init_setup_model: bool = True,
     ) -> None:
+        if not callable(learning_rate) and not (np.isfinite(learning_rate) and learning_rate >= 0):
+            raise ValueError(f"learning_rate must be a schedule or a float >= 0, got {learning_rate}")
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         if critic_rule not in CRITIC_RULES:

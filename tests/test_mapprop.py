@@ -163,6 +163,7 @@ def test_subproc_vec_env():
         ({"temperature": 0.0}, "temperature"),
         ({"temperature": -2.0}, "temperature"),
         ({"mode": "offline"}, "mode"),
+        ({"learning_rate": -1e-3}, "learning_rate"),
         ({"critic_rule": "mine"}, "critic_rule"),
         ({"n_steps": 0}, "n_steps"),
         ({"gae_lambda": 1.5}, "gae_lambda"),
