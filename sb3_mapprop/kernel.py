@@ -303,7 +303,8 @@ class KernelNetwork:
             self.head, self.temperature, self.out_var = HEAD_CATEGORICAL, float(net.head.temperature), 1.0
         else:
             self.head, self.temperature, self.out_var = HEAD_GAUSSIAN, 1.0, float(net.head.variance)
-        self._ptr = net.weights[0].data_ptr()
+        self._first = net.weights[0]  # ParameterList indexing is slow; this is checked every step
+        self._ptr = self._first.data_ptr()
 
     @staticmethod
     def supports(net) -> bool:
@@ -320,7 +321,7 @@ class KernelNetwork:
 
     def is_current(self) -> bool:
         """False once the parameters were replaced (not merely updated in place)."""
-        return self.net.weights[0].data_ptr() == self._ptr
+        return self._first.data_ptr() == self._ptr
 
     def split(self, h: np.ndarray) -> list[np.ndarray]:
         """The concatenated hidden values as a list of layers."""
@@ -371,11 +372,14 @@ def squared_norms(arrays):
 
 
 @njit(cache=True)
-def adam_step(params, grads, exp_avgs, exp_avg_sqs, lrs, step, beta1, beta2, eps):
-    """torch.optim.Adam's update (no weight decay, amsgrad or maximize) over many arrays in one call."""
-    bias1 = 1.0 - beta1**step
-    bias2_sqrt = np.sqrt(1.0 - beta2**step)
+def adam_step(params, grads, exp_avgs, exp_avg_sqs, steps, lrs, beta1, beta2, eps):
+    """torch.optim.Adam's update (no weight decay, amsgrad or maximize) over many arrays in one call;
+    ``steps`` are the per-parameter step counters (1-element views), incremented here."""
     for a in range(len(params)):
+        steps[a][0] += 1.0
+        step = steps[a][0]
+        bias1 = 1.0 - beta1**step
+        bias2_sqrt = np.sqrt(1.0 - beta2**step)
         p = params[a].ravel()
         g = grads[a].ravel()
         m = exp_avgs[a].ravel()

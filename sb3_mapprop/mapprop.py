@@ -360,19 +360,28 @@ class MAPProp(OnPolicyAlgorithm):
 
     def _explained_variance(self, window: int = 1000) -> float:
         """Explained variance of the critic's values over the last ``window`` stored steps (a rollout
-        of a single step has no variance to explain)."""
+        of a single step has no variance to explain); recomputed once a tenth of the window is new."""
         buf = self.rollout_buffer
         n = buf.values.size
-        if self._ev_window is None or self._ev_window.shape[1] != max(window, n):
-            self._ev_window, self._ev_filled, self._ev_pos = np.zeros((2, max(window, n)), dtype=np.float32), 0, 0
-        size = self._ev_window.shape[1]
-        idx = (self._ev_pos + np.arange(n)) % size
-        self._ev_window[0, idx] = buf.values.reshape(-1)
-        self._ev_window[1, idx] = buf.returns.reshape(-1)
+        size = max(window, n)
+        if self._ev_window is None or self._ev_window.shape[1] != size:
+            self._ev_window, self._ev_filled, self._ev_pos, self._ev_fresh = np.zeros((2, size), dtype=np.float32), 0, 0, size
+            self._ev_value = float("nan")
+        if n == 1:  # the per-step default: skip the fancy indexing
+            self._ev_window[0, self._ev_pos] = buf.values.flat[0]
+            self._ev_window[1, self._ev_pos] = buf.returns.flat[0]
+        else:
+            idx = (self._ev_pos + np.arange(n)) % size
+            self._ev_window[0, idx] = buf.values.reshape(-1)
+            self._ev_window[1, idx] = buf.returns.reshape(-1)
         self._ev_pos = (self._ev_pos + n) % size
         self._ev_filled = min(size, self._ev_filled + n)
-        values, returns = self._ev_window[:, : self._ev_filled]
-        return float(explained_variance(values, returns))
+        self._ev_fresh += n
+        if self._ev_fresh >= size // 10:
+            values, returns = self._ev_window[:, : self._ev_filled]
+            self._ev_value = float(explained_variance(values, returns))
+            self._ev_fresh = 0
+        return self._ev_value
 
     def _apply_update(self, norms_out: dict[str, float]) -> None:
         """Validate the gradients the local rules wrote, then take one optimizer step."""

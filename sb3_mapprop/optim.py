@@ -28,6 +28,10 @@ class KernelAdam(th.optim.Adam):
         super().load_state_dict(state_dict)
         self._views = None
 
+    def add_param_group(self, param_group: dict[str, Any]) -> None:
+        super().add_param_group(param_group)
+        self._views = None
+
     def _can_use_kernel(self) -> bool:
         return all(
             g["weight_decay"] == 0 and not g["amsgrad"] and not g["maximize"] and not g.get("differentiable", False)
@@ -40,6 +44,8 @@ class KernelAdam(th.optim.Adam):
         first = self.state.get(params[0], {})
         if self._views is not None and first.get("exp_avg") is self._views[5] and params[0].grad is self._views[6]:
             return self._views
+        if not self._can_use_kernel():
+            return None
         for p in params:
             state = self.state[p]
             if len(state) == 0:
@@ -52,7 +58,7 @@ class KernelAdam(th.optim.Adam):
             tuple(p.grad.numpy().reshape(-1) for p in params),  # type: ignore[union-attr]
             tuple(self.state[p]["exp_avg"].numpy().reshape(-1) for p in params),
             tuple(self.state[p]["exp_avg_sq"].numpy().reshape(-1) for p in params),
-            [self.state[p]["step"] for p in params],
+            tuple(self.state[p]["step"].numpy().reshape(1) for p in params),
             self.state[params[0]]["exp_avg"],
             params[0].grad,
         )
@@ -60,17 +66,15 @@ class KernelAdam(th.optim.Adam):
 
     @th.no_grad()
     def step(self, closure: Any = None) -> Any:  # type: ignore[override]
-        if closure is not None or not self._can_use_kernel():
+        views = self._prepare() if closure is None else None
+        if views is None:
             self._views = None
             return super().step(closure)
-        params, grads, exp_avgs, exp_avg_sqs, steps, _, _ = self._prepare()
+        params, grads, exp_avgs, exp_avg_sqs, steps, _, _ = views
         lrs = np.array([g["lr"] for g in self.param_groups for _ in g["params"]], dtype=np.float64)
         beta1, beta2 = self.param_groups[0]["betas"]
         if any(g["betas"] != (beta1, beta2) or g["eps"] != self.param_groups[0]["eps"] for g in self.param_groups):
             self._views = None
             return super().step(closure)
-        for s in steps:
-            s.add_(1.0)
-        kernel.adam_step(params, grads, exp_avgs, exp_avg_sqs, lrs, float(steps[0].item()), beta1, beta2,
-                         self.param_groups[0]["eps"])  # fmt: skip
+        kernel.adam_step(params, grads, exp_avgs, exp_avg_sqs, steps, lrs, beta1, beta2, self.param_groups[0]["eps"])
         return None
