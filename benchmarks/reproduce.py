@@ -92,7 +92,7 @@ def load_results(results: Path) -> dict[tuple[str, str], list[dict[str, Any]]]:
     import json
 
     table: dict[tuple[str, str], list[dict[str, Any]]] = {}
-    for path in sorted(results.glob("*/*.json")):
+    for path in sorted(p for task in EPISODES for p in (results / task).glob("*.json")):
         data = json.loads(path.read_text())
         table.setdefault((data["task"], data["algo"]), []).append(data)
     return table
