@@ -184,7 +184,7 @@ class GaussianHead(OutputHead):
 
 
 def gaussian_log_prob(value: torch.Tensor, mean: torch.Tensor, variance: float) -> torch.Tensor:
-    """``log N(value; mean, variance)`` summed over the last dimension."""
+    """``log N(value; mean, variance)`` summed over the last dimension (torch tensors or numpy arrays)."""
     return (-0.5 * (value - mean) ** 2 / variance - 0.5 * math.log(2 * math.pi * variance)).sum(-1)
 
 

@@ -22,8 +22,9 @@ from sb3_mapprop.coagent import (
     GaussianHead,
     MultiCategoricalHead,
     OutputHead,
+    gaussian_log_prob,
 )
-from sb3_mapprop.kernel import KernelNetwork
+from sb3_mapprop.kernel import HEAD_CATEGORICAL, KernelNetwork
 from sb3_mapprop.optim import KernelAdam
 
 SUPPORTED_ACTION_SPACES = (spaces.Discrete, spaces.Box, spaces.MultiDiscrete, spaces.MultiBinary)
@@ -220,23 +221,16 @@ class MAPPropPolicy(BasePolicy):
         if kernels is not None:
             x = self.features_numpy(obs)
             actor, critic = kernels
-            a_h, _, a_idx, a_val = actor.sample(x, self._rng)
+            a_h, a_pot, a_idx, a_val = actor.sample(x, self._rng)
             c_h, c_pot, _, c_val = critic.sample(x, self._rng)
-            if actor.head == 0:  # softmax: a_val holds the probabilities
+            if actor.head == HEAD_CATEGORICAL:  # a_val holds the softmax probabilities
                 actions = a_idx
                 log_probs = np.log(a_val[np.arange(len(a_idx)), a_idx] + 1e-30)
             else:
                 actions = a_val.reshape((-1, *self.action_space.shape))
-                log_probs = self._gaussian_log_prob_np(actor, a_h, a_val)
+                log_probs = gaussian_log_prob(a_val, a_pot, actor.out_var)  # works on numpy arrays too
             return PolicySample(actions, c_pot[:, 0].copy(), log_probs.astype(np.float32), a_h, c_h, c_val[:, 0].copy())
         return self._sample_torch(obs)
-
-    @staticmethod
-    def _gaussian_log_prob_np(actor: KernelNetwork, a_h: np.ndarray, a_val: np.ndarray) -> np.ndarray:
-        last = actor.split(a_h)[-1]
-        mean = last @ actor.Ws[-1] + actor.bs[-1]
-        var = actor.out_var
-        return (-0.5 * (a_val - mean) ** 2 / var - 0.5 * np.log(2 * np.pi * var)).sum(-1)
 
     def _sample_torch(self, obs: np.ndarray) -> PolicySample:
         with th.no_grad():

@@ -199,3 +199,16 @@ def test_non_finite_update_is_refused_and_weights_kept(fast):
     for a, b in zip(before, params_of(model)):
         assert torch.equal(a, b)
     assert model.policy.optimizer.state_dict()["state"].keys() == opt_before.keys()
+
+
+@pytest.mark.parametrize("env_id", ["CartPole-v1", "Pendulum-v1"])
+def test_policy_sample_log_prob_is_the_output_layers(env_id):
+    """log_probs are log pi_L(A | H^{L-1}) at the stored hidden sample, on the kernel path too."""
+    model = MAPProp("MlpPolicy", env_id, seed=0)
+    obs = np.random.default_rng(0).standard_normal((5, *model.observation_space.shape)).astype(np.float32)
+    sample = model.policy.sample(obs)
+    actor = model.policy.actor
+    last = torch.as_tensor(sample.actor_hidden[:, -actor.hidden_sizes[-1] :])
+    with torch.no_grad():
+        want = actor.head.log_prob(actor.potential(actor.n_layers - 1, last), torch.as_tensor(sample.actions))
+    np.testing.assert_allclose(sample.log_probs, want.numpy(), atol=1e-5)
