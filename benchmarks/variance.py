@@ -57,7 +57,7 @@ def main() -> None:
 
     points = sorted(args.points)
     run_multiplexer("map", args.seed, points[-1] + 128, 10**9, hook=hook, hook_at=set(points))
-    write_json_atomic(Path(RESULTS) / f"variance_seed{args.seed}.json", {"seed": args.seed, "points": results, **vars(args)})
+    write_json_atomic(Path(RESULTS) / f"variance_seed{args.seed}.json", {"args": vars(args), "points": results})
 
 
 if __name__ == "__main__":
