@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -18,11 +19,15 @@ class EpisodeBudget(BaseCallback):
     ``n_episodes`` have finished.
 
     :param n_episodes: the episode budget
+    :param on_progress: called with this callback every ``every`` finished episodes (partial results)
+    :param every: episodes between two ``on_progress`` calls
     """
 
-    def __init__(self, n_episodes: int) -> None:
+    def __init__(self, n_episodes: int, on_progress: Callable[["EpisodeBudget"], None] | None = None, every: int = 100) -> None:
         super().__init__()
         self.n_episodes = n_episodes
+        self.on_progress = on_progress
+        self.every = every
         self.returns: list[float] = []
         self.lengths: list[int] = []
 
@@ -32,6 +37,8 @@ class EpisodeBudget(BaseCallback):
             if episode is not None and len(self.returns) < self.n_episodes:
                 self.returns.append(float(episode["r"]))
                 self.lengths.append(int(episode["l"]))
+                if self.on_progress is not None and len(self.returns) % self.every == 0:
+                    self.on_progress(self)
         return len(self.returns) < self.n_episodes
 
 

@@ -50,7 +50,18 @@ def run_one(task: str, algo: str, seed: int, results: str, episodes: int | None 
     import rl_zoo3.train
 
     zoo_algo, overrides = ALGOS[algo]
-    budget = EpisodeBudget(episodes or EPISODES[task])
+    path = result_path(Path(results), task, algo, seed)
+
+    def save(budget: EpisodeBudget, steps: int | None = None) -> None:
+        # partial results every 100 episodes, so a run cut short still tells how far it got
+        write_json_atomic(
+            path,
+            dict(task=task, algo=algo, seed=seed, returns=budget.returns, lengths=budget.lengths,
+                 steps=int(steps if steps is not None else sum(budget.lengths)), wall_s=time.time() - start,
+                 complete=len(budget.returns) >= budget.n_episodes),
+        )  # fmt: skip
+
+    budget = EpisodeBudget(episodes or EPISODES[task], on_progress=save)
     max_steps = gym.spec(task).max_episode_steps or 1000
     with tempfile.TemporaryDirectory() as log_folder:
         args = argparse.Namespace(algo=zoo_algo, env=task, seed=seed)
@@ -70,15 +81,15 @@ def run_one(task: str, algo: str, seed: int, results: str, episodes: int | None 
         manager.callbacks.append(budget)
         start = time.time()
         manager.learn(model)
-        wall = time.time() - start
-    returns = budget.returns
-    path = result_path(Path(results), task, algo, seed)
-    write_json_atomic(
-        path,
-        dict(task=task, algo=algo, seed=seed, returns=returns, lengths=budget.lengths, steps=int(model.num_timesteps),
-             wall_s=wall, complete=len(returns) >= budget.n_episodes),
-    )  # fmt: skip
+    save(budget, model.num_timesteps)
     return str(path)
+
+
+def is_complete(path: Path) -> bool:
+    """A finished run's file; partial files (a run cut short) are redone."""
+    import json
+
+    return path.exists() and json.loads(path.read_text()).get("complete", False)
 
 
 def _run_star(job: tuple) -> str:
@@ -111,11 +122,17 @@ def report(results: Path, figures: Path) -> str:
         "|---|---|---|---|---|---|---|",
     ]
     figures.mkdir(parents=True, exist_ok=True)
+    partial: list[str] = []
     for task in EPISODES:
         fig, ax = plt.subplots(figsize=(6, 4))
         plotted = False
         for algo in ALGOS:
             runs = [r for r in table.get((task, algo), []) if r["complete"]]
+            partial.extend(
+                f"{task} {algo} seed {r['seed']}: {len(r['returns'])} of {EPISODES[task]} episodes, "
+                f"mean return {np.mean(r['returns']):.2f}, last 100 {np.mean(r['returns'][-100:]):.2f}, {r['steps']} steps"
+                for r in table.get((task, algo), []) if not r["complete"] and r["returns"]
+            )
             if not runs:
                 continue
             mean, std = paper_metric([r["returns"] for r in runs])
@@ -138,6 +155,8 @@ def report(results: Path, figures: Path) -> str:
             fig.tight_layout()
             fig.savefig(figures / f"rl_{task}.png", dpi=100)
         plt.close(fig)
+    if partial:
+        lines += ["", "Runs cut short (not in the table):", *[f"* {p}" for p in partial]]
     return "\n".join(lines)
 
 
@@ -168,7 +187,7 @@ def main() -> None:
         for task in args.tasks
         for seed in args.seeds
         for algo in args.algos
-        if not result_path(args.results, task, algo, seed).exists()
+        if not is_complete(result_path(args.results, task, algo, seed))
     ]
     print(f"{len(jobs)} runs to do", flush=True)
     with mp.get_context("spawn").Pool(args.workers, maxtasksperchild=1) as pool:
