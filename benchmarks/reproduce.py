@@ -56,7 +56,7 @@ def run_one(task: str, algo: str, seed: int, results: str, episodes: int | None 
         # partial results every 100 episodes, so a run cut short still tells how far it got
         write_json_atomic(
             path,
-            dict(task=task, algo=algo, seed=seed, returns=budget.returns, lengths=budget.lengths,
+            dict(task=task, algo=algo, seed=seed, budget=budget.n_episodes, returns=budget.returns, lengths=budget.lengths,
                  steps=int(steps if steps is not None else sum(budget.lengths)), wall_s=time.time() - start,
                  complete=len(budget.returns) >= budget.n_episodes),
         )  # fmt: skip
@@ -129,7 +129,7 @@ def report(results: Path, figures: Path) -> str:
         for algo in ALGOS:
             runs = [r for r in table.get((task, algo), []) if r["complete"]]
             partial.extend(
-                f"{task} {algo} seed {r['seed']}: {len(r['returns'])} of {EPISODES[task]} episodes, "
+                f"{task} {algo} seed {r['seed']}: {len(r['returns'])} of {r.get('budget', EPISODES[task])} episodes, "
                 f"mean return {np.mean(r['returns']):.2f}, last 100 {np.mean(r['returns'][-100:]):.2f}, {r['steps']} steps"
                 for r in table.get((task, algo), []) if not r["complete"] and r["returns"]
             )
