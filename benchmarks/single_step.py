@@ -146,7 +146,7 @@ def run_regression(method: str, seed: int, samples: int, log_every: int) -> dict
     return {"curve": curve, "target_variance": float(np.var(y_test))}
 
 
-def report(figures: Path) -> str:
+def report(figures: Path, results: Path = RESULTS) -> str:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -157,7 +157,7 @@ def report(figures: Path) -> str:
     for task, methods in METHODS.items():
         fig, ax = plt.subplots(figsize=(6, 4))
         for method in methods:
-            runs = [json.loads(p.read_text()) for p in sorted(RESULTS.glob(f"{task}_{method}_seed*.json"))]
+            runs = [json.loads(p.read_text()) for p in sorted(results.glob(f"{task}_{method}_seed*.json"))]
             if not runs:
                 continue
             n = min(len(r["curve"]) for r in runs)
@@ -174,7 +174,7 @@ def report(figures: Path) -> str:
         ax.set_title(task)
         ax.legend()
         fig.tight_layout()
-        fig.savefig(figures / f"single_step_{task}.png", dpi=100)
+        fig.savefig(figures / f"single_step_{task}{'' if results == RESULTS else '_' + results.name}.png", dpi=100)
         plt.close(fig)
     return "\n".join(lines)
 
@@ -188,14 +188,15 @@ def main() -> None:
     parser.add_argument("--log-every", type=int, default=50, help="batches per curve point")
     parser.add_argument("--report", action="store_true")
     parser.add_argument("--figures", type=Path, default=ROOT / "docs" / "figures")
+    parser.add_argument("--results", type=Path, default=RESULTS)
     args = parser.parse_args()
     if args.report:
-        print(report(args.figures))
+        print(report(args.figures, args.results))
         return
     th.set_num_threads(1)
     for seed in args.seeds:
         for method in args.methods or METHODS[args.task]:
-            path = RESULTS / f"{args.task}_{method}_seed{seed}.json"
+            path = args.results / f"{args.task}_{method}_seed{seed}.json"
             if path.exists():
                 continue
             start = time.time()
