@@ -29,6 +29,12 @@ ALGOS = {
     # name: (zoo algo, hyperparameter overrides)
     "mapprop": ("mapprop", {}),
     "mapprop_n0": ("mapprop", {"n_settle_steps": 0}),
+    # MountainCarContinuous only: the reference code's action map clip(2a + 1, -1, 1) (NOTES.md), which
+    # RescaleAction(-1, 0) reproduces exactly (the agent's actions are clipped to [-1, 0], then 2a + 1)
+    "mapprop_refaction": ("mapprop", {"env_wrapper": [
+        {"gymnasium.wrappers.ClipReward": {"min_reward": -5.0, "max_reward": 5.0}},
+        {"gymnasium.wrappers.RescaleAction": {"min_action": -1.0, "max_action": 0.0}},
+    ]}),
     "a2c": ("a2c", {}),
     "ppo": ("ppo", {}),
 }
