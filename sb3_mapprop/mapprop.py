@@ -474,10 +474,9 @@ class MAPProp(OnPolicyAlgorithm):
         for name in ("actor", "critic"):
             net: CoagentNetwork = getattr(self.policy, name)
             hidden = th.as_tensor(getattr(buf, f"{name}_hidden")[t], device=self.device)
-            hiddens = list(th.split(hidden, net.hidden_sizes, dim=1))
             out_np = buf.actions[t] if name == "actor" else buf.critic_output[t]
             out = th.as_tensor(out_np, device=self.device)
-            settled = net.settle(x, hiddens, out, self.n_settle_steps, self.settle_step_sizes(name), self.settle_noise)
+            settled = self._settle_batch(name, x, hidden, out)
             coef = th.ones_like(delta_t)
             if name == "critic":
                 values = th.as_tensor(buf.values[t], device=self.device)
