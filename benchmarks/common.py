@@ -21,15 +21,36 @@ class EpisodeBudget(BaseCallback):
     :param n_episodes: the episode budget
     :param on_progress: called with this callback every ``every`` finished episodes (partial results)
     :param every: episodes between two ``on_progress`` calls
+    :param on_checkpoint: called with this callback at the first rollout start after an ``on_progress``
+        call, once the update of the episode's last step is done (a clean point to save the model)
+    :param returns: returns of episodes already run (a resumed run); they count towards the budget
+    :param lengths: lengths of those episodes
     """
 
-    def __init__(self, n_episodes: int, on_progress: Callable[["EpisodeBudget"], None] | None = None, every: int = 100) -> None:
+    def __init__(
+        self,
+        n_episodes: int,
+        on_progress: Callable[["EpisodeBudget"], None] | None = None,
+        every: int = 100,
+        on_checkpoint: Callable[["EpisodeBudget"], None] | None = None,
+        returns: list[float] | None = None,
+        lengths: list[int] | None = None,
+    ) -> None:
         super().__init__()
         self.n_episodes = n_episodes
         self.on_progress = on_progress
         self.every = every
-        self.returns: list[float] = []
-        self.lengths: list[int] = []
+        self.on_checkpoint = on_checkpoint
+        self.returns: list[float] = list(returns or [])
+        self.lengths: list[int] = list(lengths or [])
+        if len(self.returns) != len(self.lengths):
+            raise ValueError(f"returns and lengths must have the same length, got {len(self.returns)} and {len(self.lengths)}")
+        self._checkpoint_due = False
+
+    def _on_rollout_start(self) -> None:
+        if self._checkpoint_due and self.on_checkpoint is not None:
+            self.on_checkpoint(self)
+        self._checkpoint_due = False
 
     def _on_step(self) -> bool:
         for info in self.locals["infos"]:
@@ -37,8 +58,10 @@ class EpisodeBudget(BaseCallback):
             if episode is not None and len(self.returns) < self.n_episodes:
                 self.returns.append(float(episode["r"]))
                 self.lengths.append(int(episode["l"]))
-                if self.on_progress is not None and len(self.returns) % self.every == 0:
-                    self.on_progress(self)
+                if len(self.returns) % self.every == 0:
+                    self._checkpoint_due = True
+                    if self.on_progress is not None:
+                        self.on_progress(self)
         return len(self.returns) < self.n_episodes
 
 

@@ -46,7 +46,11 @@ def result_path(results: Path, task: str, algo: str, seed: int) -> Path:
 
 
 def run_one(task: str, algo: str, seed: int, results: str, episodes: int | None = None) -> str:
-    """Train one run to its episode budget and write its result file; returns the file's path."""
+    """Train one run to its episode budget and write its result file; returns the file's path.
+
+    A single-env run without observation normalisation (every MAPProp run) also keeps a model
+    checkpoint every 100 episodes and, when started again after being cut short, goes on from it.
+    """
     import torch as th
 
     from sb3_mapprop.zoo import register
@@ -57,6 +61,7 @@ def run_one(task: str, algo: str, seed: int, results: str, episodes: int | None 
 
     zoo_algo, overrides = ALGOS[algo]
     path = result_path(Path(results), task, algo, seed)
+    state = load_checkpoint(path)
 
     def save(budget: EpisodeBudget, steps: int | None = None) -> None:
         # partial results every 100 episodes, so a run cut short still tells how far it got
@@ -64,10 +69,18 @@ def run_one(task: str, algo: str, seed: int, results: str, episodes: int | None 
             path,
             dict(task=task, algo=algo, seed=seed, budget=budget.n_episodes, returns=budget.returns, lengths=budget.lengths,
                  steps=int(steps if steps is not None else sum(budget.lengths)), wall_s=time.time() - start,
-                 complete=len(budget.returns) >= budget.n_episodes),
+                 complete=len(budget.returns) >= budget.n_episodes, resumed_at=resumed_at),
         )  # fmt: skip
 
-    budget = EpisodeBudget(episodes or EPISODES[task], on_progress=save)
+    def checkpoint(budget: EpisodeBudget) -> None:
+        if model.n_envs == 1 and model.get_vec_normalize_env() is None:
+            save_checkpoint(model, budget, path, time.time() - start, resumed_at)
+
+    resumed_at = [] if state is None else [*state.get("resumed_at", []), len(state["returns"])]
+    budget = EpisodeBudget(
+        episodes or EPISODES[task], on_progress=save, every=CHECKPOINT_EVERY, on_checkpoint=checkpoint,
+        returns=None if state is None else state["returns"], lengths=None if state is None else state["lengths"],
+    )  # fmt: skip
     max_steps = gym.spec(task).max_episode_steps or 1000
     with tempfile.TemporaryDirectory() as log_folder:
         args = argparse.Namespace(algo=zoo_algo, env=task, seed=seed)
@@ -77,6 +90,11 @@ def run_one(task: str, algo: str, seed: int, results: str, episodes: int | None 
             config=config, hyperparams=dict(overrides), log_interval=-2,
         )  # fmt: skip
         model, _ = manager.setup_experiment()
+        if state is not None:
+            model.set_parameters(th.load(path.parent / CHECKPOINTS / state["model"]), exact_match=True, device="cpu")
+            model.num_timesteps = state["num_timesteps"]
+            # fresh noise and fresh episodes, not a replay of the first ones
+            model.set_random_seed(seed + 1000 * len(state["returns"]))
         # The budget is in episodes. The zoo's schedules (lin_...) keep the horizon they were tuned for,
         # the zoo's n_timesteps; past it they stay at their final value while the run goes on to the budget.
         horizon = manager.n_timesteps
@@ -85,10 +103,69 @@ def run_one(task: str, algo: str, seed: int, results: str, episodes: int | None 
         )
         manager.n_timesteps = max(manager.n_timesteps, budget.n_episodes * max_steps)
         manager.callbacks.append(budget)
-        start = time.time()
-        manager.learn(model)
+        start = time.time() - (0.0 if state is None else state["wall_s"])
+        try:
+            # not manager.learn: a resumed run must keep its step count (learning-rate annealing)
+            model.learn(manager.n_timesteps, callback=manager.callbacks, log_interval=None, reset_num_timesteps=state is None)
+        finally:
+            model.env.close()  # type: ignore[union-attr]
     save(budget, model.num_timesteps)
+    if len(budget.returns) >= budget.n_episodes:
+        remove_checkpoint(path)
     return str(path)
+
+
+CHECKPOINTS = "checkpoints"
+CHECKPOINT_EVERY = 100  # episodes between two partial results (and checkpoints)
+
+
+def _checkpoint_meta(path: Path) -> Path:
+    return path.parent / CHECKPOINTS / f"{path.stem}.json"
+
+
+def save_checkpoint(model: Any, budget: EpisodeBudget, path: Path, wall_s: float, resumed_at: list[int]) -> None:
+    """Save the model's parameters (weights and optimizer state) and the episodes run so far, both atomically.
+
+    The metadata file names the model file it goes with, so a crash between the two writes leaves the
+    previous, consistent pair. Taken at an episode boundary with one env, where the eligibility
+    traces are empty, so a resumed run loses nothing but the random streams.
+    """
+    import torch as th
+
+    folder = path.parent / CHECKPOINTS
+    folder.mkdir(parents=True, exist_ok=True)
+    name = f"{path.stem}_ep{len(budget.returns)}.pt"
+    fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
+    with open(fd, "wb") as f:
+        # the parameters only: the model object holds its envs (open Monitor files), which do not pickle
+        th.save(model.get_parameters(), f)
+    Path(tmp).replace(folder / name)
+    old = load_checkpoint(path)
+    write_json_atomic(
+        _checkpoint_meta(path),
+        dict(model=name, returns=budget.returns, lengths=budget.lengths, num_timesteps=int(model.num_timesteps), wall_s=wall_s,
+             resumed_at=resumed_at),
+    )  # fmt: skip
+    if old is not None and old["model"] != name:
+        (folder / old["model"]).unlink(missing_ok=True)
+
+
+def load_checkpoint(path: Path) -> dict[str, Any] | None:
+    """The checkpoint of an unfinished run, or None."""
+    import json
+
+    meta = _checkpoint_meta(path)
+    if not meta.exists():
+        return None
+    state = json.loads(meta.read_text())
+    return state if (meta.parent / state["model"]).exists() else None
+
+
+def remove_checkpoint(path: Path) -> None:
+    state = load_checkpoint(path)
+    if state is not None:
+        (path.parent / CHECKPOINTS / state["model"]).unlink(missing_ok=True)
+    _checkpoint_meta(path).unlink(missing_ok=True)
 
 
 def is_complete(path: Path) -> bool:

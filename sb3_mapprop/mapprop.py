@@ -231,6 +231,15 @@ class MAPProp(OnPolicyAlgorithm):
         self._pending: tuple[np.ndarray, PolicySample] | None = None
         self._ev_window: np.ndarray | None = None
 
+    def set_random_seed(self, seed: int | None = None) -> None:
+        """SB3's seeding (torch, numpy, random, action space, env), plus the policy's own sampler.
+
+        :param seed: the seed; None leaves every generator as it is
+        """
+        super().set_random_seed(seed)
+        if seed is not None and getattr(self, "policy", None) is not None:
+            self.policy.reseed(seed)
+
     def _validate_layer_lists(self, actor: CoagentNetwork, critic: CoagentNetwork) -> None:
         for name, net in (("actor", actor), ("critic", critic)):
             n = net.n_layers

@@ -164,6 +164,13 @@ class MAPPropPolicy(BasePolicy):
         )
         self._rng = np.random.default_rng(int(th.randint(0, 2**31 - 1, (1,)).item()))
 
+    def reseed(self, seed: int) -> None:
+        """Seed the sampler of the compiled path (a numpy generator of the policy's own).
+
+        :param seed: the seed
+        """
+        self._rng = np.random.default_rng(seed)
+
     def param_groups(self, lr: float) -> list[dict[str, Any]]:
         """One optimizer group per layer of each network, so that every layer has its own rate."""
         groups = []

@@ -212,3 +212,16 @@ def test_policy_sample_log_prob_is_the_output_layers(env_id):
     with torch.no_grad():
         want = actor.head.log_prob(actor.potential(actor.n_layers - 1, last), torch.as_tensor(sample.actions))
     np.testing.assert_allclose(sample.log_probs, want.numpy(), atol=1e-5)
+
+
+def test_set_random_seed_reseeds_the_policy_sampler():
+    model = MAPProp("MlpPolicy", "CartPole-v1", seed=0)
+    obs = np.zeros((1, 4), dtype=np.float32)
+    model.set_random_seed(3)
+    first = [model.policy.sample(obs).actor_hidden for _ in range(3)]
+    model.set_random_seed(3)
+    again = [model.policy.sample(obs).actor_hidden for _ in range(3)]
+    model.set_random_seed(4)
+    other = model.policy.sample(obs).actor_hidden
+    assert all(np.array_equal(a, b) for a, b in zip(first, again))
+    assert not np.array_equal(first[0], other)

@@ -1,0 +1,82 @@
+"""The reproduction script: the paper's metric, the episode budget, a short run and its resumption."""
+
+import json
+
+import pytest
+import torch as th
+
+from benchmarks import reproduce
+from benchmarks.common import EpisodeBudget, paper_metric
+from sb3_mapprop import MAPProp
+
+
+def test_paper_metric_is_mean_of_run_means_with_population_std():
+    mean, std = paper_metric([[1.0, 2.0, 3.0], [3.0, 4.0, 5.0, 6.0, 2.0]])
+    assert mean == pytest.approx(3.0)
+    assert std == pytest.approx(1.0)  # ddof 0: run means 2 and 4
+
+
+def test_episode_budget_rejects_mismatched_history():
+    with pytest.raises(ValueError, match="returns and lengths"):
+        EpisodeBudget(10, returns=[1.0, 2.0], lengths=[5])
+
+
+def _read(path):
+    return json.loads(path.read_text())
+
+
+def test_run_keeps_checkpoints_and_its_budget(tmp_path, monkeypatch):
+    monkeypatch.setattr(reproduce, "CHECKPOINT_EVERY", 5)
+    kept = []
+    monkeypatch.setattr(reproduce, "remove_checkpoint", kept.append)  # keep the last one to inspect
+    path = reproduce.result_path(tmp_path, "CartPole-v1", "mapprop_n0", 0)
+    reproduce.run_one("CartPole-v1", "mapprop_n0", 0, str(tmp_path), episodes=12)
+    result = _read(path)
+    assert result["complete"] and len(result["returns"]) == 12 and result["resumed_at"] == []
+    assert result["steps"] == sum(result["lengths"])
+    state = reproduce.load_checkpoint(path)
+    assert kept == [path] and state is not None
+    assert state["returns"] == result["returns"][:10]  # taken at episode 10, after that episode's update
+    assert state["num_timesteps"] == sum(result["lengths"][:10])
+    params = th.load(tmp_path / "CartPole-v1" / "checkpoints" / state["model"])
+    model = MAPProp("MlpPolicy", "CartPole-v1", n_settle_steps=0)
+    model.set_parameters(params, exact_match=True)
+    assert th.equal(model.policy.actor.weights[0], params["policy"]["actor.weights.0"])
+    assert params["policy.optimizer"]["state"]  # Adam's moments came along
+
+
+def test_run_resumes_from_checkpoint(tmp_path, monkeypatch):
+    path = reproduce.result_path(tmp_path, "CartPole-v1", "mapprop_n0", 0)
+    model = MAPProp("MlpPolicy", "CartPole-v1", n_settle_steps=0, seed=1)
+    model.num_timesteps = 200
+    done = EpisodeBudget(15, returns=[10.0] * 10, lengths=[20] * 10)
+    reproduce.save_checkpoint(model, done, path, wall_s=5.0, resumed_at=[])
+    started_from = []
+    learn = MAPProp.learn
+
+    def recording_learn(self, *args, **kwargs):
+        started_from.append((self.policy.actor.weights[0].detach().clone(), self.num_timesteps))
+        return learn(self, *args, **kwargs)
+
+    monkeypatch.setattr(MAPProp, "learn", recording_learn)
+    reproduce.run_one("CartPole-v1", "mapprop_n0", 0, str(tmp_path), episodes=15)
+    result = _read(path)
+    assert result["complete"] and result["returns"][:10] == [10.0] * 10 and len(result["returns"]) == 15
+    assert result["resumed_at"] == [10]
+    assert result["steps"] == 200 + sum(result["lengths"][10:])  # the step count went on from the checkpoint
+    assert result["wall_s"] >= 5.0
+    assert reproduce.load_checkpoint(path) is None and not list((path.parent / "checkpoints").glob("*.pt"))
+    (weights, steps), = started_from
+    assert th.equal(weights, model.policy.actor.weights[0]) and steps == 200
+
+
+def test_report_writes_table_and_figure(tmp_path):
+    for seed, returns in ((0, [1.0, 3.0]), (1, [5.0, 7.0])):
+        reproduce.write_json_atomic(
+            reproduce.result_path(tmp_path, "Acrobot-v1", "a2c", seed),
+            dict(task="Acrobot-v1", algo="a2c", seed=seed, budget=2, returns=returns, lengths=[10, 10], steps=20,
+                 wall_s=1.0, complete=True),
+        )  # fmt: skip
+    table = reproduce.report(tmp_path, tmp_path / "figures")
+    assert "| Acrobot-v1 | a2c | 2 | 4.00 (2.00) | 4.00 | 20 | 1 |" in table
+    assert (tmp_path / "figures" / "rl_Acrobot-v1.png").stat().st_size > 0
