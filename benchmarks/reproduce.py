@@ -46,7 +46,7 @@ def result_path(results: Path, task: str, algo: str, seed: int) -> Path:
 
 
 def run_one(task: str, algo: str, seed: int, results: str, episodes: int | None = None) -> str:
-    """Train one run to its episode budget and write its result file; returns the file's path.
+    """Train one run to its episode budget and write its result file; returns a line about the run.
 
     A single-env run without observation normalisation (every MAPProp run) also keeps a model
     checkpoint every 100 episodes and, when started again after being cut short, goes on from it.
@@ -112,7 +112,19 @@ def run_one(task: str, algo: str, seed: int, results: str, episodes: int | None 
     save(budget, model.num_timesteps)
     if len(budget.returns) >= budget.n_episodes:
         remove_checkpoint(path)
-    return str(path)
+    return run_summary(path)
+
+
+def run_summary(path: Path) -> str:
+    """One run's paper metric (the mean of all its episode returns), final-100 mean, steps and wall time."""
+    import json
+
+    r = json.loads(path.read_text())
+    state = "" if r["complete"] else f" (cut short: {len(r['returns'])} of {r['budget']} episodes)"
+    return (
+        f"{r['task']} {r['algo']} seed {r['seed']}: mean return {np.mean(r['returns']):.2f}, "
+        f"final-100 mean {np.mean(r['returns'][-100:]):.2f}, {r['steps']} env steps, {r['wall_s']:.0f} s{state} -> {path}"
+    )
 
 
 CHECKPOINTS = "checkpoints"
@@ -201,8 +213,8 @@ def report(results: Path, figures: Path) -> str:
 
     table = load_results(results)
     lines = [
-        "| task | algorithm | runs | mean return over all episodes, mean (std) | final-100 mean | env steps per run | wall s per run |",
-        "|---|---|---|---|---|---|---|",
+        "| task | algorithm | runs | mean return over all episodes, mean (std) | per run (seed order) | final-100 mean | env steps per run | wall s per run |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     figures.mkdir(parents=True, exist_ok=True)
     partial: list[str] = []
@@ -210,7 +222,7 @@ def report(results: Path, figures: Path) -> str:
         fig, ax = plt.subplots(figsize=(6, 4))
         plotted = False
         for algo in ALGOS:
-            runs = [r for r in table.get((task, algo), []) if r["complete"]]
+            runs = sorted((r for r in table.get((task, algo), []) if r["complete"]), key=lambda r: r["seed"])
             partial.extend(
                 f"{task} {algo} seed {r['seed']}: {len(r['returns'])} of {r.get('budget', EPISODES[task])} episodes, "
                 f"mean return {np.mean(r['returns']):.2f}, last 100 {np.mean(r['returns'][-100:]):.2f}, {r['steps']} steps"
@@ -220,8 +232,9 @@ def report(results: Path, figures: Path) -> str:
                 continue
             mean, std = paper_metric([r["returns"] for r in runs])
             final = np.mean([np.mean(r["returns"][-100:]) for r in runs])
+            per_run = ", ".join(f"{np.mean(r['returns']):.1f}" for r in runs)
             lines.append(
-                f"| {task} | {algo} | {len(runs)} | {mean:.2f} ({std:.2f}) | {final:.2f} | "
+                f"| {task} | {algo} | {len(runs)} | {mean:.2f} ({std:.2f}) | {per_run} | {final:.2f} | "
                 f"{np.mean([r['steps'] for r in runs]):.0f} | {np.mean([r['wall_s'] for r in runs]):.0f} |"
             )
             n = min(len(r["returns"]) for r in runs)

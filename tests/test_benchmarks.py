@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 import torch as th
 
@@ -30,8 +31,9 @@ def test_run_keeps_checkpoints_and_its_budget(tmp_path, monkeypatch):
     kept = []
     monkeypatch.setattr(reproduce, "remove_checkpoint", kept.append)  # keep the last one to inspect
     path = reproduce.result_path(tmp_path, "CartPole-v1", "mapprop_n0", 0)
-    reproduce.run_one("CartPole-v1", "mapprop_n0", 0, str(tmp_path), episodes=12)
+    line = reproduce.run_one("CartPole-v1", "mapprop_n0", 0, str(tmp_path), episodes=12)
     result = _read(path)
+    assert line.startswith(f"CartPole-v1 mapprop_n0 seed 0: mean return {np.mean(result['returns']):.2f}, ")
     assert result["complete"] and len(result["returns"]) == 12 and result["resumed_at"] == []
     assert result["steps"] == sum(result["lengths"])
     state = reproduce.load_checkpoint(path)
@@ -78,5 +80,5 @@ def test_report_writes_table_and_figure(tmp_path):
                  wall_s=1.0, complete=True),
         )  # fmt: skip
     table = reproduce.report(tmp_path, tmp_path / "figures")
-    assert "| Acrobot-v1 | a2c | 2 | 4.00 (2.00) | 4.00 | 20 | 1 |" in table
+    assert "| Acrobot-v1 | a2c | 2 | 4.00 (2.00) | 2.0, 6.0 | 4.00 | 20 | 1 |" in table
     assert (tmp_path / "figures" / "rl_Acrobot-v1.png").stat().st_size > 0
