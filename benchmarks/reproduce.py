@@ -35,6 +35,8 @@ ALGOS = {
         {"gymnasium.wrappers.ClipReward": {"min_reward": -5.0, "max_reward": 5.0}},
         {"gymnasium.wrappers.RescaleAction": {"min_action": -1.0, "max_action": 0.0}},
     ]}),
+    # the YAML's settings with Adam's steps accumulated in float64 master weights (the reference runs in float64)
+    "mapprop_f64": ("mapprop", {"policy_kwargs": "dict(optimizer_kwargs=dict(eps=1e-9, master_weights=True))"}),
     "a2c": ("a2c", {}),
     "ppo": ("ppo", {}),
 }

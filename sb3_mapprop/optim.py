@@ -1,7 +1,9 @@
-"""Adam with a compiled step for many tiny CPU tensors (same state and results as torch.optim.Adam)."""
+"""Adam with a compiled step for many tiny CPU tensors (same state and results as torch.optim.Adam),
+optionally accumulating its steps in float64 master weights."""
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -18,18 +20,47 @@ class KernelAdam(th.optim.Adam):
 
     The per-step online algorithm makes one optimizer step per environment step over 12 tiny
     tensors; torch's own step costs about 1 ms there (0.45 ms fused), this one a few microseconds.
+
+    With ``master_weights`` the steps accumulate in a float64 copy of every parameter (state key
+    ``"master"``), rounded into the float32 parameter after each step. The reference code runs in
+    float64 with rates down to 1e-8 on layers whose weights are near 0.3, where half a float32 ulp
+    is 1.5e-8: updated in place, most of those steps round to nothing. A parameter changed from
+    outside (a loaded state dict) is taken over by its master before the next step.
+
+    :param params: parameters or parameter groups, as for ``torch.optim.Adam``
+    :param master_weights: accumulate the steps in float64 master weights
+    :param kwargs: ``torch.optim.Adam``'s arguments (lr, betas, eps, ...)
     """
 
-    def __init__(self, params: Any, **kwargs: Any) -> None:
+    def __init__(self, params: Any, master_weights: bool = False, **kwargs: Any) -> None:
         super().__init__(params, **kwargs)
+        self.master_weights = master_weights
         self._views: tuple | None = None
+        if master_weights:
+            for group in self.param_groups:
+                self._check_master_group(group)
+
+    @staticmethod
+    def _check_master_group(group: dict[str, Any]) -> None:
+        if group["weight_decay"] != 0 or group["amsgrad"] or group["maximize"] or group.get("differentiable", False):
+            raise ValueError(
+                "master_weights supports Adam without weight_decay, amsgrad, maximize or differentiable; "
+                f"got weight_decay={group['weight_decay']}, amsgrad={group['amsgrad']}, maximize={group['maximize']}"
+            )
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        # torch casts every state tensor to its parameter's dtype: keep the float64 masters as they were
+        masters = {k: v["master"].detach().clone() for k, v in state_dict["state"].items() if "master" in v}
         super().load_state_dict(state_dict)
+        params = [p for g in self.param_groups for p in g["params"]]
+        for index, master in masters.items():
+            self.state[params[index]]["master"] = master.to(device=params[index].device, dtype=th.float64)
         self._views = None
 
     def add_param_group(self, param_group: dict[str, Any]) -> None:
         super().add_param_group(param_group)
+        if getattr(self, "master_weights", False):
+            self._check_master_group(self.param_groups[-1])
         self._views = None
 
     def _can_use_kernel(self) -> bool:
@@ -39,42 +70,75 @@ class KernelAdam(th.optim.Adam):
             for g in self.param_groups
         )  # fmt: skip
 
-    def _prepare(self) -> tuple:
+    def _init_state(self, p: th.Tensor) -> dict[str, Any]:
+        state = self.state[p]
+        if len(state) == 0:
+            state["step"] = th.tensor(0.0)
+            state["exp_avg"] = th.zeros_like(p, memory_format=th.preserve_format)
+            state["exp_avg_sq"] = th.zeros_like(p, memory_format=th.preserve_format)
+        if self.master_weights and "master" not in state:
+            state["master"] = p.detach().double().clone()
+        return state
+
+    def _prepare(self) -> tuple | None:
         params = [p for g in self.param_groups for p in g["params"]]
         first = self.state.get(params[0], {})
-        if self._views is not None and first.get("exp_avg") is self._views[5] and params[0].grad is self._views[6]:
+        if self._views is not None and first.get("exp_avg") is self._views[6] and params[0].grad is self._views[7]:
             return self._views
         if not self._can_use_kernel():
             return None
-        for p in params:
-            state = self.state[p]
-            if len(state) == 0:
-                state["step"] = th.tensor(0.0)
-                state["exp_avg"] = th.zeros_like(p, memory_format=th.preserve_format)
-                state["exp_avg_sq"] = th.zeros_like(p, memory_format=th.preserve_format)
+        states = [self._init_state(p) for p in params]
         # flat views: the compiled step takes a homogeneous tuple of 1-d arrays
         self._views = (
             tuple(p.detach().numpy().reshape(-1) for p in params),
             tuple(p.grad.numpy().reshape(-1) for p in params),  # type: ignore[union-attr]
-            tuple(self.state[p]["exp_avg"].numpy().reshape(-1) for p in params),
-            tuple(self.state[p]["exp_avg_sq"].numpy().reshape(-1) for p in params),
-            tuple(self.state[p]["step"].numpy().reshape(1) for p in params),
-            self.state[params[0]]["exp_avg"],
+            tuple(s["exp_avg"].numpy().reshape(-1) for s in states),
+            tuple(s["exp_avg_sq"].numpy().reshape(-1) for s in states),
+            tuple(s["step"].numpy().reshape(1) for s in states),
+            # where the steps accumulate: the float64 masters, or the parameters themselves
+            tuple((s["master"] if self.master_weights else p.detach()).numpy().reshape(-1) for p, s in zip(params, states)),
+            states[0]["exp_avg"],
             params[0].grad,
         )
         return self._views
 
     @th.no_grad()
     def step(self, closure: Any = None) -> Any:  # type: ignore[override]
+        if closure is not None and self.master_weights:
+            with th.enable_grad():
+                loss = closure()
+            self._master_step_torch()
+            return loss
         views = self._prepare() if closure is None else None
-        if views is None:
-            self._views = None
-            return super().step(closure)
-        params, grads, exp_avgs, exp_avg_sqs, steps, _, _ = views
-        lrs = np.array([g["lr"] for g in self.param_groups for _ in g["params"]], dtype=np.float64)
         beta1, beta2 = self.param_groups[0]["betas"]
-        if any(g["betas"] != (beta1, beta2) or g["eps"] != self.param_groups[0]["eps"] for g in self.param_groups):
+        eps = self.param_groups[0]["eps"]
+        if views is None or any(g["betas"] != (beta1, beta2) or g["eps"] != eps for g in self.param_groups):
             self._views = None
+            if self.master_weights:
+                self._master_step_torch()
+                return None
             return super().step(closure)
-        kernel.adam_step(params, grads, exp_avgs, exp_avg_sqs, steps, lrs, beta1, beta2, self.param_groups[0]["eps"])
+        params, grads, exp_avgs, exp_avg_sqs, steps, masters, _, _ = views
+        lrs = np.array([g["lr"] for g in self.param_groups for _ in g["params"]], dtype=np.float64)
+        kernel.adam_step(params, grads, exp_avgs, exp_avg_sqs, steps, lrs, beta1, beta2, eps, masters)
         return None
+
+    @th.no_grad()
+    def _master_step_torch(self) -> None:
+        """The master-weight update with torch ops, for any device and dtype (the kernel's math)."""
+        for group in self.param_groups:
+            beta1, beta2 = group["betas"]
+            for p in group["params"]:
+                if p.grad is None:
+                    continue
+                state = self._init_state(p)
+                master = state["master"]
+                stale = master.to(p.dtype) != p
+                master[stale] = p[stale].double()
+                state["step"] += 1
+                step = float(state["step"])
+                state["exp_avg"].lerp_(p.grad, 1 - beta1)
+                state["exp_avg_sq"].mul_(beta2).addcmul_(p.grad, p.grad, value=1 - beta2)
+                denom = (state["exp_avg_sq"].double().sqrt() / math.sqrt(1 - beta2**step)).add_(group["eps"])
+                master.addcdiv_(state["exp_avg"].double(), denom, value=-group["lr"] / (1 - beta1**step))
+                p.copy_(master)

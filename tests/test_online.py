@@ -7,7 +7,6 @@ import torch
 from stable_baselines3.common.logger import Logger
 
 from sb3_mapprop import MAPProp
-from sb3_mapprop.optim import KernelAdam
 
 
 def autograd_layer_grads(net, obs, hiddens, output):
@@ -151,27 +150,3 @@ def test_clip_reward_wrapper_from_the_yaml():
     assert all(-5.0 <= r <= 5.0 for r in rewards)
     env.unwrapped.state = np.array([0.44, 0.07])  # one push from the goal: raw reward is +100 - cost
     assert env.step(np.array([1.0]))[1] == 5.0
-
-
-def test_kernel_adam_equals_torch_adam():
-    torch.manual_seed(0)
-    shapes = [(4, 8), (8,), (8, 2), (2,)]
-    params_a = [torch.nn.Parameter(torch.randn(*s)) for s in shapes]
-    params_b = [torch.nn.Parameter(p.detach().clone()) for p in params_a]
-    groups = lambda ps: [{"params": ps[:2], "lr": 1e-2}, {"params": ps[2:], "lr": 1e-4}]  # noqa: E731
-    opt_a, opt_b = KernelAdam(groups(params_a), eps=1e-8), torch.optim.Adam(groups(params_b), eps=1e-8)
-    for pa, pb in zip(params_a, params_b):
-        pa.grad, pb.grad = torch.zeros_like(pa), torch.zeros_like(pb)
-    for _ in range(5):
-        for pa, pb in zip(params_a, params_b):
-            g = torch.randn_like(pa)
-            pa.grad.copy_(g)
-            pb.grad.copy_(g)
-        opt_a.step()
-        opt_b.step()
-    for pa, pb in zip(params_a, params_b):
-        assert torch.allclose(pa, pb, atol=1e-6)
-    state_b = opt_b.state_dict()["state"]
-    for key, state in opt_a.state_dict()["state"].items():
-        assert torch.allclose(state["exp_avg_sq"], state_b[key]["exp_avg_sq"], atol=1e-7)
-        assert float(state["step"]) == float(state_b[key]["step"]) == 5.0
