@@ -29,11 +29,10 @@ ALGOS = {
     # name: (zoo algo, hyperparameter overrides)
     "mapprop": ("mapprop", {}),
     "mapprop_n0": ("mapprop", {"n_settle_steps": 0}),
-    # MountainCarContinuous only: the reference code's action map clip(2a + 1, -1, 1) (NOTES.md), which
-    # RescaleAction(-1, 0) reproduces exactly (the agent's actions are clipped to [-1, 0], then 2a + 1)
-    "mapprop_refaction": ("mapprop", {"env_wrapper": [
+    # MountainCarContinuous only: the paper's action handling (actions clipped to [-1, 1]) instead of
+    # the YAML's reference-code map clip(2a + 1, -1, 1)
+    "mapprop_identity": ("mapprop", {"env_wrapper": [
         {"gymnasium.wrappers.ClipReward": {"min_reward": -5.0, "max_reward": 5.0}},
-        {"gymnasium.wrappers.RescaleAction": {"min_action": -1.0, "max_action": 0.0}},
     ]}),
     # the YAML's settings with Adam's steps accumulated in float64 master weights (the reference runs in float64)
     "mapprop_f64": ("mapprop", {"policy_kwargs": "dict(optimizer_kwargs=dict(eps=1e-9, master_weights=True))"}),

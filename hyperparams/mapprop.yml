@@ -72,11 +72,18 @@ MountainCarContinuous-v0:
   learning_rate: !!float 1e-2
   actor_lr_scales: [0.4, 4.0e-4, 4.0e-6]
   critic_lr_scales: [1.0, 1.0e-3, 1.0e-4]
-  # the reference bounds the reward to +-5 (paper, appendix B)
   env_wrapper:
+    # the reference bounds the reward to +-5 (paper, appendix B)
     - gymnasium.wrappers.ClipReward:
         min_reward: -5.0
         max_reward: 5.0
+    # Better setting, marked: the reference code's action map clip(2a + 1, -1, 1), a quirk that is not
+    # in the paper. The agent acts in [-1, 0] (SB3 clips to it) and the env gets 2a + 1, so the
+    # initial policy pushes right. Measured ahead of the paper's plain clipping (docs/results.md,
+    # `mapprop` against `mapprop_identity`); drop this wrapper for the paper's handling.
+    - gymnasium.wrappers.RescaleAction:
+        min_action: -1.0
+        max_action: 0.0
 
 # Not in the paper: MountainCarContinuous's variances and rates, untuned, for a quick Box-action run.
 Pendulum-v1:

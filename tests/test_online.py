@@ -1,5 +1,7 @@
 """The online mode (Algorithm 2): traces, one step against an independent computation, schedules."""
 
+from pathlib import Path
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -139,14 +141,21 @@ def test_traces_persist_across_rollouts_and_clear_on_episode_start():
     assert not torch.equal(model._traces["actor"][0][0], z_after_3)
 
 
-def test_clip_reward_wrapper_from_the_yaml():
-    """MountainCarContinuous's +-5 reward bound is gymnasium's ClipReward, named in the YAML."""
+def test_mountaincar_wrappers_from_the_yaml():
+    """MountainCarContinuous's +-5 reward bound and the reference's action map, as the zoo builds them."""
+    import yaml
     from rl_zoo3.utils import get_wrapper_class
 
-    wrapper = get_wrapper_class({"env_wrapper": [{"gymnasium.wrappers.ClipReward": {"min_reward": -5.0, "max_reward": 5.0}}]})
-    env = wrapper(gym.make("MountainCarContinuous-v0"))
+    entry = yaml.safe_load((Path(__file__).parent.parent / "hyperparams" / "mapprop.yml").read_text())["MountainCarContinuous-v0"]
+    env = get_wrapper_class(entry)(gym.make("MountainCarContinuous-v0"))
+    assert env.action_space.low[0] == -1.0 and env.action_space.high[0] == 0.0
+    plain = gym.make("MountainCarContinuous-v0")
     env.reset(seed=0)
-    rewards = [env.step(np.array([1.0]))[1] for _ in range(5)]
-    assert all(-5.0 <= r <= 5.0 for r in rewards)
+    plain.reset(seed=0)
+    for agent_action in (-1.0, -0.75, -0.5, -0.25, 0.0):  # the env gets 2a + 1
+        _, reward, *_ = env.step(np.array([agent_action], dtype=np.float32))
+        _, plain_reward, *_ = plain.step(np.array([2 * agent_action + 1], dtype=np.float32))
+        np.testing.assert_allclose(env.unwrapped.state, plain.unwrapped.state, rtol=1e-6)
+        assert reward == pytest.approx(plain_reward, rel=1e-5) and -5.0 <= reward <= 5.0
     env.unwrapped.state = np.array([0.44, 0.07])  # one push from the goal: raw reward is +100 - cost
-    assert env.step(np.array([1.0]))[1] == 5.0
+    assert env.step(np.array([0.0], dtype=np.float32))[1] == 5.0
