@@ -252,9 +252,31 @@ def report(results: Path, figures: Path) -> str:
             fig.tight_layout()
             fig.savefig(figures / f"rl_{task}.png", dpi=100)
         plt.close(fig)
+    lines += goal_table(table)
     if partial:
         lines += ["", "Runs cut short (not in the table):", *[f"* {p}" for p in partial]]
     return "\n".join(lines)
+
+
+def goal_table(table: dict[tuple[str, str], list[dict[str, Any]]], task: str = "MountainCarContinuous-v0") -> list[str]:
+    """MountainCarContinuous: which runs reached the goal (an episode ending before the time limit), and when."""
+    max_steps = gym.spec(task).max_episode_steps
+    lines = ["", f"{task}: episodes that reached the goal (ended before {max_steps} steps)", "",
+             "| algorithm | runs that reached it | first episode at the goal, per run | share of episodes at the goal |",
+             "|---|---|---|---|"]  # fmt: skip
+    rows = 0
+    for algo in ALGOS:
+        runs = sorted((r for r in table.get((task, algo), []) if r["complete"]), key=lambda r: r["seed"])
+        if not runs:
+            continue
+        rows += 1
+        firsts = [next((i + 1 for i, n in enumerate(r["lengths"]) if n < max_steps), None) for r in runs]
+        share = np.mean([np.mean(np.array(r["lengths"]) < max_steps) for r in runs])
+        lines.append(
+            f"| {algo} | {sum(f is not None for f in firsts)} of {len(runs)} | "
+            f"{', '.join('never' if f is None else str(f) for f in firsts)} | {share:.0%} |"
+        )
+    return lines if rows else []
 
 
 def running_mean(values: list[float], window: int) -> np.ndarray:

@@ -82,3 +82,15 @@ def test_report_writes_table_and_figure(tmp_path):
     table = reproduce.report(tmp_path, tmp_path / "figures")
     assert "| Acrobot-v1 | a2c | 2 | 4.00 (2.00) | 2.0, 6.0 | 4.00 | 20 | 1 |" in table
     assert (tmp_path / "figures" / "rl_Acrobot-v1.png").stat().st_size > 0
+    assert "reached the goal" not in table  # no MountainCar runs, no goal table
+
+
+def test_goal_table_counts_episodes_ending_before_the_time_limit(tmp_path):
+    for seed, lengths in ((0, [999, 999, 300, 999]), (1, [999, 999, 999, 999])):
+        reproduce.write_json_atomic(
+            reproduce.result_path(tmp_path, "MountainCarContinuous-v0", "a2c", seed),
+            dict(task="MountainCarContinuous-v0", algo="a2c", seed=seed, budget=4, returns=[0.0] * 4, lengths=lengths,
+                 steps=sum(lengths), wall_s=1.0, complete=True),
+        )  # fmt: skip
+    table = reproduce.report(tmp_path, tmp_path / "figures")
+    assert "| a2c | 1 of 2 | 3, never | 12% |" in table
