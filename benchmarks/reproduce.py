@@ -223,7 +223,7 @@ def report(results: Path, figures: Path) -> str:
         fig, ax = plt.subplots(figsize=(6, 4))
         plotted = False
         for algo in ALGOS:
-            runs = sorted((r for r in table.get((task, algo), []) if r["complete"]), key=lambda r: r["seed"])
+            runs = complete_runs(table, task, algo)
             partial.extend(
                 f"{task} {algo} seed {r['seed']}: {len(r['returns'])} of {r.get('budget', EPISODES[task])} episodes, "
                 f"mean return {np.mean(r['returns']):.2f}, last 100 {np.mean(r['returns'][-100:]):.2f}, {r['steps']} steps"
@@ -264,19 +264,23 @@ def goal_table(table: dict[tuple[str, str], list[dict[str, Any]]], task: str = "
     lines = ["", f"{task}: episodes that reached the goal (ended before {max_steps} steps)", "",
              "| algorithm | runs that reached it | first episode at the goal, per run | share of episodes at the goal |",
              "|---|---|---|---|"]  # fmt: skip
-    rows = 0
+    rows = []
     for algo in ALGOS:
-        runs = sorted((r for r in table.get((task, algo), []) if r["complete"]), key=lambda r: r["seed"])
+        runs = complete_runs(table, task, algo)
         if not runs:
             continue
-        rows += 1
         firsts = [next((i + 1 for i, n in enumerate(r["lengths"]) if n < max_steps), None) for r in runs]
         share = np.mean([np.mean(np.array(r["lengths"]) < max_steps) for r in runs])
-        lines.append(
+        rows.append(
             f"| {algo} | {sum(f is not None for f in firsts)} of {len(runs)} | "
             f"{', '.join('never' if f is None else str(f) for f in firsts)} | {share:.0%} |"
         )
-    return lines if rows else []
+    return lines + rows if rows else []
+
+
+def complete_runs(table: dict[tuple[str, str], list[dict[str, Any]]], task: str, algo: str) -> list[dict[str, Any]]:
+    """The finished runs of one task and algorithm, in seed order."""
+    return sorted((r for r in table.get((task, algo), []) if r["complete"]), key=lambda r: r["seed"])
 
 
 def running_mean(values: list[float], window: int) -> np.ndarray:

@@ -41,8 +41,13 @@ class KernelAdam(th.optim.Adam):
                 self._check_master_group(group)
 
     @staticmethod
-    def _check_master_group(group: dict[str, Any]) -> None:
-        if group["weight_decay"] != 0 or group["amsgrad"] or group["maximize"] or group.get("differentiable", False):
+    def _plain(group: dict[str, Any]) -> bool:
+        """Adam without weight decay, amsgrad, maximize or differentiable: what the compiled step does."""
+        return group["weight_decay"] == 0 and not group["amsgrad"] and not group["maximize"] and not group.get("differentiable", False)
+
+    @classmethod
+    def _check_master_group(cls, group: dict[str, Any]) -> None:
+        if not cls._plain(group):
             raise ValueError(
                 "master_weights supports Adam without weight_decay, amsgrad, maximize or differentiable; "
                 f"got weight_decay={group['weight_decay']}, amsgrad={group['amsgrad']}, maximize={group['maximize']}"
@@ -65,10 +70,9 @@ class KernelAdam(th.optim.Adam):
 
     def _can_use_kernel(self) -> bool:
         return all(
-            g["weight_decay"] == 0 and not g["amsgrad"] and not g["maximize"] and not g.get("differentiable", False)
-            and all(p.device.type == "cpu" and p.dtype == th.float32 and p.grad is not None for p in g["params"])
+            self._plain(g) and all(p.device.type == "cpu" and p.dtype == th.float32 and p.grad is not None for p in g["params"])
             for g in self.param_groups
-        )  # fmt: skip
+        )
 
     def _init_state(self, p: th.Tensor) -> dict[str, Any]:
         state = self.state[p]
