@@ -94,3 +94,22 @@ def test_goal_table_counts_episodes_ending_before_the_time_limit(tmp_path):
         )  # fmt: skip
     table = reproduce.report(tmp_path, tmp_path / "figures")
     assert "| a2c | 1 of 2 | 3, never | 12% |" in table
+
+
+def test_reference_replay_records_what_the_replay_needs(tmp_path):
+    """The replay hands the authors' code our draws 4 at a time (actor normal, actor uniform, critic
+    normal, critic uniform): one forward sample per step plus the last observation's."""
+    from benchmarks import reference_replay
+
+    model, _, init, log, draws, snaps = reference_replay.record("CartPole-v1", 30, 0, False, {9, 10})
+    assert "reset" in log[0]
+    steps = [e for e in log if "action" in e]
+    assert len(steps) == 30
+    assert len(draws) == 4 * 31
+    assert [d.shape for d in draws[:4]] == [(1, 64 + 32 + 2), (1,), (1, 64 + 32 + 1), (1,)]
+    assert len(snaps.deltas) == 30 and set(snaps.full) == {9, 10}
+    # the state after step 10 is what the model held then, and the weights moved from the initial ones
+    assert not np.array_equal(snaps.full[10]["actor"]["w"][0], init["actor"][0][0])
+    assert np.array_equal(snaps.weights[30]["critic"][1], model.policy.critic.weights[1].detach().double().numpy())
+    with pytest.raises(FileNotFoundError, match="--reference"):
+        reference_replay.load_reference(tmp_path)
