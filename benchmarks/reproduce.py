@@ -253,6 +253,7 @@ def report(results: Path, figures: Path) -> str:
             fig.savefig(figures / f"rl_{task}.png", dpi=100)
         plt.close(fig)
     lines += goal_table(table)
+    lines += time_limit_table(table)
     if partial:
         lines += ["", "Runs cut short (not in the table):", *[f"* {p}" for p in partial]]
     return "\n".join(lines)
@@ -275,6 +276,23 @@ def goal_table(table: dict[tuple[str, str], list[dict[str, Any]]], task: str = "
             f"| {algo} | {sum(f is not None for f in firsts)} of {len(runs)} | "
             f"{', '.join('never' if f is None else str(f) for f in firsts)} | {share:.0%} |"
         )
+    return lines + rows if rows else []
+
+
+def time_limit_table(
+    table: dict[tuple[str, str], list[dict[str, Any]]], task: str = "LunarLander-v3", last: int = 1000
+) -> list[str]:
+    """LunarLander: how many of each run's last ``last`` episodes ran into the time limit (a lander that
+    hovers or keeps firing on the ground instead of coming to rest)."""
+    max_steps = gym.spec(task).max_episode_steps
+    lines = ["", f"{task}: share of the last {last} episodes that ran to the time limit ({max_steps} steps)", "",
+             "| algorithm | per run (seed order) | mean |", "|---|---|---|"]  # fmt: skip
+    rows = []
+    for algo in ALGOS:
+        runs = complete_runs(table, task, algo)
+        if runs:
+            shares = [float(np.mean(np.array(r["lengths"][-last:]) >= max_steps)) for r in runs]
+            rows.append(f"| {algo} | {', '.join(f'{s:.0%}' for s in shares)} | {np.mean(shares):.0%} |")
     return lines + rows if rows else []
 
 

@@ -96,6 +96,18 @@ def test_goal_table_counts_episodes_ending_before_the_time_limit(tmp_path):
     assert "| a2c | 1 of 2 | 3, never | 12% |" in table
 
 
+def test_time_limit_table_counts_the_last_episodes_at_the_limit(tmp_path):
+    for seed, lengths in ((0, [1000, 200, 1000, 300, 1000]), (1, [1000, 1000, 100, 100, 100])):
+        reproduce.write_json_atomic(
+            reproduce.result_path(tmp_path, "LunarLander-v3", "mapprop", seed),
+            dict(task="LunarLander-v3", algo="mapprop", seed=seed, budget=5, returns=[0.0] * 5, lengths=lengths,
+                 steps=sum(lengths), wall_s=1.0, complete=True),
+        )  # fmt: skip
+    lines = reproduce.time_limit_table(reproduce.load_results(tmp_path), last=4)
+    assert "| mapprop | 50%, 25% | 38% |" in lines
+    assert reproduce.time_limit_table({}) == []
+
+
 def test_reference_replay_records_what_the_replay_needs(tmp_path):
     """The replay hands the authors' code our draws 4 at a time (actor normal, actor uniform, critic
     normal, critic uniform): one forward sample per step plus the last observation's."""
