@@ -421,7 +421,8 @@ def main() -> None:
         f"conventions {args.conventions}, master weights {args.master_weights}"
     )
     print(
-        f"TD errors, first {n} steps: max |ours - authors| / |authors| = {np.max(np.abs(ours - theirs) / np.abs(theirs)):.1e}"
+        # relative to the mean size: a TD error near zero would make a per-step ratio meaningless
+        f"TD errors, first {n} steps: max |ours - authors| / mean |authors| = {np.max(np.abs(ours - theirs)) / np.mean(np.abs(theirs)):.1e}"
     )
     print(f"actions the authors' network would have chosen differently: {out['disagree']} of {out['actions']}")
     for t, rel in out["one_step"]:
