@@ -10,7 +10,19 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 from stable_baselines3.common.callbacks import BaseCallback
+
+HYPERPARAMS = Path(__file__).resolve().parent.parent / "hyperparams" / "mapprop.yml"
+
+
+def mapprop_kwargs(env_id: str) -> dict[str, Any]:
+    """``hyperparams/mapprop.yml``'s entry for ``env_id`` as ``MAPProp`` keyword arguments (without the
+    zoo-only keys: budget, policy name, env count, wrappers)."""
+    hp = yaml.safe_load(HYPERPARAMS.read_text())[env_id]
+    for key in ("n_timesteps", "policy", "n_envs", "env_wrapper"):
+        hp.pop(key, None)
+    return hp
 
 
 class EpisodeBudget(BaseCallback):

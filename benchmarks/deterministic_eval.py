@@ -12,12 +12,10 @@ import argparse
 import json
 
 import torch as th
-import yaml
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 
-from benchmarks.common import EpisodeBudget
-from benchmarks.reproduce import ROOT
+from benchmarks.common import EpisodeBudget, mapprop_kwargs
 from sb3_mapprop import MAPProp
 
 
@@ -29,9 +27,7 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     args = parser.parse_args()
     th.set_num_threads(1)
-    params = yaml.safe_load((ROOT / "hyperparams" / "mapprop.yml").read_text())[args.env]
-    for key in ("n_timesteps", "policy", "n_envs", "env_wrapper"):
-        params.pop(key, None)
+    params = mapprop_kwargs(args.env)
     for seed in args.seeds:
         model = MAPProp("MlpPolicy", make_vec_env(args.env, n_envs=1, seed=seed), seed=seed, **params)
         model.learn(10**8, callback=EpisodeBudget(args.episodes))

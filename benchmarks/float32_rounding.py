@@ -10,23 +10,18 @@ state) with the change the float32 weights actually made.
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import numpy as np
 import torch as th
-import yaml
 
+from benchmarks.common import mapprop_kwargs
 from sb3_mapprop import MAPProp
-
-ROOT = Path(__file__).resolve().parent.parent
 
 
 def measure(env: str, warmup: int, steps: int, seed: int) -> list[tuple[str, float, float, float, float]]:
     """Per parameter: (name, learning rate, summed |intended step|, summed |applied change|, share of
     element steps that changed nothing)."""
-    hp = yaml.safe_load((ROOT / "hyperparams" / "mapprop.yml").read_text())[env]
-    for key in ("n_timesteps", "policy", "n_envs", "env_wrapper"):
-        hp.pop(key, None)
+    hp = mapprop_kwargs(env)
     model = MAPProp("MlpPolicy", env, seed=seed, **hp).learn(warmup)
     opt = model.policy.optimizer
     groups = [g for g in opt.param_groups for _ in g["params"]]

@@ -36,13 +36,12 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-import yaml
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import DummyVecEnv
 
+from benchmarks.common import mapprop_kwargs
 from sb3_mapprop import MAPProp
 
-ROOT = Path(__file__).resolve().parent.parent
 NETS = ("actor", "critic")
 
 
@@ -138,9 +137,7 @@ class Snapshots(BaseCallback):
 
 def record(env_id: str, steps: int, seed: int, master_weights: bool, sync: set[int]):
     """Train MAPProp for ``steps`` env steps with the YAML's settings, recording everything."""
-    hp = yaml.safe_load((ROOT / "hyperparams" / "mapprop.yml").read_text())[env_id]
-    for key in ("n_timesteps", "policy", "n_envs", "env_wrapper"):
-        hp.pop(key, None)
+    hp = mapprop_kwargs(env_id)
     if master_weights:
         hp["policy_kwargs"] = dict(optimizer_kwargs=dict(eps=1e-9, master_weights=True))
     envs: list[RecordEnv] = []
@@ -187,7 +184,7 @@ class Replay:
     """The authors' main loop (``main_rl.py``, batch 1), over our recorded trajectory and draws."""
 
     def __init__(self, ref, util, hp: dict[str, Any], init, n_actions: int, n_inputs: int, conventions: str) -> None:
-        self.ref, self.conventions = ref, conventions
+        self.conventions = conventions
         self.gamma, lam = hp["gamma"], hp["gae_lambda"]
         self.decay = lam * self.gamma
         self.queue: list[np.ndarray] = []
@@ -235,7 +232,8 @@ class Replay:
     def _feed(self, draws) -> None:
         """Queue one forward pass's noise in their order: actor layers, action, critic layers, value."""
         if draws is None:  # their extra forward pass on a terminal state: its sample is never used
-            an, au = self.dummy_rng.standard_normal((1, self.n_hidden + 4)), self.dummy_rng.random(1)
+            an = self.dummy_rng.standard_normal((1, self.n_hidden + self.actor.layers[-1].output_size))
+            au = self.dummy_rng.random(1)
             cn = self.dummy_rng.standard_normal((1, self.n_hidden + 1))
         else:
             an, au, cn, _ = draws
