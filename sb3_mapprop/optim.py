@@ -8,8 +8,38 @@ from typing import Any
 
 import numpy as np
 import torch as th
+from numba import njit
 
-from sb3_mapprop import kernel
+
+@njit(cache=True)
+def adam_step(params, grads, exp_avgs, exp_avg_sqs, steps, lrs, beta1, beta2, eps, masters):
+    """torch.optim.Adam's update (no weight decay, amsgrad or maximize) over many arrays in one call;
+    ``steps`` are the per-parameter step counters (1-element views), incremented here.
+
+    ``masters`` are where the steps accumulate: float64 copies of the parameters, rounded into
+    ``params`` after each step (the reference's rates of 1e-8 on weights near 0.3 are below half a
+    float32 ulp, so in place most of those steps would round to nothing), or ``params`` themselves
+    for torch's in-place float32 update. A master whose parameter was changed from outside (a
+    loaded state dict) takes the parameter's value first.
+    """
+    for a in range(len(params)):
+        steps[a][0] += 1.0
+        step = steps[a][0]
+        bias1 = 1.0 - beta1**step
+        bias2_sqrt = np.sqrt(1.0 - beta2**step)
+        p = params[a].ravel()
+        w = masters[a].ravel()
+        g = grads[a].ravel()
+        m = exp_avgs[a].ravel()
+        v = exp_avg_sqs[a].ravel()
+        step_size = lrs[a] / bias1
+        for i in range(p.size):
+            if np.float32(w[i]) != p[i]:
+                w[i] = p[i]
+            m[i] += (g[i] - m[i]) * (1.0 - beta1)
+            v[i] = v[i] * beta2 + (1.0 - beta2) * g[i] * g[i]
+            w[i] -= step_size * m[i] / (np.sqrt(v[i]) / bias2_sqrt + eps)
+            p[i] = w[i]
 
 
 class KernelAdam(th.optim.Adam):
@@ -124,7 +154,7 @@ class KernelAdam(th.optim.Adam):
             return super().step(closure)
         params, grads, exp_avgs, exp_avg_sqs, steps, masters, _, _ = views
         lrs = np.array([g["lr"] for g in self.param_groups for _ in g["params"]], dtype=np.float64)
-        kernel.adam_step(params, grads, exp_avgs, exp_avg_sqs, steps, lrs, beta1, beta2, eps, masters)
+        adam_step(params, grads, exp_avgs, exp_avg_sqs, steps, lrs, beta1, beta2, eps, masters)
         return None
 
     @th.no_grad()

@@ -1,0 +1,61 @@
+"""A fingerprint of MAPProp's learning: episode returns and a hash of the final weights for a few short,
+seeded runs (kernel and torch paths, online and GAE modes, both critic rules).
+
+A refactor that claims to change nothing must print the same lines before and after:
+
+    python -m benchmarks.fingerprint > before.txt   # on the old commit
+    python -m benchmarks.fingerprint | diff before.txt -
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.monitor import Monitor
+
+from benchmarks.common import mapprop_kwargs
+from sb3_mapprop import MAPProp
+
+CASES = [
+    # (label, env, n_envs, steps, extra kwargs)
+    ("cartpole yaml online kernel", "CartPole-v1", 1, 3000, {}),
+    ("cartpole yaml online torch", "CartPole-v1", 1, 600, {"policy_kwargs": {"use_fast_kernel": False}}),
+    ("cartpole online 4 envs n_steps 5 paper rule", "CartPole-v1", 4, 2000, {"n_steps": 5, "critic_rule": "paper"}),
+    ("cartpole gae 4 envs n_steps 8", "CartPole-v1", 4, 2000, {"mode": "gae", "n_steps": 8, "n_epochs": 2, "batch_size": 16}),
+    ("pendulum yaml-free online kernel", "Pendulum-v1", 1, 1000, {"yaml": False}),
+]
+
+
+def weights_hash(model: MAPProp) -> str:
+    digest = hashlib.sha256()
+    for p in model.policy.parameters():
+        digest.update(p.detach().cpu().numpy().tobytes())
+    return digest.hexdigest()[:16]
+
+
+def run(env_id: str, n_envs: int, steps: int, extra: dict) -> tuple[list[float], str]:
+    extra = dict(extra)
+    kwargs = mapprop_kwargs("CartPole-v1") if extra.pop("yaml", True) and env_id == "CartPole-v1" else {}
+    kwargs.update(extra)
+    env = make_vec_env(env_id, n_envs=n_envs, seed=0)
+    model = MAPProp("MlpPolicy", env, seed=0, **kwargs)
+    model.learn(steps)
+    returns = [float(r) for r in np.concatenate([m.get_episode_rewards() for m in env.envs if isinstance(m, Monitor)])]
+    return returns, weights_hash(model)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.parse_args()
+    th.set_num_threads(1)
+    for label, env_id, n_envs, steps, extra in CASES:
+        returns, digest = run(env_id, n_envs, steps, extra)
+        print(f"{label}: {len(returns)} episodes, returns {[round(r, 3) for r in returns[:12]]}, weights {digest}")
+
+
+if __name__ == "__main__":
+    main()
