@@ -1,0 +1,25 @@
+"""Defaults shared by the algorithm, the policy, the regressor and the diagnostics, named once.
+
+They are the authors' reference settings for CartPole (../shared/paper/NOTES.md in the project's
+design notes): hidden layers [64, 32], variances per layer output last, settle step ``0.5 * sigma^2``
+(so the prior term of eq. 9 moves a unit half-way to its mean per step), Adam's eps 1e-9 (the upper
+layers' rates are near 1e-6, where torch's default 1e-8 would dominate the step).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+NET_ARCH: tuple[int, ...] = (64, 32)
+VARIANCES: tuple[float, ...] = (0.03, 0.1, 0.1)
+ACTOR_LR_SCALES: tuple[float, ...] = (1.0, 1e-3, 1e-4)
+CRITIC_LR_SCALES: tuple[float, ...] = (2.0, 2e-3, 2e-4)
+SETTLE_STEP_FRACTION = 0.5
+ADAM_EPS = 1e-9
+# env steps over which train/explained_variance is computed (a one-step rollout has no variance)
+EXPLAINED_VARIANCE_WINDOW = 1000
+
+
+def settle_step_sizes(hidden_variances: Sequence[float]) -> list[float]:
+    """alpha_h of each hidden layer: ``SETTLE_STEP_FRACTION * sigma_l^2``."""
+    return [SETTLE_STEP_FRACTION * float(v) for v in hidden_variances]
