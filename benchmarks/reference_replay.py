@@ -119,7 +119,7 @@ class Snapshots(BaseCallback):
 
     def _state(self, net: str) -> dict[str, Any]:
         network, opt = getattr(self.model.policy, net), self.model.policy.optimizer
-        zw, zb = self.model._trace_views[net]
+        zw, zb = self.model.traces.numpy_views(net)
 
         def adam(p):
             s = opt.state[p]

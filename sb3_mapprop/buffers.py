@@ -11,23 +11,33 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.vec_env import VecNormalize
 
+# what SB3's RolloutBuffer.get flattens, and the hidden values added here
+_ARRAYS = ("observations", "actions", "values", "log_probs", "advantages", "returns")
+_EXTRA = ("actor_hidden", "critic_hidden", "critic_output")
+
 
 class MAPPropRolloutBufferSamples(NamedTuple):
-    observations: th.Tensor
-    actions: th.Tensor
-    old_values: th.Tensor
-    old_log_prob: th.Tensor
-    advantages: th.Tensor
-    returns: th.Tensor
-    actor_hidden: th.Tensor
-    critic_hidden: th.Tensor
-    critic_output: th.Tensor
+    """A minibatch as numpy arrays (the update runs on them; nothing is backpropagated)."""
+
+    observations: np.ndarray
+    actions: np.ndarray
+    old_values: np.ndarray
+    old_log_prob: np.ndarray
+    advantages: np.ndarray
+    returns: np.ndarray
+    actor_hidden: np.ndarray
+    critic_hidden: np.ndarray
+    critic_output: np.ndarray
 
 
 class MAPPropRolloutBuffer(RolloutBuffer):
     """
     SB3's rollout buffer plus, per step and env, the settling's starting point: the actor's and the
     critic's hidden values (all hidden layers concatenated) and the critic's sampled output.
+
+    The per-step algorithm runs a rollout of one step, so the buffer is reused, not reallocated, on
+    ``reset`` (every entry is written before it is read), and returns and advantages are computed in
+    numpy from numpy last values.
 
     :param buffer_size: steps per env
     :param observation_space: Observation space
@@ -54,13 +64,20 @@ class MAPPropRolloutBuffer(RolloutBuffer):
     ) -> None:
         self.actor_hidden_dim = actor_hidden_dim
         self.critic_hidden_dim = critic_hidden_dim
+        self._allocated = False
         super().__init__(buffer_size, observation_space, action_space, device, gae_lambda, gamma, n_envs)
 
     def reset(self) -> None:
+        if self._allocated and not self.generator_ready:
+            # every entry is overwritten by add_sample / compute_returns_and_advantage before it is read
+            self.pos = 0
+            self.full = False
+            return
         self.actor_hidden = np.zeros((self.buffer_size, self.n_envs, self.actor_hidden_dim), dtype=np.float32)
         self.critic_hidden = np.zeros((self.buffer_size, self.n_envs, self.critic_hidden_dim), dtype=np.float32)
         self.critic_output = np.zeros((self.buffer_size, self.n_envs), dtype=np.float32)
         super().reset()
+        self._allocated = True
 
     def add_sample(
         self,
@@ -90,14 +107,50 @@ class MAPPropRolloutBuffer(RolloutBuffer):
         if self.pos == self.buffer_size:
             self.full = True
 
+    def compute_returns_and_advantage(self, last_values: th.Tensor | np.ndarray, dones: np.ndarray) -> None:
+        """SB3's GAE (same arithmetic, same order), from numpy ``last_values`` without a torch round trip.
+
+        :param last_values: the critic's values of the observations after the last step, ``(n_envs,)``
+        :param dones: whether each env's last step ended its episode
+        """
+        if isinstance(last_values, th.Tensor):
+            last_values = last_values.clone().cpu().numpy()
+        last_values = np.asarray(last_values, dtype=np.float32).reshape(-1)
+        last_gae_lam: np.ndarray | float = 0.0
+        for step in reversed(range(self.buffer_size)):
+            if step == self.buffer_size - 1:
+                next_non_terminal = 1.0 - dones.astype(np.float32)
+                next_values = last_values
+            else:
+                next_non_terminal = 1.0 - self.episode_starts[step + 1]
+                next_values = self.values[step + 1]
+            delta = self.rewards[step] + self.gamma * next_values * next_non_terminal - self.values[step]
+            last_gae_lam = delta + self.gamma * self.gae_lambda * next_non_terminal * last_gae_lam
+            self.advantages[step] = last_gae_lam
+        np.add(self.advantages, self.values, out=self.returns)
+
     def get(self, batch_size: int | None = None) -> Generator[MAPPropRolloutBufferSamples, None, None]:  # type: ignore[override]
-        assert self.full, ""
+        """Minibatches of the whole rollout in a random order (SB3's order), as numpy arrays."""
+        assert self.full, "the rollout is not complete"
+        indices = np.random.permutation(self.buffer_size * self.n_envs)
         if not self.generator_ready:
-            for name in ("actor_hidden", "critic_hidden", "critic_output"):
+            for name in (*_ARRAYS, *_EXTRA):
                 self.__dict__[name] = self.swap_and_flatten(self.__dict__[name])
-        yield from super().get(batch_size)  # type: ignore[misc]
+            self.generator_ready = True
+        if batch_size is None:
+            batch_size = self.buffer_size * self.n_envs
+        for start in range(0, self.buffer_size * self.n_envs, batch_size):
+            yield self._get_samples(indices[start : start + batch_size])
 
     def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> MAPPropRolloutBufferSamples:  # type: ignore[override]
-        base = super()._get_samples(batch_inds, env)
-        extra = (self.actor_hidden[batch_inds], self.critic_hidden[batch_inds], self.critic_output[batch_inds].flatten())
-        return MAPPropRolloutBufferSamples(*base, *map(self.to_torch, extra))
+        return MAPPropRolloutBufferSamples(
+            self.observations[batch_inds],
+            self.actions[batch_inds],
+            self.values[batch_inds].flatten(),
+            self.log_probs[batch_inds].flatten(),
+            self.advantages[batch_inds].flatten(),
+            self.returns[batch_inds].flatten(),
+            self.actor_hidden[batch_inds],
+            self.critic_hidden[batch_inds],
+            self.critic_output[batch_inds].flatten(),
+        )

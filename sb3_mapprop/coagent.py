@@ -20,6 +20,7 @@ eq. 9 seen by the layer below.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -53,10 +54,18 @@ class OutputHead:
     :param n_potentials: width of the output layer's potential
     """
 
+    #: uniform draws per sample that :meth:`sample` consumes
+    n_uniform = 0
+
     def __init__(self, n_potentials: int) -> None:
         self.n_potentials = n_potentials
 
-    def sample(self, potential: torch.Tensor) -> torch.Tensor:
+    def sample(self, potential: torch.Tensor, normal: torch.Tensor | None = None, uniform: torch.Tensor | None = None) -> torch.Tensor:
+        """
+        Draw an output. Without ``normal``/``uniform`` torch's generator draws; given them (standard
+        normal draws shaped like the potential, uniform draws shaped ``(batch, n_draws)``), the draw is
+        a function of them, so two implementations fed the same noise agree.
+        """
         raise NotImplementedError
 
     def mode(self, potential: torch.Tensor) -> torch.Tensor:
@@ -82,12 +91,18 @@ class CategoricalHead(OutputHead):
     def __init__(self, n_actions: int, temperature: float) -> None:
         super().__init__(n_actions)
         self.temperature = temperature
+        self.n_uniform = 1
 
     def probs(self, potential: torch.Tensor) -> torch.Tensor:
         return torch.softmax(potential / self.temperature, dim=-1)
 
-    def sample(self, potential: torch.Tensor) -> torch.Tensor:
-        return torch.multinomial(self.probs(potential), 1).squeeze(-1)
+    def sample(self, potential: torch.Tensor, normal: torch.Tensor | None = None, uniform: torch.Tensor | None = None) -> torch.Tensor:
+        probs = self.probs(potential)
+        if uniform is None:
+            return torch.multinomial(probs, 1).squeeze(-1)
+        # inverse CDF: the first action whose cumulative probability exceeds the uniform draw
+        below = (probs.cumsum(-1) <= uniform.reshape(-1, 1)).sum(-1)
+        return below.clamp(max=self.n_potentials - 1)
 
     def mode(self, potential: torch.Tensor) -> torch.Tensor:
         return potential.argmax(dim=-1)
@@ -113,12 +128,15 @@ class MultiCategoricalHead(OutputHead):
         super().__init__(int(sum(nvec)))
         self.nvec = [int(n) for n in nvec]
         self.heads = [CategoricalHead(n, temperature) for n in self.nvec]
+        self.n_uniform = len(self.nvec)
 
     def _split(self, potential: torch.Tensor) -> tuple[torch.Tensor, ...]:
         return torch.split(potential, self.nvec, dim=-1)
 
-    def sample(self, potential: torch.Tensor) -> torch.Tensor:
-        return torch.stack([h.sample(p) for h, p in zip(self.heads, self._split(potential))], dim=-1)
+    def sample(self, potential: torch.Tensor, normal: torch.Tensor | None = None, uniform: torch.Tensor | None = None) -> torch.Tensor:
+        parts = self._split(potential)
+        draws = [None] * len(self.heads) if uniform is None else list(uniform.T)
+        return torch.stack([h.sample(p, uniform=u) for h, p, u in zip(self.heads, parts, draws, strict=True)], dim=-1)
 
     def mode(self, potential: torch.Tensor) -> torch.Tensor:
         return torch.stack([p.argmax(dim=-1) for p in self._split(potential)], dim=-1)
@@ -143,9 +161,13 @@ class BernoulliHead(OutputHead):
     def __init__(self, n: int, temperature: float) -> None:
         super().__init__(n)
         self.temperature = temperature
+        self.n_uniform = n
 
-    def sample(self, potential: torch.Tensor) -> torch.Tensor:
-        return torch.bernoulli(torch.sigmoid(potential / self.temperature))
+    def sample(self, potential: torch.Tensor, normal: torch.Tensor | None = None, uniform: torch.Tensor | None = None) -> torch.Tensor:
+        probs = torch.sigmoid(potential / self.temperature)
+        if uniform is None:
+            return torch.bernoulli(probs)
+        return (uniform.reshape(probs.shape) < probs).to(potential.dtype)
 
     def mode(self, potential: torch.Tensor) -> torch.Tensor:
         return (potential > 0).to(potential.dtype)
@@ -170,8 +192,9 @@ class GaussianHead(OutputHead):
         super().__init__(dim)
         self.variance = variance
 
-    def sample(self, potential: torch.Tensor) -> torch.Tensor:
-        return potential + math.sqrt(self.variance) * torch.randn_like(potential)
+    def sample(self, potential: torch.Tensor, normal: torch.Tensor | None = None, uniform: torch.Tensor | None = None) -> torch.Tensor:
+        noise = torch.randn_like(potential) if normal is None else normal.reshape(potential.shape)
+        return potential + math.sqrt(self.variance) * noise
 
     def mode(self, potential: torch.Tensor) -> torch.Tensor:
         return potential
@@ -252,23 +275,41 @@ class CoagentNetwork(nn.Module):
         """``H^{l-1} W^l + b^l`` for the 0-based ``layer`` = l - 1."""
         return torch.addmm(self.biases[layer], inputs, self.weights[layer])
 
-    def sample(self, obs: torch.Tensor, deterministic: bool = False) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor]:
+    def sample(
+        self,
+        obs: torch.Tensor,
+        deterministic: bool = False,
+        normal: torch.Tensor | None = None,
+        uniform: torch.Tensor | None = None,
+    ) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor]:
         """
         Feed-forward sampling, layer by layer (Algorithm 2, line 10).
 
         :param obs: ``H^0``, shape ``(batch, input_dim)``
         :param deterministic: propagate the means and take the output's mode instead of sampling
+        :param normal: standard normal draws ``(batch, sum(hidden_sizes) + n_potentials)``: the hidden
+            layers' noise in order, then the output's; None draws from torch's generator
+        :param uniform: uniform draws ``(batch, head.n_uniform)`` for a discrete head
         :return: hidden samples, the output sample, and the output potential
         """
         hiddens = []
         h = obs
+        start = 0
         for layer, variance in enumerate(self.hidden_variances):
             mean, _ = activation(self.activation_fn, self.potential(layer, h))
-            h = mean if deterministic else mean + math.sqrt(variance) * torch.randn_like(mean)
+            if deterministic:
+                h = mean
+            else:
+                width = mean.shape[-1]
+                noise = torch.randn_like(mean) if normal is None else normal[:, start : start + width]
+                h = mean + math.sqrt(variance) * noise
+                start += width
             hiddens.append(h)
         potential = self.potential(self.n_layers - 1, h)
-        output = self.head.mode(potential) if deterministic else self.head.sample(potential)
-        return hiddens, output, potential
+        if deterministic:
+            return hiddens, self.head.mode(potential), potential
+        out_noise = None if normal is None else normal[:, start : start + potential.shape[-1]]
+        return hiddens, self.head.sample(potential, normal=out_noise, uniform=uniform), potential
 
     def unit_signals(
         self, obs: torch.Tensor, hiddens: Sequence[torch.Tensor], output: torch.Tensor
@@ -311,6 +352,7 @@ class CoagentNetwork(nn.Module):
         n_steps: int,
         step_sizes: Sequence[float],
         noise_std: float = 0.0,
+        noise: torch.Tensor | None = None,
     ) -> Settled:
         """
         MAP gradient ascent on the hidden values with the output clamped (eq. 7-9).
@@ -325,13 +367,18 @@ class CoagentNetwork(nn.Module):
         :param n_steps: N, number of steps
         :param step_sizes: alpha_h of each hidden layer
         :param noise_std: standard deviation of Gaussian noise added at each step (stochastic ascent)
+        :param noise: the noise itself, ``(n_steps, batch, sum(hidden_sizes))`` (already scaled), instead
+            of drawing ``noise_std`` * torch's normal draws
         """
         hiddens = list(hiddens)
         signals, means, out_potential = self.unit_signals(obs, hiddens, output)
-        for _ in range(n_steps):
+        bounds = [0, *itertools.accumulate(self.hidden_sizes)]
+        for step in range(n_steps):
             grads = self.hidden_gradient(hiddens, signals, means)
-            hiddens = [h + alpha * g for h, alpha, g in zip(hiddens, step_sizes, grads)]
-            if noise_std > 0:
+            hiddens = [h + alpha * g for h, alpha, g in zip(hiddens, step_sizes, grads, strict=True)]
+            if noise is not None:
+                hiddens = [h + noise[step, :, a:b] for h, a, b in zip(hiddens, bounds[:-1], bounds[1:], strict=True)]
+            elif noise_std > 0:
                 hiddens = [h + noise_std * torch.randn_like(h) for h in hiddens]
             signals, means, out_potential = self.unit_signals(obs, hiddens, output)
         grads = self.hidden_gradient(hiddens, signals, means)

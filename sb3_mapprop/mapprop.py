@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from typing import Any, ClassVar, TypeVar
+from collections.abc import Iterator, Sequence
+from typing import Any, ClassVar, NamedTuple, TypeVar
 
 import numpy as np
 import torch as th
@@ -13,25 +13,40 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
-from stable_baselines3.common.utils import explained_variance
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_mapprop import kernel
+from sb3_mapprop import defaults
+from sb3_mapprop.backends import NETWORKS, PolicySample
 from sb3_mapprop.buffers import MAPPropRolloutBuffer
-from sb3_mapprop.coagent import (
-    CoagentNetwork,
-    Settled,
-    critic_coefficients,
-    critic_weight_gradients,
-    per_sample_weight_gradients,
-    weight_gradients,
-)
-from sb3_mapprop.policies import SUPPORTED_ACTION_SPACES, MAPPropPolicy, PolicySample, check_positive_list
+from sb3_mapprop.coagent import critic_coefficients
+from sb3_mapprop.policies import SUPPORTED_ACTION_SPACES, MAPPropPolicy
+from sb3_mapprop.traces import EligibilityTraces
+from sb3_mapprop.utils import WindowedExplainedVariance, check_integer, check_positive_list, check_real
 
 SelfMAPProp = TypeVar("SelfMAPProp", bound="MAPProp")
 
 MODES = ("online", "gae")
 CRITIC_RULES = ("paper", "reference")
+
+
+class UpdateBatch(NamedTuple):
+    """
+    What one optimizer step learns from (numpy arrays, one row per sample).
+
+    :param actor_signal: the actor's reinforcement: TD error (online) or advantage (gae)
+    :param critic_signal: the critic's: TD error (online) or target error ``A* - A_bar`` (gae)
+    :param decay: per env, the traces' decay (online); None for a batch update without traces
+    """
+
+    observations: np.ndarray
+    actions: np.ndarray
+    actor_hidden: np.ndarray
+    critic_hidden: np.ndarray
+    critic_output: np.ndarray
+    values: np.ndarray
+    actor_signal: np.ndarray
+    critic_signal: np.ndarray
+    decay: np.ndarray | None
 
 
 class NonFiniteUpdateError(FloatingPointError):
@@ -110,11 +125,11 @@ class MAPProp(OnPolicyAlgorithm):
         actor_settle_lr: Sequence[float] | None = None,
         critic_settle_lr: Sequence[float] | None = None,
         settle_noise: float = 0.0,
-        actor_variances: Sequence[float] = (0.03, 0.1, 0.1),
-        critic_variances: Sequence[float] = (0.03, 0.1, 0.1),
+        actor_variances: Sequence[float] = defaults.VARIANCES,
+        critic_variances: Sequence[float] = defaults.VARIANCES,
         temperature: float = 2.0,
-        actor_lr_scales: Sequence[float] = (1.0, 1e-3, 1e-4),
-        critic_lr_scales: Sequence[float] = (2.0, 2e-3, 2e-4),
+        actor_lr_scales: Sequence[float] = defaults.ACTOR_LR_SCALES,
+        critic_lr_scales: Sequence[float] = defaults.CRITIC_LR_SCALES,
         actor_lr_scales_end: Sequence[float] | None = None,
         critic_lr_scales_end: Sequence[float] | None = None,
         lr_anneal_steps: int = 0,
@@ -130,33 +145,11 @@ class MAPProp(OnPolicyAlgorithm):
         device: th.device | str = "cpu",
         _init_setup_model: bool = True,
     ) -> None:
-        if not callable(learning_rate) and not (np.isfinite(learning_rate) and learning_rate >= 0):
-            raise ValueError(f"learning_rate must be a schedule or a float >= 0, got {learning_rate}")
-        if mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-        if critic_rule not in CRITIC_RULES:
-            raise ValueError(f"critic_rule must be one of {CRITIC_RULES}, got {critic_rule!r}")
-        if isinstance(n_settle_steps, bool) or int(n_settle_steps) != n_settle_steps or n_settle_steps < 0:
-            raise ValueError(f"n_settle_steps must be an integer >= 0, got {n_settle_steps}")
-        if int(n_steps) != n_steps or n_steps < 1:
-            raise ValueError(f"n_steps must be an integer >= 1, got {n_steps}")
-        if not 0.0 <= gamma <= 1.0:
-            raise ValueError(f"gamma must be in [0, 1], got {gamma}")
-        if not 0.0 <= gae_lambda <= 1.0:
-            raise ValueError(f"gae_lambda must be in [0, 1], got {gae_lambda}")
-        if not (np.isfinite(settle_noise) and settle_noise >= 0):
-            raise ValueError(f"settle_noise must be >= 0, got {settle_noise}")
-        if int(n_epochs) != n_epochs or n_epochs < 1:
-            raise ValueError(f"n_epochs must be an integer >= 1, got {n_epochs}")
-        if batch_size is not None and (int(batch_size) != batch_size or batch_size < 1):
-            raise ValueError(f"batch_size must be None or an integer >= 1, got {batch_size}")
-        if int(lr_anneal_steps) != lr_anneal_steps or lr_anneal_steps < 0:
-            raise ValueError(f"lr_anneal_steps must be an integer >= 0, got {lr_anneal_steps}")
         super().__init__(
             policy,
             env,
             learning_rate=learning_rate,
-            n_steps=int(n_steps),
+            n_steps=n_steps,
             gamma=gamma,
             gae_lambda=gae_lambda,
             ent_coef=0.0,
@@ -174,10 +167,10 @@ class MAPProp(OnPolicyAlgorithm):
             supported_action_spaces=SUPPORTED_ACTION_SPACES,
         )
         self.mode = mode
-        self.n_settle_steps = int(n_settle_steps)
+        self.n_settle_steps = n_settle_steps
         self.actor_settle_lr = actor_settle_lr
         self.critic_settle_lr = critic_settle_lr
-        self.settle_noise = float(settle_noise)
+        self.settle_noise = settle_noise
         self.actor_variances = list(actor_variances)
         self.critic_variances = list(critic_variances)
         self.temperature = temperature
@@ -185,16 +178,17 @@ class MAPProp(OnPolicyAlgorithm):
         self.critic_lr_scales = list(critic_lr_scales)
         self.actor_lr_scales_end = None if actor_lr_scales_end is None else list(actor_lr_scales_end)
         self.critic_lr_scales_end = None if critic_lr_scales_end is None else list(critic_lr_scales_end)
-        self.lr_anneal_steps = int(lr_anneal_steps)
+        self.lr_anneal_steps = lr_anneal_steps
         self.critic_rule = critic_rule
         self.normalize_advantage = normalize_advantage
-        self.n_epochs = int(n_epochs)
+        self.n_epochs = n_epochs
         self.batch_size = batch_size
         if _init_setup_model:
             self._setup_model()
 
     # ------------------------------------------------------------------ setup
     def _setup_model(self) -> None:
+        self._validate_hyperparameters()
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
         kwargs = dict(self.policy_kwargs)
@@ -206,8 +200,7 @@ class MAPProp(OnPolicyAlgorithm):
         )
         self.policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **kwargs)  # type: ignore[assignment]
         self.policy = self.policy.to(self.device)
-        actor, critic = self.policy.actor, self.policy.critic
-        self._validate_layer_lists(actor, critic)
+        self._validate_layer_lists()
         self.rollout_buffer = MAPPropRolloutBuffer(
             self.n_steps,
             self.observation_space,  # type: ignore[arg-type]
@@ -217,19 +210,28 @@ class MAPProp(OnPolicyAlgorithm):
             # Online mode needs one-step TD errors; lambda lives in the traces instead.
             gae_lambda=0.0 if self.mode == "online" else self.gae_lambda,
             n_envs=self.n_envs,
-            actor_hidden_dim=sum(actor.hidden_sizes),
-            critic_hidden_dim=sum(critic.hidden_sizes),
+            actor_hidden_dim=sum(self.policy.actor.hidden_sizes),
+            critic_hidden_dim=sum(self.policy.critic.hidden_sizes),
         )
-        for p in self.policy.parameters():
-            p.grad = th.zeros_like(p)
-        params = self._ordered_params()
-        on_cpu = all(p.device.type == "cpu" and p.dtype == th.float32 for p in params)
-        # numpy views of the gradients: the kernel writes the local updates straight into them
-        self._grads_np = [p.grad.numpy() for p in params] if on_cpu else None  # type: ignore[union-attr]
-        self._flat_grads = tuple(g.reshape(-1) for g in self._grads_np) if on_cpu else None
-        self._reset_traces()
+        self.traces = EligibilityTraces({name: getattr(self.policy, name) for name in NETWORKS}, self.n_envs)
         self._pending: tuple[np.ndarray, PolicySample] | None = None
-        self._ev_window: np.ndarray | None = None
+        self._explained_variance = WindowedExplainedVariance(max(defaults.EXPLAINED_VARIANCE_WINDOW, self.n_steps * self.n_envs))
+
+    def _validate_hyperparameters(self) -> None:
+        """Check (and normalise the types of) every scalar hyperparameter; an error names the parameter,
+        the value and what is allowed. The per-layer lists are checked once the networks' depth is known."""
+        if not callable(self.learning_rate):
+            self.learning_rate = check_real("learning_rate", self.learning_rate, low=0.0)
+        for name, allowed in (("mode", MODES), ("critic_rule", CRITIC_RULES)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        for name, minimum in (("n_steps", 1), ("n_settle_steps", 0), ("n_epochs", 1), ("lr_anneal_steps", 0)):
+            setattr(self, name, check_integer(name, getattr(self, name), minimum))
+        if self.batch_size is not None:
+            self.batch_size = check_integer("batch_size", self.batch_size, 1)
+        self.gamma = check_real("gamma", self.gamma, 0.0, 1.0)
+        self.gae_lambda = check_real("gae_lambda", self.gae_lambda, 0.0, 1.0)
+        self.settle_noise = check_real("settle_noise", self.settle_noise, low=0.0)
 
     def set_random_seed(self, seed: int | None = None) -> None:
         """SB3's seeding (torch, numpy, random, action space, env), plus the policy's own sampler.
@@ -240,9 +242,9 @@ class MAPProp(OnPolicyAlgorithm):
         if seed is not None and getattr(self, "policy", None) is not None:
             self.policy.reseed(seed)
 
-    def _validate_layer_lists(self, actor: CoagentNetwork, critic: CoagentNetwork) -> None:
-        for name, net in (("actor", actor), ("critic", critic)):
-            n = net.n_layers
+    def _validate_layer_lists(self) -> None:
+        for name in NETWORKS:
+            n = getattr(self.policy, name).n_layers
             check_positive_list(f"{name}_lr_scales", getattr(self, f"{name}_lr_scales"), n)
             end = getattr(self, f"{name}_lr_scales_end")
             if end is not None:
@@ -251,30 +253,12 @@ class MAPProp(OnPolicyAlgorithm):
             if settle_lr is not None:
                 check_positive_list(f"{name}_settle_lr", settle_lr, n - 1)
 
-    def _ordered_params(self) -> list[th.Tensor]:
-        return [p for group in self.policy.optimizer.param_groups for p in group["params"]]
-
-    def _reset_traces(self) -> None:
-        """Zero eligibility traces, per env, for every layer of both networks (Algorithm 2, line 7)."""
-        self._traces = {
-            name: (
-                [th.zeros((self.n_envs, *w.shape), device=self.device) for w in net.weights],
-                [th.zeros((self.n_envs, *b.shape), device=self.device) for b in net.biases],
-            )
-            for name, net in (("actor", self.policy.actor), ("critic", self.policy.critic))
-        }
-        cpu = th.device(self.device).type == "cpu"
-        self._trace_views = {
-            name: (tuple(z.numpy() for z in zw), tuple(z.numpy() for z in zb)) for name, (zw, zb) in self._traces.items()
-        } if cpu else None  # fmt: skip
-
     def settle_step_sizes(self, network: str) -> list[float]:
         """alpha_h of each hidden layer of ``"actor"`` or ``"critic"``: given, or 0.5 * its variance."""
         given = getattr(self, f"{network}_settle_lr")
         if given is not None:
             return [float(a) for a in given]
-        net: CoagentNetwork = getattr(self.policy, network)
-        return [0.5 * v for v in net.hidden_variances]
+        return defaults.settle_step_sizes(getattr(self.policy, network).hidden_variances)
 
     def layer_learning_rates(self, network: str) -> list[float]:
         """Current rate of each layer: ``learning_rate(progress) * scale``, the scale annealed linearly."""
@@ -282,16 +266,16 @@ class MAPProp(OnPolicyAlgorithm):
         start = getattr(self, f"{network}_lr_scales")
         end = getattr(self, f"{network}_lr_scales_end") or start
         frac = min(1.0, self.num_timesteps / self.lr_anneal_steps) if self.lr_anneal_steps > 0 else 1.0
-        return [base * (s + (e - s) * frac) for s, e in zip(start, end)]
+        return [base * (s + (e - s) * frac) for s, e in zip(start, end, strict=True)]
 
     def _update_learning_rate(self, optimizers: Any = None) -> None:
-        rates = {name: self.layer_learning_rates(name) for name in ("actor", "critic")}
+        rates = {name: self.layer_learning_rates(name) for name in NETWORKS}
         for group in self.policy.optimizer.param_groups:
             group["lr"] = rates[group["network"]][group["layer"]]
         self.logger.record("train/learning_rate", self.lr_schedule(self._current_progress_remaining))
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_traces", "_trace_views", "_pending", "_grads_np", "_flat_grads", "_ev_window"]
+        return [*super()._excluded_save_params(), "_pending", "_explained_variance"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer"], []
@@ -349,210 +333,90 @@ class MAPProp(OnPolicyAlgorithm):
         # the next rollout's first step, taken with the weights the action was chosen under.
         next_sample = self.policy.sample(new_obs)  # type: ignore[arg-type]
         self._pending = (new_obs, next_sample) if self.mode == "online" else None  # type: ignore[assignment]
-        rollout_buffer.compute_returns_and_advantage(last_values=th.as_tensor(next_sample.values), dones=dones)
+        rollout_buffer.compute_returns_and_advantage(last_values=next_sample.values, dones=dones)
         callback.update_locals(locals())
         callback.on_rollout_end()
         return True
 
     # ------------------------------------------------------------------- train
+    def _update_batches(self) -> Iterator[UpdateBatch]:
+        """
+        What each optimizer step learns from. Online (Algorithm 2): the stored steps in time order,
+        each with its one-step TD errors and the traces' decay (0 where an episode starts). GAE:
+        ``n_epochs`` passes of minibatches with their advantages and the critic's target error.
+        """
+        buf = self.rollout_buffer
+        if self.mode == "online":
+            decay_rate = self.gamma * self.gae_lambda
+            for t in range(buf.buffer_size):
+                delta = buf.advantages[t]  # one-step TD errors (the buffer's lambda is 0)
+                decay = (decay_rate * (1.0 - buf.episode_starts[t])).astype(np.float32)
+                yield UpdateBatch(buf.observations[t], buf.actions[t], buf.actor_hidden[t], buf.critic_hidden[t],
+                                  buf.critic_output[t], buf.values[t], delta, delta, decay)  # fmt: skip
+            return
+        for _ in range(self.n_epochs):
+            for data in buf.get(self.batch_size):
+                advantages = data.advantages
+                if self.normalize_advantage and len(advantages) > 1:
+                    advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+                # eq. 16/17 with the lambda-return as the critic's target A*
+                yield UpdateBatch(data.observations, data.actions, data.actor_hidden, data.critic_hidden, data.critic_output,
+                                  data.old_values, advantages, data.returns - data.old_values, None)  # fmt: skip
+
     def train(self) -> None:
-        """Settle and apply the local updates; no autograd anywhere (gradients are disabled)."""
+        """One update per batch of :meth:`_update_batches`: settle actor and critic with their outputs
+        clamped, write every layer's local gradient (through the traces online), check, step.
+        No autograd anywhere (gradients are disabled)."""
         self.policy.set_training_mode(True)
         self._update_learning_rate()
-        with th.no_grad():
-            stats = self._train_online() if self.mode == "online" else self._train_gae()
-        self._n_updates += stats.pop("n_updates")
-        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        self.logger.record("train/explained_variance", self._explained_variance())
-        for key, value in stats.items():
-            self.logger.record(f"train/{key}", value)
-
-    def _explained_variance(self, window: int = 1000) -> float:
-        """Explained variance of the critic's values over the last ``window`` stored steps (a rollout
-        of a single step has no variance to explain); recomputed once a tenth of the window is new."""
-        buf = self.rollout_buffer
-        n = buf.values.size
-        size = max(window, n)
-        if self._ev_window is None or self._ev_window.shape[1] != size:
-            self._ev_window, self._ev_filled, self._ev_pos, self._ev_fresh = np.zeros((2, size), dtype=np.float32), 0, 0, size
-            self._ev_value = float("nan")
-        if n == 1:  # the per-step default: skip the fancy indexing
-            self._ev_window[0, self._ev_pos] = buf.values.flat[0]
-            self._ev_window[1, self._ev_pos] = buf.returns.flat[0]
-        else:
-            idx = (self._ev_pos + np.arange(n)) % size
-            self._ev_window[0, idx] = buf.values.reshape(-1)
-            self._ev_window[1, idx] = buf.returns.reshape(-1)
-        self._ev_pos = (self._ev_pos + n) % size
-        self._ev_filled = min(size, self._ev_filled + n)
-        self._ev_fresh += n
-        if self._ev_fresh >= size // 10:
-            values, returns = self._ev_window[:, : self._ev_filled]
-            self._ev_value = float(explained_variance(values, returns))
-            self._ev_fresh = 0
-        return self._ev_value
-
-    def _apply_update(self, norms_out: dict[str, float]) -> None:
-        """Validate the gradients the local rules wrote, then take one optimizer step."""
-        if self._flat_grads is not None:
-            squares = kernel.squared_norms(self._flat_grads)
-        else:
-            squares = th.stack(th._foreach_norm([p.grad for p in self._ordered_params()])).cpu().double().numpy() ** 2  # type: ignore[misc]
-        if not np.isfinite(squares).all():
-            self._refuse(squares)
-        self.policy.optimizer.step()
+        backend, optimizer = self.policy.backend, self.policy.optimizer
         n_actor = 2 * self.policy.actor.n_layers
-        norms_out["actor_update_norm"] += float(np.sqrt(squares[:n_actor].sum()))
-        norms_out["critic_update_norm"] += float(np.sqrt(squares[n_actor:].sum()))
+        sums = dict.fromkeys(("actor_update_norm", "critic_update_norm", "settle_residual_actor", "settle_residual_critic"), 0.0)
+        advantages, n_updates = 0.0, 0
+        with th.no_grad():
+            for batch in self._update_batches():
+                x = backend.features(batch.observations)
+                actor = backend.settle("actor", x, batch.actor_hidden, batch.actions, self.n_settle_steps,
+                                       self.settle_step_sizes("actor"), self.settle_noise)  # fmt: skip
+                critic = backend.settle("critic", x, batch.critic_hidden, batch.critic_output, self.n_settle_steps,
+                                        self.settle_step_sizes("critic"), self.settle_noise)  # fmt: skip
+                critic_coef = critic_coefficients(self.critic_rule, batch.critic_output, batch.values, critic.output_mean)
+                traces = None if batch.decay is None else self.traces
+                backend.write_gradients("actor", x, actor, np.ones_like(batch.actor_signal), batch.actor_signal, traces, batch.decay)
+                backend.write_gradients("critic", x, critic, np.asarray(critic_coef, dtype=np.float32), batch.critic_signal,
+                                        traces, batch.decay)  # fmt: skip
+                squares = backend.squared_norms()
+                if not np.isfinite(squares).all():
+                    self._refuse(squares)
+                optimizer.step()
+                sums["actor_update_norm"] += float(np.sqrt(squares[:n_actor].sum()))
+                sums["critic_update_norm"] += float(np.sqrt(squares[n_actor:].sum()))
+                sums["settle_residual_actor"] += actor.residual
+                sums["settle_residual_critic"] += critic.residual
+                advantages += float(np.mean(batch.actor_signal))
+                n_updates += 1
+        self._n_updates += n_updates
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        buf = self.rollout_buffer
+        self.logger.record("train/explained_variance", self._explained_variance.update(buf.values, buf.returns))
+        self.logger.record("train/mean_advantage", advantages / n_updates)
+        for key, value in sums.items():
+            self.logger.record(f"train/{key}", value / n_updates)
 
     def _refuse(self, squares: np.ndarray) -> None:
+        """Refuse a step whose gradients are not finite: nothing is applied, the traces are cleared."""
         bad = int(np.flatnonzero(~np.isfinite(squares))[0])
         group = self.policy.optimizer.param_groups[bad // 2]
         network, layer = group["network"], group["layer"] + 1
-        for p in self._ordered_params():
-            p.grad.zero_()  # type: ignore[union-attr]
-        self._reset_traces()
+        for p in self.policy.parameters():
+            if p.grad is not None:
+                p.grad.zero_()
+        self.traces.reset()
         raise NonFiniteUpdateError(
             f"refused a non-finite update of the {network}'s layer {layer} (weights and optimizer state unchanged); "
             f"lower learning_rate or {network}_lr_scales[{layer - 1}], or the settle step sizes "
             f"({network}_settle_lr, default 0.5 * variance), or raise {network}_variances"
         )
-
-    def _settle_numpy(self, k: kernel.KernelNetwork, network: str, x: np.ndarray, h: np.ndarray, out: np.ndarray):
-        return k.settle(x, h, out, self.n_settle_steps, self.settle_step_sizes(network), self.settle_noise, self.policy._rng)
-
-    def _train_online(self) -> dict[str, float]:
-        buf = self.rollout_buffer
-        kernels = self.policy.kernels()
-        decay_rate = self.gamma * self.gae_lambda
-        stats = {"actor_update_norm": 0.0, "critic_update_norm": 0.0}
-        residual_a = residual_c = 0.0
-        for t in range(buf.buffer_size):
-            decay = (decay_rate * (1.0 - buf.episode_starts[t])).astype(np.float32)
-            delta = buf.advantages[t].astype(np.float32)  # one-step TD errors (the buffer's lambda is 0)
-            if kernels is not None:
-                residual_a_t, residual_c_t = self._online_step_kernel(kernels, t, decay, delta)
-            else:
-                residual_a_t, residual_c_t = self._online_step_torch(t, decay, delta)
-            residual_a += residual_a_t
-            residual_c += residual_c_t
-            self._apply_update(stats)
-        n = buf.buffer_size
-        return {
-            "actor_update_norm": stats["actor_update_norm"] / n,
-            "critic_update_norm": stats["critic_update_norm"] / n,
-            "mean_advantage": float(buf.advantages.mean()),
-            "settle_residual_actor": residual_a / n,
-            "settle_residual_critic": residual_c / n,
-            "n_updates": n,
-        }
-
-    def _online_step_kernel(self, kernels, t: int, decay: np.ndarray, delta: np.ndarray) -> tuple[float, float]:
-        buf = self.rollout_buffer
-        actor_k, critic_k = kernels
-        x = self.policy.features_numpy(buf.observations[t])
-        actions = buf.actions[t]
-        h_a = buf.actor_hidden[t].copy()
-        _, sig_a, res_a = self._settle_numpy(actor_k, "actor", x, h_a, actions)
-        h_c = buf.critic_hidden[t].copy()
-        critic_out = buf.critic_output[t]
-        pot_c, sig_c, res_c = self._settle_numpy(critic_k, "critic", x, h_c, critic_out)
-        coef_c = critic_coefficients(self.critic_rule, critic_out, buf.values[t], pot_c[:, -1]).astype(np.float32)
-        ones = np.ones_like(delta)
-        n_actor = 2 * len(actor_k.Ws)
-        grads = self._grads_np
-        for k, name, h, sig, coef, offset in (
-            (actor_k, "actor", h_a, sig_a, ones, 0),
-            (critic_k, "critic", h_c, sig_c, coef_c, n_actor),
-        ):
-            zw, zb = self._trace_views[name]  # type: ignore[index]
-            n_layers = len(k.Ws)
-            kernel.trace_step(
-                x, h, k.offs, k.uoffs, sig, coef, decay, delta, zw, zb,
-                tuple(grads[offset + 2 * l] for l in range(n_layers)),
-                tuple(grads[offset + 2 * l + 1] for l in range(n_layers)),
-            )  # fmt: skip
-        return float(res_a.mean()), float(res_c.mean())
-
-    def _online_step_torch(self, t: int, decay: np.ndarray, delta: np.ndarray) -> tuple[float, float]:
-        buf = self.rollout_buffer
-        x = self.policy.features(self.policy.obs_to_tensor(buf.observations[t])[0])
-        decay_t = th.as_tensor(decay, device=self.device)
-        delta_t = th.as_tensor(delta, device=self.device) / self.n_envs
-        residuals = []
-        for name in ("actor", "critic"):
-            net: CoagentNetwork = getattr(self.policy, name)
-            hidden = th.as_tensor(getattr(buf, f"{name}_hidden")[t], device=self.device)
-            out_np = buf.actions[t] if name == "actor" else buf.critic_output[t]
-            out = th.as_tensor(out_np, device=self.device)
-            settled = self._settle_batch(name, x, hidden, out)
-            coef = th.ones_like(delta_t)
-            if name == "critic":
-                values = th.as_tensor(buf.values[t], device=self.device)
-                coef = critic_coefficients(self.critic_rule, out, values, settled.output_potential[:, 0])
-            signals = [s * coef.reshape(-1, 1) for s in settled.signals]
-            zw, zb = self._traces[name]
-            per_sample = per_sample_weight_gradients(net.layer_inputs(x, settled.hiddens), signals)
-            for layer, (gw, gb) in enumerate(per_sample):
-                zw[layer].mul_(decay_t.reshape(-1, 1, 1)).add_(gw)
-                zb[layer].mul_(decay_t.reshape(-1, 1)).add_(gb)
-                net.weights[layer].grad.copy_(-th.tensordot(delta_t, zw[layer], dims=1))  # type: ignore[union-attr]
-                net.biases[layer].grad.copy_(-th.tensordot(delta_t, zb[layer], dims=1))  # type: ignore[union-attr]
-            residuals.append(float(settled.residual.mean()))
-        return residuals[0], residuals[1]
-
-    def _settle_batch(self, name: str, x: th.Tensor, hidden: th.Tensor, out: th.Tensor) -> Settled:
-        """Settle a batch of one network, through the compiled kernel where it applies."""
-        net: CoagentNetwork = getattr(self.policy, name)
-        kernels = self.policy.kernels()
-        if kernels is None:
-            hiddens = list(th.split(hidden, net.hidden_sizes, dim=1))
-            return net.settle(x, hiddens, out, self.n_settle_steps, self.settle_step_sizes(name), self.settle_noise)
-        k = kernels[0] if name == "actor" else kernels[1]
-        h = np.ascontiguousarray(hidden.numpy())
-        pot, sig, residual = self._settle_numpy(k, name, np.ascontiguousarray(x.numpy()), h, out.numpy())
-        split = lambda a, offs: [th.from_numpy(a[:, i:j].copy()) for i, j in zip(offs[:-1], offs[1:])]  # noqa: E731
-        return Settled(split(h, k.offs), split(sig, k.uoffs), th.from_numpy(pot[:, k.uoffs[-2]:].copy()), th.from_numpy(residual))
-
-    def _train_gae(self) -> dict[str, float]:
-        stats = {"actor_update_norm": 0.0, "critic_update_norm": 0.0}
-        residual_a = residual_c = 0.0
-        advantages_seen = []
-        n_updates = 0
-        for _ in range(self.n_epochs):
-            for data in self.rollout_buffer.get(self.batch_size):
-                x = self.policy.features(data.observations)
-                advantages = data.advantages
-                if self.normalize_advantage and len(advantages) > 1:
-                    advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-                advantages_seen.append(float(advantages.mean()))
-                targets = data.returns - data.old_values
-                for name, hidden, out in (
-                    ("actor", data.actor_hidden, data.actions),
-                    ("critic", data.critic_hidden, data.critic_output),
-                ):
-                    net: CoagentNetwork = getattr(self.policy, name)
-                    settled = self._settle_batch(name, x, hidden, out)
-                    if name == "actor":
-                        updates = weight_gradients(net.layer_inputs(x, settled.hiddens), settled.signals, advantages)
-                        residual_a += float(settled.residual.mean())
-                    else:
-                        # eq. 16/17 with the lambda-return as the target A*
-                        updates = critic_weight_gradients(net, x, settled, out, data.old_values, targets, self.critic_rule)
-                        residual_c += float(settled.residual.mean())
-                    for layer, (dw, db) in enumerate(updates):
-                        net.weights[layer].grad.copy_(-dw)  # type: ignore[union-attr]
-                        net.biases[layer].grad.copy_(-db)  # type: ignore[union-attr]
-                self._apply_update(stats)
-                n_updates += 1
-        return {
-            "actor_update_norm": stats["actor_update_norm"] / n_updates,
-            "critic_update_norm": stats["critic_update_norm"] / n_updates,
-            "mean_advantage": float(np.mean(advantages_seen)),
-            "settle_residual_actor": residual_a / n_updates,
-            "settle_residual_critic": residual_c / n_updates,
-            "n_updates": n_updates,
-        }
 
     def learn(
         self: SelfMAPProp,

@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -22,22 +21,13 @@ from sb3_mapprop.coagent import (
     GaussianHead,
     MultiCategoricalHead,
     OutputHead,
-    gaussian_log_prob,
 )
-from sb3_mapprop.kernel import HEAD_CATEGORICAL, KernelNetwork
+from sb3_mapprop import defaults
+from sb3_mapprop.backends import Backend, PolicySample, make_backend
 from sb3_mapprop.optim import KernelAdam
+from sb3_mapprop.utils import check_positive_list
 
 SUPPORTED_ACTION_SPACES = (spaces.Discrete, spaces.Box, spaces.MultiDiscrete, spaces.MultiBinary)
-
-
-def check_positive_list(name: str, values: Sequence[float], length: int) -> list[float]:
-    """Validate a per-layer list: ``length`` entries, all finite and > 0."""
-    values = [float(v) for v in values]
-    if len(values) != length:
-        raise ValueError(f"{name} must have {length} entries (one per layer, output last), got {len(values)}: {values}")
-    if not all(np.isfinite(v) and v > 0 for v in values):
-        raise ValueError(f"{name} must be finite and > 0, got {values}")
-    return values
 
 
 def make_head(action_space: spaces.Space, temperature: float, output_variance: float) -> OutputHead:
@@ -52,18 +42,6 @@ def make_head(action_space: spaces.Space, temperature: float, output_variance: f
         return GaussianHead(int(np.prod(action_space.shape)), output_variance)
     names = ", ".join(s.__name__ for s in SUPPORTED_ACTION_SPACES)
     raise ValueError(f"action space {action_space} is not supported; supported: {names}")
-
-
-@dataclass
-class PolicySample:
-    """One forward sample of both networks, as numpy arrays (what the rollout buffer stores)."""
-
-    actions: np.ndarray
-    values: np.ndarray
-    log_probs: np.ndarray
-    actor_hidden: np.ndarray
-    critic_hidden: np.ndarray
-    critic_output: np.ndarray
 
 
 class MAPPropPolicy(BasePolicy):
@@ -101,8 +79,8 @@ class MAPPropPolicy(BasePolicy):
         action_space: spaces.Space,
         lr_schedule: Schedule,
         net_arch: list[int] | dict[str, list[int]] | None = None,
-        actor_variances: Sequence[float] = (0.03, 0.1, 0.1),
-        critic_variances: Sequence[float] = (0.03, 0.1, 0.1),
+        actor_variances: Sequence[float] = defaults.VARIANCES,
+        critic_variances: Sequence[float] = defaults.VARIANCES,
         temperature: float = 2.0,
         activation_fn: str = "softplus",
         features_extractor_class: type[BaseFeaturesExtractor] = FlattenExtractor,
@@ -117,7 +95,7 @@ class MAPPropPolicy(BasePolicy):
             raise ValueError("use_sde is not supported by MAPPropPolicy (exploration comes from its stochastic units)")
         if optimizer_kwargs is None:
             # The reference code's Adam: beta 0.9/0.999, eps 1e-9 (upper layers use rates near 1e-6).
-            optimizer_kwargs = {"eps": 1e-9}
+            optimizer_kwargs = {"eps": defaults.ADAM_EPS}
         super().__init__(
             observation_space,
             action_space,
@@ -131,7 +109,7 @@ class MAPPropPolicy(BasePolicy):
         if not isinstance(action_space, SUPPORTED_ACTION_SPACES):
             make_head(action_space, 1.0, 1.0)  # raises with the list of supported spaces
         if net_arch is None:
-            net_arch = [64, 32]
+            net_arch = list(defaults.NET_ARCH)
         pi_arch, vf_arch = (net_arch["pi"], net_arch["vf"]) if isinstance(net_arch, dict) else (net_arch, net_arch)
         for name, arch in (("net_arch pi", pi_arch), ("net_arch vf", vf_arch)):
             if len(arch) == 0 or any(int(h) <= 0 for h in arch):
@@ -155,7 +133,7 @@ class MAPPropPolicy(BasePolicy):
             self.features_dim, vf_arch, GaussianHead(1, self.critic_variances[-1]), self.critic_variances[:-1], activation_fn
         )
         self.optimizer = self.optimizer_class(self.param_groups(lr_schedule(1)), **self.optimizer_kwargs)
-        self._kernels: tuple[KernelNetwork, KernelNetwork] | None = None
+        self._backend: Backend | None = None
         # Plain vector observations skip torch entirely on the fast path.
         self._flat_box_obs = (
             isinstance(observation_space, spaces.Box)
@@ -197,15 +175,18 @@ class MAPPropPolicy(BasePolicy):
         # No dropout or batch norm here; skip nn.Module.train's recursion, it costs more than a settle.
         self.training = mode
 
-    def kernels(self) -> tuple[KernelNetwork, KernelNetwork] | None:
-        """The compiled CPU kernels for actor and critic, or None where the torch path must be used."""
-        if not self.use_fast_kernel:
-            return None
-        if self._kernels is None or not all(k.is_current() for k in self._kernels):
-            if not (KernelNetwork.supports(self.actor) and KernelNetwork.supports(self.critic)):
-                return None
-            self._kernels = (KernelNetwork(self.actor), KernelNetwork(self.critic))
-        return self._kernels
+    @property
+    def backend(self) -> Backend:
+        """Where sampling, settling and the local updates run (compiled CPU kernels or torch), chosen
+        once for the networks' device and dtype; moving the policy chooses again."""
+        if self._backend is None:
+            self._backend = make_backend(self)
+        return self._backend
+
+    def _apply(self, fn: Callable[[th.Tensor], th.Tensor], recurse: bool = True) -> MAPPropPolicy:  # type: ignore[override]
+        # .to(), .double(), ... may replace the parameters' storage the backend holds views of
+        self._backend = None
+        return super()._apply(fn, recurse)
 
     def features(self, obs: PyTorchObs) -> th.Tensor:
         """The networks' input ``H^0`` for a preprocessed-to-tensor batch of observations."""
@@ -220,42 +201,12 @@ class MAPPropPolicy(BasePolicy):
 
     def sample(self, obs: np.ndarray) -> PolicySample:
         """
-        Sample actor and critic for a batch of observations (vectorised env layout).
+        Sample actor and critic for a batch of observations (vectorised env layout), with the
+        policy's own generator: what the rollouts store.
 
         :param obs: observations as the VecEnv returns them
         """
-        kernels = self.kernels()
-        if kernels is not None:
-            x = self.features_numpy(obs)
-            actor, critic = kernels
-            a_h, a_pot, a_idx, a_val = actor.sample(x, self._rng)
-            c_h, c_pot, _, c_val = critic.sample(x, self._rng)
-            if actor.head == HEAD_CATEGORICAL:  # a_val holds the softmax probabilities
-                actions = a_idx
-                log_probs = np.log(a_val[np.arange(len(a_idx)), a_idx] + 1e-30)
-            else:
-                actions = a_val.reshape((-1, *self.action_space.shape))
-                log_probs = gaussian_log_prob(a_val, a_pot, actor.out_var)  # works on numpy arrays too
-            return PolicySample(actions, c_pot[:, 0].copy(), log_probs.astype(np.float32), a_h, c_h, c_val[:, 0].copy())
-        return self._sample_torch(obs)
-
-    def _sample_torch(self, obs: np.ndarray) -> PolicySample:
-        with th.no_grad():
-            x = self.features(self.obs_to_tensor(obs)[0])
-            a_hs, action, a_pot = self.actor.sample(x)
-            c_hs, c_out, c_pot = self.critic.sample(x)
-            log_probs = self.actor.head.log_prob(a_pot, action)
-        actions = action.cpu().numpy()
-        if isinstance(self.action_space, spaces.Box):
-            actions = actions.reshape((-1, *self.action_space.shape))
-        return PolicySample(
-            actions,
-            c_pot[:, 0].cpu().numpy(),
-            log_probs.cpu().numpy().astype(np.float32),
-            th.cat(a_hs, dim=1).cpu().numpy(),
-            th.cat(c_hs, dim=1).cpu().numpy(),
-            c_out[:, 0].cpu().numpy(),
-        )
+        return self.backend.sample(obs)
 
     def forward(self, obs: th.Tensor, deterministic: bool = False) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         """:return: actions, values (the critic's ``A_bar``) and ``log pi_L(A | H^{L-1})``"""

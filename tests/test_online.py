@@ -61,7 +61,7 @@ def test_trace_bookkeeping_across_an_episode_boundary(second_start, decay):
             coef = 1.0 if name == "actor" else float(buf.critic_output[t, 0] - buf.values[t, 0])
             grads = autograd_layer_grads(net, obs, settled.hiddens, out)
             per_step.append([(coef * gw, coef * gb) for gw, gb in grads])
-        zw, zb = model._traces[name]
+        zw, zb = model.traces.weights[name], model.traces.biases[name]
         for layer in range(net.n_layers):
             want_w = decay * per_step[0][layer][0] + per_step[1][layer][0]
             want_b = decay * per_step[0][layer][1] + per_step[1][layer][1]
@@ -135,10 +135,10 @@ def test_lr_schedule_gives_the_reference_values():
 def test_traces_persist_across_rollouts_and_clear_on_episode_start():
     model = MAPProp("MlpPolicy", "CartPole-v1", n_steps=1, seed=0)
     model.learn(3)
-    z_after_3 = model._traces["actor"][0][0].clone()
+    z_after_3 = model.traces.weights["actor"][0][0].clone()
     assert z_after_3.abs().sum() > 0
     model.learn(1, reset_num_timesteps=False)
-    assert not torch.equal(model._traces["actor"][0][0], z_after_3)
+    assert not torch.equal(model.traces.weights["actor"][0][0], z_after_3)
 
 
 def test_mountaincar_wrappers_from_the_yaml():

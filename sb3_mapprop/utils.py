@@ -1,0 +1,84 @@
+"""Small helpers of the SB3 glue: per-layer list validation and a windowed explained variance."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from stable_baselines3.common.utils import explained_variance
+
+
+def check_positive_list(name: str, values: Sequence[float], length: int) -> list[float]:
+    """Validate a per-layer list: ``length`` entries, all finite and > 0.
+
+    :param name: the parameter's name, for the error message
+    :param values: the list
+    :param length: the number of layers it must cover
+    :return: the values as floats
+    """
+    values = [float(v) for v in values]
+    if len(values) != length:
+        raise ValueError(f"{name} must have {length} entries (one per layer, output last), got {len(values)}: {values}")
+    if not all(np.isfinite(v) and v > 0 for v in values):
+        raise ValueError(f"{name} must be finite and > 0, got {values}")
+    return values
+
+
+def check_integer(name: str, value: object, minimum: int) -> int:
+    """An integer hyperparameter (not a bool, not a float with a fraction) of at least ``minimum``."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)) or value != int(value):
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    if int(value) < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def check_real(name: str, value: object, low: float = -np.inf, high: float = np.inf) -> float:
+    """A finite real hyperparameter in ``[low, high]``."""
+    bounds = f"in [{low}, {high}]" if np.isfinite(high) else f">= {low}"
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{name} must be a finite number {bounds}, got {value!r}")
+    if not (np.isfinite(value) and low <= value <= high):
+        raise ValueError(f"{name} must be a finite number {bounds}, got {value!r}")
+    return float(value)
+
+
+class WindowedExplainedVariance:
+    """
+    Explained variance of predicted values over the last ``window`` (value, return) pairs: a rollout of
+    one step has no variance to explain. Recomputed once a tenth of the window is new.
+
+    :param window: number of pairs kept (at least the size of one rollout)
+    """
+
+    def __init__(self, window: int) -> None:
+        self._reset(int(window))
+
+    def _reset(self, window: int) -> None:
+        self.window = window
+        self._pairs = np.zeros((2, self.window), dtype=np.float32)
+        self._filled = 0
+        self._pos = 0
+        self._fresh = self.window
+        self.value = float("nan")
+
+    def update(self, values: np.ndarray, returns: np.ndarray) -> float:
+        """Add a rollout's values and returns; :return: the explained variance over the window."""
+        n = values.size
+        if n > self.window:  # a rollout larger than the window: grow it, as before
+            self._reset(n)
+        if n == 1:  # the per-step default: skip the fancy indexing
+            self._pairs[0, self._pos] = values.flat[0]
+            self._pairs[1, self._pos] = returns.flat[0]
+        else:
+            idx = (self._pos + np.arange(n)) % self.window
+            self._pairs[0, idx] = values.reshape(-1)
+            self._pairs[1, idx] = returns.reshape(-1)
+        self._pos = (self._pos + n) % self.window
+        self._filled = min(self.window, self._filled + n)
+        self._fresh += n
+        if self._fresh >= self.window // 10:
+            predicted, targets = self._pairs[:, : self._filled]
+            self.value = float(explained_variance(predicted, targets))
+            self._fresh = 0
+        return self.value
