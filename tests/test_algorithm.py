@@ -1,0 +1,236 @@
+"""MAPProp's updates against an independent re-implementation of the paper's algorithms.
+
+The reference below shares only the pure math of ``coagent.py`` (sampling and settling, themselves held
+to autograd in ``test_coagent.py``); it has its own loop, TD errors, truncation bootstrap, traces, and
+takes every layer's local gradient by autograd. Plain SGD makes the magnitudes count (Adam's first
+step is about ``lr * sign(g)``), several rollouts check that traces persist across them, and toy envs
+put episode ends (terminal and truncated) inside the run.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from sb3_mapprop import MAPProp
+from sb3_mapprop.coagent import critic_coefficients
+
+GAMMA, LAMBDA = 0.9, 0.8
+
+
+class ToyEnv(gym.Env):
+    """Observations that depend on the step and the actions; terminates after ``terminate_at`` steps."""
+
+    def __init__(self, terminate_at: int, box: bool, seed: int) -> None:
+        self.observation_space = spaces.Box(-5, 5, (3,), np.float32)
+        self.action_space = spaces.Box(-1, 1, (1,), np.float32) if box else spaces.Discrete(2)
+        self.terminate_at = terminate_at
+        self.offset = 0.1 * seed
+
+    def _obs(self) -> np.ndarray:
+        return np.array([np.sin(self.t + self.offset), self.acc, 0.1 * self.t], dtype=np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t, self.acc = 0, 0.0
+        return self._obs(), {}
+
+    def step(self, action):
+        a = float(np.asarray(action).reshape(-1)[0])
+        self.t += 1
+        self.acc = 0.5 * self.acc + a - 0.5
+        return self._obs(), 1.0 - abs(self.acc), self.t >= self.terminate_at, False, {}
+
+
+def make_env(n_envs: int, box: bool) -> DummyVecEnv:
+    # env 0 terminates at step 3; the others run into a time limit at step 4 (truncated, bootstrapped)
+    fns = [lambda: gym.wrappers.TimeLimit(ToyEnv(3, box, 0), max_episode_steps=10)]
+    fns += [lambda i=i: gym.wrappers.TimeLimit(ToyEnv(100, box, i), max_episode_steps=4) for i in range(1, n_envs)]
+    return DummyVecEnv(fns)
+
+
+def sgd_model(env, **kwargs) -> MAPProp:
+    return MAPProp(
+        "MlpPolicy", env, seed=0, gamma=GAMMA, gae_lambda=LAMBDA, n_settle_steps=5, learning_rate=0.05,
+        actor_lr_scales=(1.0, 0.5, 0.5), critic_lr_scales=(1.0, 0.5, 0.5), temperature=1.5,
+        actor_variances=(0.05, 0.1, 0.2), critic_variances=(0.05, 0.1, 0.2),
+        policy_kwargs={"net_arch": [6, 5], "optimizer_class": th.optim.SGD, "optimizer_kwargs": {},
+                       "use_fast_kernel": kwargs.pop("fast", True)},
+        **kwargs,
+    )  # fmt: skip
+
+
+class Reference:
+    """The networks of a model, copied, and the paper's per-step rules applied to them by hand."""
+
+    def __init__(self, model: MAPProp) -> None:
+        self.actor = copy.deepcopy(model.policy.actor)
+        self.critic = copy.deepcopy(model.policy.critic)
+        self.rng = copy.deepcopy(model.policy._rng)
+        self.model = model
+        self.nets = {"actor": self.actor, "critic": self.critic}
+        self.lrs = {name: model.layer_learning_rates(name) for name in self.nets}
+        self.box = isinstance(model.action_space, spaces.Box)
+
+    def sample(self, obs: np.ndarray):
+        """Forward samples of both networks with the noise layout the backends use."""
+        x = th.as_tensor(obs, dtype=th.float32)
+        out = {}
+        for name, net in self.nets.items():
+            width = sum(net.hidden_sizes) + net.head.n_potentials
+            normal = th.as_tensor(self.rng.standard_normal((len(obs), width), dtype=np.float32))
+            uniform = th.as_tensor(self.rng.random(len(obs), dtype=np.float32))
+            with th.no_grad():
+                out[name] = net.sample(x, normal=normal, uniform=uniform)
+        return out
+
+    def local_gradients(self, name: str, x: th.Tensor, hiddens, output) -> list[tuple[th.Tensor, th.Tensor]]:
+        """grad_W log pi_l of every layer at the settled values, one sample, by autograd."""
+        net = self.nets[name]
+        with th.no_grad():
+            settled = net.settle(x, hiddens, output, self.model.n_settle_steps, self.model.settle_step_sizes(name))
+        with th.enable_grad():
+            logps = net.log_prob_layers(x, settled.hiddens, output)
+            grads = [th.autograd.grad(lp.sum(), [net.weights[i], net.biases[i]]) for i, lp in enumerate(logps)]
+        return grads, settled.output_potential[0, 0]
+
+    def ascend(self, name: str, directions) -> None:
+        with th.no_grad():
+            for layer, (dw, db) in enumerate(directions):
+                self.nets[name].weights[layer] += self.lrs[name][layer] * dw
+                self.nets[name].biases[layer] += self.lrs[name][layer] * db
+
+
+def run_online_reference(model: MAPProp, env: DummyVecEnv, n_rollouts: int, critic_rule: str) -> Reference:
+    """Algorithm 2 with n_envs envs and rollouts of n_steps: actions of a rollout are sampled with its
+    starting weights, then one update per stored step, traces per env kept across rollouts."""
+    ref = Reference(model)
+    n_envs, n_steps = env.num_envs, model.n_steps
+    traces = {name: [[(th.zeros_like(w), th.zeros_like(b)) for w, b in zip(net.weights, net.biases, strict=True)]
+                     for _ in range(n_envs)] for name, net in ref.nets.items()}  # fmt: skip
+    obs = env.reset()
+    episode_start = np.ones(n_envs, dtype=bool)
+    pending = None
+    for _ in range(n_rollouts):
+        steps = []
+        for _ in range(n_steps):
+            sample = pending if pending is not None else ref.sample(obs)
+            pending = None
+            _, action, a_pot = sample["actor"]
+            env_action = np.clip(action.numpy(), -1, 1) if ref.box else action.numpy()
+            new_obs, rewards, dones, infos = env.step(env_action)
+            rewards = rewards.astype(np.float32)
+            for i in range(n_envs):
+                if dones[i] and infos[i].get("TimeLimit.truncated", False):
+                    rewards[i] += GAMMA * ref.sample(infos[i]["terminal_observation"][None])["critic"][2][0, 0].item()
+            steps.append((obs, sample, rewards, episode_start))
+            obs, episode_start = new_obs, dones
+        pending = ref.sample(obs)
+        for t, (s_obs, sample, rewards, starts) in enumerate(steps):
+            if t + 1 < n_steps:
+                next_value, next_nonterminal = steps[t + 1][1]["critic"][2][:, 0], 1.0 - steps[t + 1][3].astype(np.float32)
+            else:
+                next_value, next_nonterminal = pending["critic"][2][:, 0], 1.0 - episode_start.astype(np.float32)
+            value = sample["critic"][2][:, 0]
+            delta = th.as_tensor(rewards) + GAMMA * next_value * th.as_tensor(next_nonterminal) - value
+            for name in ref.nets:
+                hiddens, output, _ = sample[name]
+                directions = None
+                for i in range(n_envs):
+                    x = th.as_tensor(s_obs[i : i + 1])
+                    out_i = output[i : i + 1]
+                    grads, settled_mean = ref.local_gradients(name, x, [h[i : i + 1] for h in hiddens], out_i)
+                    coef = 1.0
+                    if name == "critic":
+                        coef = float(critic_coefficients(critic_rule, out_i[0, 0], value[i], settled_mean))
+                    decay = 0.0 if starts[i] else GAMMA * LAMBDA
+                    traces[name][i] = [(decay * zw + coef * gw, decay * zb + coef * gb)
+                                       for (zw, zb), (gw, gb) in zip(traces[name][i], grads, strict=True)]  # fmt: skip
+                    step = [(delta[i] * zw / n_envs, delta[i] * zb / n_envs) for zw, zb in traces[name][i]]
+                    directions = step if directions is None else [(a + c, b + d) for (a, b), (c, d) in zip(directions, step, strict=True)]
+                ref.ascend(name, directions)
+    return ref
+
+
+def assert_same_weights(model: MAPProp, ref: Reference, initial: dict, rel: float = 1e-2) -> None:
+    """Every layer equal to the reference within ``rel`` of the size of its own change."""
+    for name in ("actor", "critic"):
+        net, ref_net, start = getattr(model.policy, name), ref.nets[name], initial[name]
+        for layer in range(net.n_layers):
+            for got, want, before in ((net.weights[layer], ref_net.weights[layer], start[layer][0]),
+                                      (net.biases[layer], ref_net.biases[layer], start[layer][1])):  # fmt: skip
+                moved = (want - before).abs().max().item()
+                assert moved > 1e-5, f"{name} layer {layer + 1} did not move: the test would see nothing"
+                err = (got - want).abs().max().item()
+                assert err < rel * moved, f"{name} layer {layer + 1}: differs by {err:.2e}, moved {moved:.2e}"
+
+
+def snapshot(model: MAPProp) -> dict:
+    return {name: [(w.detach().clone(), b.detach().clone()) for w, b in zip(net.weights, net.biases, strict=True)]
+            for name, net in (("actor", model.policy.actor), ("critic", model.policy.critic))}  # fmt: skip
+
+
+@pytest.mark.parametrize("fast", [True, False], ids=["kernel", "torch"])
+@pytest.mark.parametrize("n_envs", [1, 4])
+@pytest.mark.parametrize("critic_rule", ["paper", "reference"])
+@pytest.mark.parametrize("box", [False, True], ids=["discrete", "box"])
+def test_online_mode_equals_algorithm_2(fast, n_envs, critic_rule, box):
+    n_steps, n_rollouts = 2, 4  # 8 steps per env: a terminal at step 3, truncations at steps 4 and 8
+    model = sgd_model(make_env(n_envs, box), n_steps=n_steps, critic_rule=critic_rule, fast=fast)
+    initial = snapshot(model)
+    ref = run_online_reference(model, make_env(n_envs, box), n_rollouts, critic_rule)
+    model.learn(n_envs * n_steps * n_rollouts)
+    assert_same_weights(model, ref, initial)
+
+
+class BufferSnapshot(BaseCallback):
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        buf = self.model.rollout_buffer
+        self.data = {k: getattr(buf, k).copy() for k in ("observations", "actions", "advantages", "returns", "values",
+                                                          "actor_hidden", "critic_hidden", "critic_output")}  # fmt: skip
+
+
+@pytest.mark.parametrize("fast", [True, False], ids=["kernel", "torch"])
+@pytest.mark.parametrize("critic_rule, normalize", [("paper", False), ("reference", False), ("paper", True)])
+def test_gae_update_ascends_the_advantage_and_the_critic_targets_the_lambda_return(fast, critic_rule, normalize):
+    """One GAE rollout, one full-batch epoch: actor += lr * mean(adv * grad log pi), critic += lr *
+    mean((R_lambda - A_bar) * coef * grad log pi), every layer at its settled values."""
+    env = make_env(4, box=False)
+    model = sgd_model(env, n_steps=4, mode="gae", critic_rule=critic_rule, fast=fast, normalize_advantage=normalize)
+    ref = Reference(model)
+    snap = BufferSnapshot()
+    model.learn(16, callback=snap)
+    data = {k: v.reshape(16, *v.shape[2:]) for k, v in snap.data.items()}
+    assert np.abs(data["returns"] - data["values"]).max() > 0  # the critic's target is not its own output
+    advantages = data["advantages"]
+    if normalize:
+        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    for name in ("actor", "critic"):
+        net = ref.nets[name]
+        total = None
+        for i in range(16):
+            x = th.as_tensor(data["observations"][i : i + 1])
+            hidden = th.as_tensor(data[f"{name}_hidden"][i : i + 1])
+            out = th.as_tensor(data["actions"][i : i + 1, 0] if name == "actor" else data["critic_output"][i : i + 1])
+            grads, settled_mean = ref.local_gradients(name, x, list(th.split(hidden, net.hidden_sizes, 1)), out.reshape(1, -1) if name == "critic" else out)
+            if name == "actor":
+                weight = float(advantages[i])
+            else:
+                coef = float(critic_coefficients(critic_rule, out.reshape(-1)[0], th.tensor(data["values"][i]), settled_mean))
+                weight = float(data["returns"][i] - data["values"][i]) * coef
+            step = [(weight * gw / 16, weight * gb / 16) for gw, gb in grads]
+            total = step if total is None else [(a + c, b + d) for (a, b), (c, d) in zip(total, step, strict=True)]
+        ref.ascend(name, total)
+    initial = {name: [(w.detach().clone(), b.detach().clone()) for w, b in zip(net.weights, net.biases, strict=True)]
+               for name, net in Reference(sgd_model(make_env(4, box=False), n_steps=4, mode="gae", fast=fast)).nets.items()}  # fmt: skip
+    assert_same_weights(model, ref, initial)
