@@ -238,6 +238,7 @@ class TorchBackend(Backend):
             c_out[:, 0].cpu().numpy(),
         )
 
+    @th.no_grad()
     def settle(
         self, name: str, x: th.Tensor, hidden: np.ndarray, output: np.ndarray, n_steps: int, step_sizes: list[float], noise_std: float
     ) -> SettledBatch:
@@ -247,6 +248,7 @@ class TorchBackend(Backend):
         settled = net.settle(x, hiddens, self._tensor(output), n_steps, step_sizes, noise=None if noise is None else self._tensor(noise))
         return SettledBatch(settled, settled.output_potential[:, 0].cpu().numpy(), float(settled.residual.mean()))
 
+    @th.no_grad()
     def write_gradients(
         self,
         name: str,

@@ -213,9 +213,41 @@ class MAPProp(OnPolicyAlgorithm):
             actor_hidden_dim=sum(self.policy.actor.hidden_sizes),
             critic_hidden_dim=sum(self.policy.critic.hidden_sizes),
         )
-        self.traces = EligibilityTraces({name: getattr(self.policy, name) for name in NETWORKS}, self.n_envs)
-        self._pending: tuple[np.ndarray, PolicySample] | None = None
         self._explained_variance = WindowedExplainedVariance(max(defaults.EXPLAINED_VARIANCE_WINDOW, self.n_steps * self.n_envs))
+        self._restore_run_state()
+
+    def _restore_run_state(self) -> None:
+        """Traces, the sampler's state and the pending forward sample: loaded with a saved model (so
+        that learning continues exactly as it would have), fresh otherwise."""
+        networks = {name: getattr(self.policy, name) for name in NETWORKS}
+        loaded: EligibilityTraces | None = getattr(self, "traces", None)
+        fresh = EligibilityTraces(networks, self.n_envs)
+        if loaded is not None and all(
+            z.shape == f.shape for name in NETWORKS for z, f in zip(loaded.weights[name], fresh.weights[name], strict=True)
+        ):
+            for name in NETWORKS:
+                for mine, theirs in zip(fresh.weights[name] + fresh.biases[name], loaded.weights[name] + loaded.biases[name], strict=True):
+                    mine.copy_(theirs)
+        self.traces = fresh
+        sampler_state = getattr(self, "_sampler_state", None)
+        if sampler_state is not None:
+            self.policy._rng.bit_generator.state = sampler_state
+        pending = getattr(self, "_pending", None)
+        # the pending sample is reused for the observation it was drawn for (compared by identity)
+        if pending is not None and self._last_obs is not None and np.array_equal(pending[0], self._last_obs):
+            self._pending: tuple[np.ndarray, PolicySample] | None = (self._last_obs, pending[1])  # type: ignore[assignment]
+        else:
+            self._pending = None
+
+    def save(self, path: Any, exclude: Any = None, include: Any = None) -> None:
+        """SB3's save, with the policy's sampler state, so a loaded model goes on drawing where it stopped.
+
+        :param path: where to save (a path or a file object)
+        :param exclude: attributes not to save, besides the default ones
+        :param include: attributes to save that would otherwise be excluded
+        """
+        self._sampler_state = self.policy._rng.bit_generator.state
+        super().save(path, exclude=exclude, include=include)
 
     def _validate_hyperparameters(self) -> None:
         """Check (and normalise the types of) every scalar hyperparameter; an error names the parameter,
@@ -275,7 +307,7 @@ class MAPProp(OnPolicyAlgorithm):
         self.logger.record("train/learning_rate", self.lr_schedule(self._current_progress_remaining))
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_pending", "_explained_variance"]
+        return [*super()._excluded_save_params(), "_explained_variance"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer"], []

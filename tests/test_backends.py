@@ -1,0 +1,118 @@
+"""The compiled-CPU backend and the torch backend compute the same thing, given the same noise."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+
+from sb3_mapprop.backends import KernelBackend, TorchBackend, make_backend
+from sb3_mapprop.coagent import critic_coefficients
+from sb3_mapprop.policies import MAPPropPolicy
+from sb3_mapprop.traces import EligibilityTraces
+
+ACTION_SPACES = {"discrete": spaces.Discrete(3), "box": spaces.Box(-1, 1, (2,), np.float32)}
+
+
+def make_policy(action_space, net_arch=(6, 5), activation_fn="softplus") -> MAPPropPolicy:
+    th.manual_seed(0)
+    policy = MAPPropPolicy(spaces.Box(-3, 3, (4,), np.float32), action_space, lambda _: 1e-3, net_arch=list(net_arch),
+                           actor_variances=[0.05, 0.1, 0.2][: len(net_arch)] + [0.3],
+                           critic_variances=[0.02, 0.08, 0.1][: len(net_arch)] + [0.15], temperature=1.7,
+                           activation_fn=activation_fn)  # fmt: skip
+    for b in [*policy.actor.biases, *policy.critic.biases]:
+        b.data.normal_(0, 0.3)
+    policy.reseed(5)
+    return policy
+
+
+def both(policy: MAPPropPolicy) -> tuple[KernelBackend, TorchBackend]:
+    kernel_backend, torch_backend = KernelBackend(policy), TorchBackend(policy)
+    return kernel_backend, torch_backend
+
+
+def grads(policy: MAPPropPolicy) -> list[np.ndarray]:
+    return [p.grad.numpy().copy() for group in policy.optimizer.param_groups for p in group["params"]]
+
+
+def test_make_backend_picks_the_kernel_where_it_applies():
+    assert isinstance(make_policy(ACTION_SPACES["discrete"]).backend, KernelBackend)
+    slow = make_policy(ACTION_SPACES["discrete"])
+    slow.use_fast_kernel = False
+    assert isinstance(make_backend(slow), TorchBackend)
+    assert isinstance(make_policy(spaces.MultiBinary(3)).backend, TorchBackend)
+
+
+@pytest.mark.parametrize("head", sorted(ACTION_SPACES))
+@pytest.mark.parametrize("batch", [1, 7])
+def test_same_samples_from_the_same_draws(head, batch):
+    policy = make_policy(ACTION_SPACES[head])
+    kb, tb = both(policy)
+    obs = np.random.default_rng(0).uniform(-2, 2, (batch, 4)).astype(np.float32)
+    start = copy.deepcopy(policy._rng.bit_generator.state)
+    a = kb.sample(obs)
+    after_kernel = copy.deepcopy(policy._rng.bit_generator.state)
+    policy._rng.bit_generator.state = start
+    b = tb.sample(obs)
+    assert policy._rng.bit_generator.state == after_kernel  # the same number of draws, in the same layout
+    for field in ("actions", "values", "log_probs", "actor_hidden", "critic_hidden", "critic_output"):
+        np.testing.assert_allclose(getattr(a, field), getattr(b, field), rtol=1e-5, atol=1e-5, err_msg=field)
+    assert a.actions.shape == b.actions.shape
+
+
+@pytest.mark.parametrize("head", sorted(ACTION_SPACES))
+@pytest.mark.parametrize("batch", [1, 5])
+@pytest.mark.parametrize("settle_noise", [0.0, 0.02])
+@pytest.mark.parametrize("net_arch, activation_fn", [((6, 5), "softplus"), ((7,), "relu"), ((5, 4, 3), "softplus")])
+def test_same_settling_traces_and_gradients(head, batch, settle_noise, net_arch, activation_fn):
+    """Three online steps through the traces, then a batch update: every trace and gradient agrees to
+    far below the size of one update."""
+    policy = make_policy(ACTION_SPACES[head], net_arch, activation_fn)
+    kb, tb = both(policy)
+    rng = np.random.default_rng(1)
+    results = {}
+    for name, backend in (("kernel", kb), ("torch", tb)):
+        policy.reseed(11)
+        traces = EligibilityTraces({"actor": policy.actor, "critic": policy.critic}, batch)
+        written, residuals = [], []
+        for step in range(3):
+            obs = np.random.default_rng(step).uniform(-2, 2, (batch, 4)).astype(np.float32)
+            s = kb.sample(obs) if name == "kernel" else tb.sample(obs)
+            x = backend.features(obs)
+            decay = np.full(batch, 0.0 if step == 0 else 0.9, dtype=np.float32)
+            delta = np.random.default_rng(10 + step).standard_normal(batch).astype(np.float32)
+            actor = backend.settle("actor", x, s.actor_hidden, s.actions, 10, [0.025, 0.05, 0.1][: len(net_arch)], settle_noise)
+            critic = backend.settle("critic", x, s.critic_hidden, s.critic_output, 10, [0.01, 0.04, 0.05][: len(net_arch)], settle_noise)
+            coef = np.asarray(critic_coefficients("reference", s.critic_output, s.values, critic.output_mean), dtype=np.float32)
+            backend.write_gradients("actor", x, actor, np.ones(batch, dtype=np.float32), delta, traces, decay)
+            backend.write_gradients("critic", x, critic, coef, delta, traces, decay)
+            written.append(grads(policy))
+            residuals.append((actor.residual, critic.residual, critic.output_mean.copy()))
+        backend.write_gradients("actor", x, actor, np.ones(batch, dtype=np.float32), delta)
+        backend.write_gradients("critic", x, critic, coef, delta)
+        written.append(grads(policy))
+        norms = backend.squared_norms()
+        results[name] = (written, residuals, [z.clone() for zs in traces.weights.values() for z in zs], norms)
+    (kw, kr, kz, kn), (tw, tr, tz, tn) = results["kernel"], results["torch"]
+    for step, (gk, gt) in enumerate(zip(kw, tw, strict=True)):
+        for index, (a, b) in enumerate(zip(gk, gt, strict=True)):
+            scale = max(np.abs(b).max(), 1e-6)
+            assert np.abs(a - b).max() < 1e-3 * scale, f"step {step}, gradient {index}: {np.abs(a - b).max()} vs {scale}"
+    for (ra, rc, mean_k), (ta, tc, mean_t) in zip(kr, tr, strict=True):
+        assert ra == pytest.approx(ta, rel=1e-3, abs=1e-5) and rc == pytest.approx(tc, rel=1e-3, abs=1e-5)
+        np.testing.assert_allclose(mean_k, mean_t, rtol=1e-5, atol=1e-5)
+    for a, b in zip(kz, tz, strict=True):
+        assert (a - b).abs().max() < 1e-3 * max(b.abs().max().item(), 1e-6)
+    np.testing.assert_allclose(kn, tn, rtol=1e-3)
+
+
+def test_squared_norms_flag_non_finite_gradients():
+    policy = make_policy(ACTION_SPACES["discrete"])
+    for backend in both(policy):
+        policy.critic.weights[1].grad.zero_()
+        policy.critic.weights[1].grad[0, 0] = float("nan")
+        norms = backend.squared_norms()
+        assert not np.isfinite(norms[2 * policy.actor.n_layers + 2]) and np.isfinite(norms[0])
