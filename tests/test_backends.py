@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.logger import Logger
 
+from sb3_mapprop import MAPProp
 from sb3_mapprop.backends import KernelBackend, TorchBackend, make_backend
 from sb3_mapprop.coagent import critic_coefficients
 from sb3_mapprop.policies import MAPPropPolicy
@@ -72,7 +74,6 @@ def test_same_settling_traces_and_gradients(head, batch, settle_noise, net_arch,
     far below the size of one update."""
     policy = make_policy(ACTION_SPACES[head], net_arch, activation_fn)
     kb, tb = both(policy)
-    rng = np.random.default_rng(1)
     results = {}
     for name, backend in (("kernel", kb), ("torch", tb)):
         policy.reseed(11)
@@ -116,3 +117,32 @@ def test_squared_norms_flag_non_finite_gradients():
         policy.critic.weights[1].grad[0, 0] = float("nan")
         norms = backend.squared_norms()
         assert not np.isfinite(norms[2 * policy.actor.n_layers + 2]) and np.isfinite(norms[0])
+
+
+def params_of(model):
+    return [p.detach().clone() for p in model.policy.parameters()]
+
+
+@pytest.mark.parametrize("mode", ["online", "gae"])
+def test_torch_path_and_kernel_path_give_the_same_update(mode):
+    fast, slow = (
+        # SGD keeps the update linear in the gradients, so float32 rounding is not amplified as by Adam
+        MAPProp(
+            "MlpPolicy", "CartPole-v1", n_steps=3, seed=3, mode=mode,
+            policy_kwargs={"use_fast_kernel": kernel, "optimizer_class": th.optim.SGD, "optimizer_kwargs": {}},
+        )
+        for kernel in (True, False)
+    )  # fmt: skip
+    slow.policy.load_state_dict(fast.policy.state_dict())
+    start = params_of(fast)
+    fast.learn(3)  # one rollout of 3 steps, then its updates through the kernel
+    for name in ("observations", "actions", "rewards", "episode_starts", "values", "advantages", "returns",
+                 "actor_hidden", "critic_hidden", "critic_output"):  # fmt: skip
+        setattr(slow.rollout_buffer, name, getattr(fast.rollout_buffer, name).copy())
+    slow.rollout_buffer.full = True
+    slow.rollout_buffer.generator_ready = fast.rollout_buffer.generator_ready  # gae's get() flattened them
+    slow.set_logger(Logger(folder=None, output_formats=[]))
+    slow.train()  # the same rollout through the torch path
+    for a, b, s in zip(params_of(fast), params_of(slow), start):
+        assert not th.equal(a, s)
+        assert th.allclose(a, b, atol=1e-6)

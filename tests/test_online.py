@@ -1,5 +1,6 @@
 """The online mode (Algorithm 2): traces, one step against an independent computation, schedules."""
 
+
 from pathlib import Path
 
 import gymnasium as gym

@@ -71,3 +71,19 @@ def test_a_model_saved_by_version_0_1_0_loads_and_learns():
     np.testing.assert_allclose(th.cat([a_pot, c_pot], 1).numpy(), np.load(DATA / "mapprop_0.1.0_cartpole_potentials.npy"), rtol=1e-6)
     model.learn(20, reset_num_timesteps=False)
     assert model.num_timesteps == 320
+
+
+def test_save_load_same_deterministic_predictions(tmp_path):
+    model = MAPProp("MlpPolicy", "CartPole-v1", n_steps=2, seed=0).learn(100)
+    path = tmp_path / "mapprop"
+    model.save(path)
+    loaded = MAPProp.load(path, device="cpu")
+    obs = np.random.default_rng(0).standard_normal((16, 4)).astype(np.float32)
+    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
+    opt_a, opt_b = model.policy.optimizer.state_dict(), loaded.policy.optimizer.state_dict()
+    for key, state in opt_a["state"].items():
+        assert th.equal(state["exp_avg"], opt_b["state"][key]["exp_avg"])
+    assert [g["lr"] for g in opt_a["param_groups"]] == [g["lr"] for g in opt_b["param_groups"]]
+    # training continues after loading
+    loaded.set_env(make_vec_env("CartPole-v1", n_envs=1))
+    loaded.learn(20)

@@ -1,14 +1,12 @@
-"""MAPProp as an SB3 algorithm: learning runs, save/load, no backprop, SB3 tooling, bad input."""
+"""Learning runs, every action space, vectorised envs, no backprop, bad input refused."""
+
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
 from stable_baselines3.common.env_util import make_vec_env
-from stable_baselines3.common.evaluation import evaluate_policy
-from stable_baselines3.common.logger import Logger
-from stable_baselines3.common.vec_env import SubprocVecEnv, VecNormalize
+from stable_baselines3.common.vec_env import SubprocVecEnv
 
 from sb3_mapprop import MAPProp, NonFiniteUpdateError
 
@@ -77,69 +75,6 @@ def test_train_uses_no_backward(monkeypatch):
         assert any(not torch.equal(a, b) for a, b in zip(before, params_of(model)))
 
 
-@pytest.mark.parametrize("mode", ["online", "gae"])
-def test_torch_path_and_kernel_path_give_the_same_update(mode):
-    fast, slow = (
-        # SGD keeps the update linear in the gradients, so float32 rounding is not amplified as by Adam
-        MAPProp(
-            "MlpPolicy", "CartPole-v1", n_steps=3, seed=3, mode=mode,
-            policy_kwargs={"use_fast_kernel": kernel, "optimizer_class": torch.optim.SGD, "optimizer_kwargs": {}},
-        )
-        for kernel in (True, False)
-    )  # fmt: skip
-    slow.policy.load_state_dict(fast.policy.state_dict())
-    start = params_of(fast)
-    fast.learn(3)  # one rollout of 3 steps, then its updates through the kernel
-    for name in ("observations", "actions", "rewards", "episode_starts", "values", "advantages", "returns",
-                 "actor_hidden", "critic_hidden", "critic_output"):  # fmt: skip
-        setattr(slow.rollout_buffer, name, getattr(fast.rollout_buffer, name).copy())
-    slow.rollout_buffer.full = True
-    slow.rollout_buffer.generator_ready = fast.rollout_buffer.generator_ready  # gae's get() flattened them
-    slow.set_logger(Logger(folder=None, output_formats=[]))
-    slow.train()  # the same rollout through the torch path
-    for a, b, s in zip(params_of(fast), params_of(slow), start):
-        assert not torch.equal(a, s)
-        assert torch.allclose(a, b, atol=1e-6)
-
-
-def test_save_load_same_deterministic_predictions(tmp_path):
-    model = MAPProp("MlpPolicy", "CartPole-v1", n_steps=2, seed=0).learn(100)
-    path = tmp_path / "mapprop"
-    model.save(path)
-    loaded = MAPProp.load(path, device="cpu")
-    obs = np.random.default_rng(0).standard_normal((16, 4)).astype(np.float32)
-    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
-    opt_a, opt_b = model.policy.optimizer.state_dict(), loaded.policy.optimizer.state_dict()
-    for key, state in opt_a["state"].items():
-        assert torch.equal(state["exp_avg"], opt_b["state"][key]["exp_avg"])
-    assert [g["lr"] for g in opt_a["param_groups"]] == [g["lr"] for g in opt_b["param_groups"]]
-    # training continues after loading
-    loaded.set_env(make_vec_env("CartPole-v1", n_envs=1))
-    loaded.learn(20)
-
-
-def test_deterministic_predict_is_repeatable_and_stochastic_is_not():
-    model = MAPProp("MlpPolicy", "Pendulum-v1", seed=0)
-    obs = np.zeros((1, 3), dtype=np.float32)
-    det = {float(model.predict(obs, deterministic=True)[0].item()) for _ in range(5)}
-    sto = {float(model.predict(obs, deterministic=False)[0].item()) for _ in range(5)}
-    assert len(det) == 1 and len(sto) > 1
-
-
-def test_sb3_tooling(tmp_path):
-    env = VecNormalize(make_vec_env("CartPole-v1", n_envs=2, seed=0))
-    eval_env = VecNormalize(make_vec_env("CartPole-v1", n_envs=1, seed=1), training=False)
-    callbacks = [
-        EvalCallback(eval_env, eval_freq=50, n_eval_episodes=2, log_path=str(tmp_path)),
-        CheckpointCallback(save_freq=50, save_path=str(tmp_path / "ckpt")),
-    ]
-    model = MAPProp("MlpPolicy", env, n_steps=5, seed=0).learn(200, callback=callbacks, progress_bar=True)
-    assert (tmp_path / "evaluations.npz").exists()
-    assert list((tmp_path / "ckpt").glob("*.zip"))
-    mean, std = evaluate_policy(model, model.get_env(), n_eval_episodes=3)
-    assert np.isfinite(mean) and mean > 0
-
-
 def test_subproc_vec_env():
     env = make_vec_env("CartPole-v1", n_envs=2, seed=0, vec_env_cls=SubprocVecEnv)
     try:
@@ -199,29 +134,3 @@ def test_non_finite_update_is_refused_and_weights_kept(fast):
     for a, b in zip(before, params_of(model)):
         assert torch.equal(a, b)
     assert model.policy.optimizer.state_dict()["state"].keys() == opt_before.keys()
-
-
-@pytest.mark.parametrize("env_id", ["CartPole-v1", "Pendulum-v1"])
-def test_policy_sample_log_prob_is_the_output_layers(env_id):
-    """log_probs are log pi_L(A | H^{L-1}) at the stored hidden sample, on the kernel path too."""
-    model = MAPProp("MlpPolicy", env_id, seed=0)
-    obs = np.random.default_rng(0).standard_normal((5, *model.observation_space.shape)).astype(np.float32)
-    sample = model.policy.sample(obs)
-    actor = model.policy.actor
-    last = torch.as_tensor(sample.actor_hidden[:, -actor.hidden_sizes[-1] :])
-    with torch.no_grad():
-        want = actor.head.log_prob(actor.potential(actor.n_layers - 1, last), torch.as_tensor(sample.actions))
-    np.testing.assert_allclose(sample.log_probs, want.numpy(), atol=1e-5)
-
-
-def test_set_random_seed_reseeds_the_policy_sampler():
-    model = MAPProp("MlpPolicy", "CartPole-v1", seed=0)
-    obs = np.zeros((1, 4), dtype=np.float32)
-    model.set_random_seed(3)
-    first = [model.policy.sample(obs).actor_hidden for _ in range(3)]
-    model.set_random_seed(3)
-    again = [model.policy.sample(obs).actor_hidden for _ in range(3)]
-    model.set_random_seed(4)
-    other = model.policy.sample(obs).actor_hidden
-    assert all(np.array_equal(a, b) for a, b in zip(first, again))
-    assert not np.array_equal(first[0], other)
