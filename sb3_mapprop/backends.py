@@ -9,6 +9,7 @@ policy's numpy generator in the same layout, so given the same seed they sample 
 
 from __future__ import annotations
 
+import itertools
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -101,7 +102,14 @@ class Backend(ABC):
 
     @abstractmethod
     def settle(
-        self, name: str, x: Any, hidden: np.ndarray, output: np.ndarray, n_steps: int, step_sizes: list[float], noise_std: float
+        self,
+        name: str,
+        x: Any,
+        hidden: np.ndarray,
+        output: np.ndarray,
+        n_steps: int,
+        step_sizes: list[float],
+        noise_std: float,
     ) -> SettledBatch:
         """MAP gradient ascent (eq. 8/9) on a copy of ``hidden``, the output clamped at ``output``."""
 
@@ -163,7 +171,14 @@ class KernelBackend(Backend):
         return PolicySample(actions, c_pot[:, 0].copy(), log_probs.astype(np.float32), a_h, c_h, c_val[:, 0].copy())
 
     def settle(
-        self, name: str, x: np.ndarray, hidden: np.ndarray, output: np.ndarray, n_steps: int, step_sizes: list[float], noise_std: float
+        self,
+        name: str,
+        x: np.ndarray,
+        hidden: np.ndarray,
+        output: np.ndarray,
+        n_steps: int,
+        step_sizes: list[float],
+        noise_std: float,
     ) -> SettledBatch:
         h = np.array(hidden, dtype=np.float32, order="C")  # settled in place: a copy, the buffer keeps the sample
         k = self.kernels[name]
@@ -191,7 +206,7 @@ class KernelBackend(Backend):
             kernel.trace_step(x, h, k.offs, k.uoffs, sig, coef, decay, signal, zw, zb, grads_w, grads_b)
             return
         # a batch update is a few small matrix products: torch's, on views of the kernel's arrays
-        split = lambda a, offs: [th.from_numpy(a[:, i:j].copy()) for i, j in zip(offs[:-1], offs[1:], strict=True)]  # noqa: E731
+        split = lambda a, offs: [th.from_numpy(a[:, i:j].copy()) for i, j in itertools.pairwise(offs)]  # noqa: E731
         inputs = [th.from_numpy(x), *split(h, k.offs)]
         updates = weight_gradients(inputs, split(sig, k.uoffs), th.from_numpy(np.asarray(signal * coef, dtype=np.float32)))
         for (dw, db), gw, gb in zip(updates, grads_w, grads_b, strict=True):
@@ -240,12 +255,21 @@ class TorchBackend(Backend):
 
     @th.no_grad()
     def settle(
-        self, name: str, x: th.Tensor, hidden: np.ndarray, output: np.ndarray, n_steps: int, step_sizes: list[float], noise_std: float
+        self,
+        name: str,
+        x: th.Tensor,
+        hidden: np.ndarray,
+        output: np.ndarray,
+        n_steps: int,
+        step_sizes: list[float],
+        noise_std: float,
     ) -> SettledBatch:
         net = self.networks[name]
         hiddens = list(th.split(self._tensor(hidden), net.hidden_sizes, dim=1))
         noise = self.settle_noise(n_steps, len(hidden), name, noise_std)
-        settled = net.settle(x, hiddens, self._tensor(output), n_steps, step_sizes, noise=None if noise is None else self._tensor(noise))
+        settled = net.settle(
+            x, hiddens, self._tensor(output), n_steps, step_sizes, noise=None if noise is None else self._tensor(noise)
+        )
         return SettledBatch(settled, settled.output_potential[:, 0].cpu().numpy(), float(settled.residual.mean()))
 
     @th.no_grad()
@@ -266,7 +290,9 @@ class TorchBackend(Backend):
             updates = weight_gradients(inputs, state.signals, self._tensor(np.asarray(signal * coef, dtype=np.float32)))
         else:
             coef_t = self._tensor(np.asarray(coef, dtype=np.float32)).reshape(-1, 1)
-            traces.accumulate(name, per_sample_weight_gradients(inputs, [s * coef_t for s in state.signals]), self._tensor(decay))
+            traces.accumulate(
+                name, per_sample_weight_gradients(inputs, [s * coef_t for s in state.signals]), self._tensor(decay)
+            )
             updates = traces.ascent_direction(name, self._tensor(np.asarray(signal, dtype=np.float32)))
         for layer, (dw, db) in enumerate(updates):
             net.weights[layer].grad.copy_(-dw)  # type: ignore[union-attr]

@@ -60,7 +60,9 @@ class OutputHead:
     def __init__(self, n_potentials: int) -> None:
         self.n_potentials = n_potentials
 
-    def sample(self, potential: torch.Tensor, normal: torch.Tensor | None = None, uniform: torch.Tensor | None = None) -> torch.Tensor:
+    def sample(
+        self, potential: torch.Tensor, normal: torch.Tensor | None = None, uniform: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """
         Draw an output. Without ``normal``/``uniform`` torch's generator draws; given them (standard
         normal draws shaped like the potential, uniform draws shaped ``(batch, n_draws)``), the draw is
@@ -96,7 +98,9 @@ class CategoricalHead(OutputHead):
     def probs(self, potential: torch.Tensor) -> torch.Tensor:
         return torch.softmax(potential / self.temperature, dim=-1)
 
-    def sample(self, potential: torch.Tensor, normal: torch.Tensor | None = None, uniform: torch.Tensor | None = None) -> torch.Tensor:
+    def sample(
+        self, potential: torch.Tensor, normal: torch.Tensor | None = None, uniform: torch.Tensor | None = None
+    ) -> torch.Tensor:
         probs = self.probs(potential)
         if uniform is None:
             return torch.multinomial(probs, 1).squeeze(-1)
@@ -133,7 +137,9 @@ class MultiCategoricalHead(OutputHead):
     def _split(self, potential: torch.Tensor) -> tuple[torch.Tensor, ...]:
         return torch.split(potential, self.nvec, dim=-1)
 
-    def sample(self, potential: torch.Tensor, normal: torch.Tensor | None = None, uniform: torch.Tensor | None = None) -> torch.Tensor:
+    def sample(
+        self, potential: torch.Tensor, normal: torch.Tensor | None = None, uniform: torch.Tensor | None = None
+    ) -> torch.Tensor:
         parts = self._split(potential)
         draws = [None] * len(self.heads) if uniform is None else list(uniform.T)
         return torch.stack([h.sample(p, uniform=u) for h, p, u in zip(self.heads, parts, draws, strict=True)], dim=-1)
@@ -143,11 +149,11 @@ class MultiCategoricalHead(OutputHead):
 
     def signal(self, potential: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         parts = self._split(potential)
-        return torch.cat([h.signal(p, action[..., i]) for i, (h, p) in enumerate(zip(self.heads, parts))], dim=-1)
+        return torch.cat([h.signal(p, action[..., i]) for i, (h, p) in enumerate(zip(self.heads, parts, strict=True))], dim=-1)
 
     def log_prob(self, potential: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         parts = self._split(potential)
-        return sum(h.log_prob(p, action[..., i]) for i, (h, p) in enumerate(zip(self.heads, parts)))  # type: ignore[return-value]
+        return sum(h.log_prob(p, action[..., i]) for i, (h, p) in enumerate(zip(self.heads, parts, strict=True)))  # type: ignore[return-value]
 
 
 class BernoulliHead(OutputHead):
@@ -163,7 +169,9 @@ class BernoulliHead(OutputHead):
         self.temperature = temperature
         self.n_uniform = n
 
-    def sample(self, potential: torch.Tensor, normal: torch.Tensor | None = None, uniform: torch.Tensor | None = None) -> torch.Tensor:
+    def sample(
+        self, potential: torch.Tensor, normal: torch.Tensor | None = None, uniform: torch.Tensor | None = None
+    ) -> torch.Tensor:
         probs = torch.sigmoid(potential / self.temperature)
         if uniform is None:
             return torch.bernoulli(probs)
@@ -192,7 +200,9 @@ class GaussianHead(OutputHead):
         super().__init__(dim)
         self.variance = variance
 
-    def sample(self, potential: torch.Tensor, normal: torch.Tensor | None = None, uniform: torch.Tensor | None = None) -> torch.Tensor:
+    def sample(
+        self, potential: torch.Tensor, normal: torch.Tensor | None = None, uniform: torch.Tensor | None = None
+    ) -> torch.Tensor:
         noise = torch.randn_like(potential) if normal is None else normal.reshape(potential.shape)
         return potential + math.sqrt(self.variance) * noise
 
@@ -249,9 +259,7 @@ class CoagentNetwork(nn.Module):
     ) -> None:
         super().__init__()
         if len(hidden_variances) != len(hidden_sizes):
-            raise ValueError(
-                f"hidden_variances has {len(hidden_variances)} entries for {len(hidden_sizes)} hidden layers"
-            )
+            raise ValueError(f"hidden_variances has {len(hidden_variances)} entries for {len(hidden_sizes)} hidden layers")
         activation(activation_fn, torch.zeros(1))  # validates the name
         self.activation_fn = activation_fn
         self.head = head
@@ -260,7 +268,7 @@ class CoagentNetwork(nn.Module):
         sizes = [int(input_dim), *self.hidden_sizes, head.n_potentials]
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
-        for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
+        for fan_in, fan_out in itertools.pairwise(sizes):
             # Glorot-uniform, zero bias: the reference code's initialisation.
             limit = math.sqrt(6.0 / (fan_in + fan_out))
             self.weights.append(nn.Parameter(torch.empty(fan_in, fan_out).uniform_(-limit, limit)))
@@ -323,7 +331,7 @@ class CoagentNetwork(nn.Module):
         """
         signals, means = [], []
         inputs = obs
-        for layer, (h, variance) in enumerate(zip(hiddens, self.hidden_variances)):
+        for layer, (h, variance) in enumerate(zip(hiddens, self.hidden_variances, strict=True)):
             mean, slope = activation(self.activation_fn, self.potential(layer, inputs))
             signals.append((h - mean) * slope / variance)
             means.append(mean)
@@ -341,7 +349,7 @@ class CoagentNetwork(nn.Module):
         """
         return [
             (mean - h) / variance + signals[layer + 1] @ self.weights[layer + 1].T
-            for layer, (h, mean, variance) in enumerate(zip(hiddens, means, self.hidden_variances))
+            for layer, (h, mean, variance) in enumerate(zip(hiddens, means, self.hidden_variances, strict=True))
         ]
 
     def settle(
@@ -389,13 +397,11 @@ class CoagentNetwork(nn.Module):
         """``H^{l-1}`` for every layer l: the observation, then the hidden values."""
         return [obs, *hiddens]
 
-    def log_prob_layers(
-        self, obs: torch.Tensor, hiddens: Sequence[torch.Tensor], output: torch.Tensor
-    ) -> list[torch.Tensor]:
+    def log_prob_layers(self, obs: torch.Tensor, hiddens: Sequence[torch.Tensor], output: torch.Tensor) -> list[torch.Tensor]:
         """``log pi_l(H^{l-1}, H^l; W^l)`` of every layer, per sample (differentiable; for tests and diagnostics)."""
         logps = []
         inputs = obs
-        for layer, (h, variance) in enumerate(zip(hiddens, self.hidden_variances)):
+        for layer, (h, variance) in enumerate(zip(hiddens, self.hidden_variances, strict=True)):
             mean, _ = activation(self.activation_fn, self.potential(layer, inputs))
             logps.append(gaussian_log_prob(h, mean, variance))
             inputs = h
@@ -417,14 +423,14 @@ def weight_gradients(
     """
     batch = coefficients.shape[0]
     weighted = [s * coefficients.reshape(-1, 1) for s in signals]
-    return [(x.T @ w / batch, w.mean(0)) for x, w in zip(inputs, weighted)]
+    return [(x.T @ w / batch, w.mean(0)) for x, w in zip(inputs, weighted, strict=True)]
 
 
 def per_sample_weight_gradients(
     inputs: Sequence[torch.Tensor], signals: Sequence[torch.Tensor]
 ) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """``grad_W log pi_l`` and ``grad_b log pi_l`` of every sample (for eligibility traces), ``(batch, fan_in, fan_out)``."""
-    return [(x.unsqueeze(-1) * s.unsqueeze(-2), s) for x, s in zip(inputs, signals)]
+    return [(x.unsqueeze(-1) * s.unsqueeze(-2), s) for x, s in zip(inputs, signals, strict=True)]
 
 
 def critic_coefficients(

@@ -213,7 +213,9 @@ class MAPProp(OnPolicyAlgorithm):
             actor_hidden_dim=sum(self.policy.actor.hidden_sizes),
             critic_hidden_dim=sum(self.policy.critic.hidden_sizes),
         )
-        self._explained_variance = WindowedExplainedVariance(max(defaults.EXPLAINED_VARIANCE_WINDOW, self.n_steps * self.n_envs))
+        self._explained_variance = WindowedExplainedVariance(
+            max(defaults.EXPLAINED_VARIANCE_WINDOW, self.n_steps * self.n_envs)
+        )
         self._restore_run_state()
 
     def _restore_run_state(self) -> None:
@@ -226,7 +228,9 @@ class MAPProp(OnPolicyAlgorithm):
             z.shape == f.shape for name in NETWORKS for z, f in zip(loaded.weights[name], fresh.weights[name], strict=True)
         ):
             for name in NETWORKS:
-                for mine, theirs in zip(fresh.weights[name] + fresh.biases[name], loaded.weights[name] + loaded.biases[name], strict=True):
+                for mine, theirs in zip(
+                    fresh.weights[name] + fresh.biases[name], loaded.weights[name] + loaded.biases[name], strict=True
+                ):
                     mine.copy_(theirs)
         self.traces = fresh
         sampler_state = getattr(self, "_sampler_state", None)
@@ -383,8 +387,17 @@ class MAPProp(OnPolicyAlgorithm):
             for t in range(buf.buffer_size):
                 delta = buf.advantages[t]  # one-step TD errors (the buffer's lambda is 0)
                 decay = (decay_rate * (1.0 - buf.episode_starts[t])).astype(np.float32)
-                yield UpdateBatch(buf.observations[t], buf.actions[t], buf.actor_hidden[t], buf.critic_hidden[t],
-                                  buf.critic_output[t], buf.values[t], delta, delta, decay)  # fmt: skip
+                yield UpdateBatch(
+                    buf.observations[t],
+                    buf.actions[t],
+                    buf.actor_hidden[t],
+                    buf.critic_hidden[t],
+                    buf.critic_output[t],
+                    buf.values[t],
+                    delta,
+                    delta,
+                    decay,
+                )
             return
         for _ in range(self.n_epochs):
             for data in buf.get(self.batch_size):
@@ -392,8 +405,17 @@ class MAPProp(OnPolicyAlgorithm):
                 if self.normalize_advantage and len(advantages) > 1:
                     advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
                 # eq. 16/17 with the lambda-return as the critic's target A*
-                yield UpdateBatch(data.observations, data.actions, data.actor_hidden, data.critic_hidden, data.critic_output,
-                                  data.old_values, advantages, data.returns - data.old_values, None)  # fmt: skip
+                yield UpdateBatch(
+                    data.observations,
+                    data.actions,
+                    data.actor_hidden,
+                    data.critic_hidden,
+                    data.critic_output,
+                    data.old_values,
+                    advantages,
+                    data.returns - data.old_values,
+                    None,
+                )
 
     def train(self) -> None:
         """One update per batch of :meth:`_update_batches`: settle actor and critic with their outputs
@@ -403,20 +425,39 @@ class MAPProp(OnPolicyAlgorithm):
         self._update_learning_rate()
         backend, optimizer = self.policy.backend, self.policy.optimizer
         n_actor = 2 * self.policy.actor.n_layers
-        sums = dict.fromkeys(("actor_update_norm", "critic_update_norm", "settle_residual_actor", "settle_residual_critic"), 0.0)
+        sums = dict.fromkeys(
+            ("actor_update_norm", "critic_update_norm", "settle_residual_actor", "settle_residual_critic"), 0.0
+        )
         advantages, n_updates = 0.0, 0
         with th.no_grad():
             for batch in self._update_batches():
                 x = backend.features(batch.observations)
-                actor = backend.settle("actor", x, batch.actor_hidden, batch.actions, self.n_settle_steps,
-                                       self.settle_step_sizes("actor"), self.settle_noise)  # fmt: skip
-                critic = backend.settle("critic", x, batch.critic_hidden, batch.critic_output, self.n_settle_steps,
-                                        self.settle_step_sizes("critic"), self.settle_noise)  # fmt: skip
+                actor = backend.settle(
+                    "actor",
+                    x,
+                    batch.actor_hidden,
+                    batch.actions,
+                    self.n_settle_steps,
+                    self.settle_step_sizes("actor"),
+                    self.settle_noise,
+                )
+                critic = backend.settle(
+                    "critic",
+                    x,
+                    batch.critic_hidden,
+                    batch.critic_output,
+                    self.n_settle_steps,
+                    self.settle_step_sizes("critic"),
+                    self.settle_noise,
+                )
                 critic_coef = critic_coefficients(self.critic_rule, batch.critic_output, batch.values, critic.output_mean)
                 traces = None if batch.decay is None else self.traces
-                backend.write_gradients("actor", x, actor, np.ones_like(batch.actor_signal), batch.actor_signal, traces, batch.decay)
-                backend.write_gradients("critic", x, critic, np.asarray(critic_coef, dtype=np.float32), batch.critic_signal,
-                                        traces, batch.decay)  # fmt: skip
+                backend.write_gradients(
+                    "actor", x, actor, np.ones_like(batch.actor_signal), batch.actor_signal, traces, batch.decay
+                )
+                backend.write_gradients(
+                    "critic", x, critic, np.asarray(critic_coef, dtype=np.float32), batch.critic_signal, traces, batch.decay
+                )
                 squares = backend.squared_norms()
                 if not np.isfinite(squares).all():
                     self._refuse(squares)

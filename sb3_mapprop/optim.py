@@ -73,7 +73,12 @@ class KernelAdam(th.optim.Adam):
     @staticmethod
     def _plain(group: dict[str, Any]) -> bool:
         """Adam without weight decay, amsgrad, maximize or differentiable: what the compiled step does."""
-        return group["weight_decay"] == 0 and not group["amsgrad"] and not group["maximize"] and not group.get("differentiable", False)
+        return (
+            group["weight_decay"] == 0
+            and not group["amsgrad"]
+            and not group["maximize"]
+            and not group.get("differentiable", False)
+        )
 
     @classmethod
     def _check_master_group(cls, group: dict[str, Any]) -> None:
@@ -100,7 +105,8 @@ class KernelAdam(th.optim.Adam):
 
     def _can_use_kernel(self) -> bool:
         return all(
-            self._plain(g) and all(p.device.type == "cpu" and p.dtype == th.float32 and p.grad is not None for p in g["params"])
+            self._plain(g)
+            and all(p.device.type == "cpu" and p.dtype == th.float32 and p.grad is not None for p in g["params"])
             for g in self.param_groups
         )
 
@@ -130,7 +136,10 @@ class KernelAdam(th.optim.Adam):
             tuple(s["exp_avg_sq"].numpy().reshape(-1) for s in states),
             tuple(s["step"].numpy().reshape(1) for s in states),
             # where the steps accumulate: the float64 masters, or the parameters themselves
-            tuple((s["master"] if self.master_weights else p.detach()).numpy().reshape(-1) for p, s in zip(params, states)),
+            tuple(
+                (s["master"] if self.master_weights else p.detach()).numpy().reshape(-1)
+                for p, s in zip(params, states, strict=True)
+            ),
             states[0]["exp_avg"],
             params[0].grad,
         )

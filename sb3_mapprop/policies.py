@@ -13,6 +13,8 @@ from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 
+from sb3_mapprop import defaults
+from sb3_mapprop.backends import Backend, PolicySample, make_backend
 from sb3_mapprop.coagent import (
     ACTIVATIONS,
     BernoulliHead,
@@ -22,8 +24,6 @@ from sb3_mapprop.coagent import (
     MultiCategoricalHead,
     OutputHead,
 )
-from sb3_mapprop import defaults
-from sb3_mapprop.backends import Backend, PolicySample, make_backend
 from sb3_mapprop.optim import KernelAdam
 from sb3_mapprop.utils import check_positive_list
 
@@ -153,7 +153,7 @@ class MAPPropPolicy(BasePolicy):
         """One optimizer group per layer of each network, so that every layer has its own rate."""
         groups = []
         for name, net in (("actor", self.actor), ("critic", self.critic)):
-            for layer, (w, b) in enumerate(zip(net.weights, net.biases)):
+            for layer, (w, b) in enumerate(zip(net.weights, net.biases, strict=True)):
                 groups.append({"params": [w, b], "lr": lr, "network": name, "layer": layer})
         return groups
 

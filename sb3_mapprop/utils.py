@@ -26,7 +26,11 @@ def check_positive_list(name: str, values: Sequence[float], length: int) -> list
 
 def check_integer(name: str, value: object, minimum: int) -> int:
     """An integer hyperparameter (not a bool, not a float with a fraction) of at least ``minimum``."""
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)) or value != int(value):
+    if (
+        isinstance(value, (bool, np.bool_))
+        or not isinstance(value, (int, float, np.integer, np.floating))
+        or value != int(value)
+    ):
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
     if int(value) < minimum:
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")

@@ -58,13 +58,26 @@ def make_env(n_envs: int, box: bool) -> DummyVecEnv:
 
 def sgd_model(env, **kwargs) -> MAPProp:
     return MAPProp(
-        "MlpPolicy", env, seed=0, gamma=GAMMA, gae_lambda=LAMBDA, n_settle_steps=5, learning_rate=0.05,
-        actor_lr_scales=(1.0, 0.5, 0.5), critic_lr_scales=(1.0, 0.5, 0.5), temperature=1.5,
-        actor_variances=(0.05, 0.1, 0.2), critic_variances=(0.05, 0.1, 0.2),
-        policy_kwargs={"net_arch": [6, 5], "optimizer_class": th.optim.SGD, "optimizer_kwargs": {},
-                       "use_fast_kernel": kwargs.pop("fast", True)},
+        "MlpPolicy",
+        env,
+        seed=0,
+        gamma=GAMMA,
+        gae_lambda=LAMBDA,
+        n_settle_steps=5,
+        learning_rate=0.05,
+        actor_lr_scales=(1.0, 0.5, 0.5),
+        critic_lr_scales=(1.0, 0.5, 0.5),
+        temperature=1.5,
+        actor_variances=(0.05, 0.1, 0.2),
+        critic_variances=(0.05, 0.1, 0.2),
+        policy_kwargs={
+            "net_arch": [6, 5],
+            "optimizer_class": th.optim.SGD,
+            "optimizer_kwargs": {},
+            "use_fast_kernel": kwargs.pop("fast", True),
+        },
         **kwargs,
-    )  # fmt: skip
+    )
 
 
 class Reference:
@@ -113,8 +126,12 @@ def run_online_reference(model: MAPProp, env: DummyVecEnv, n_rollouts: int, crit
     starting weights, then one update per stored step, traces per env kept across rollouts."""
     ref = Reference(model)
     n_envs, n_steps = env.num_envs, model.n_steps
-    traces = {name: [[(th.zeros_like(w), th.zeros_like(b)) for w, b in zip(net.weights, net.biases, strict=True)]
-                     for _ in range(n_envs)] for name, net in ref.nets.items()}  # fmt: skip
+    traces = {
+        name: [
+            [(th.zeros_like(w), th.zeros_like(b)) for w, b in zip(net.weights, net.biases, strict=True)] for _ in range(n_envs)
+        ]
+        for name, net in ref.nets.items()
+    }
     obs = env.reset()
     episode_start = np.ones(n_envs, dtype=bool)
     pending = None
@@ -123,7 +140,7 @@ def run_online_reference(model: MAPProp, env: DummyVecEnv, n_rollouts: int, crit
         for _ in range(n_steps):
             sample = pending if pending is not None else ref.sample(obs)
             pending = None
-            _, action, a_pot = sample["actor"]
+            _, action, _a_pot = sample["actor"]
             env_action = np.clip(action.numpy(), -1, 1) if ref.box else action.numpy()
             new_obs, rewards, dones, infos = env.step(env_action)
             rewards = rewards.astype(np.float32)
@@ -151,10 +168,16 @@ def run_online_reference(model: MAPProp, env: DummyVecEnv, n_rollouts: int, crit
                     if name == "critic":
                         coef = float(critic_coefficients(critic_rule, out_i[0, 0], value[i], settled_mean))
                     decay = 0.0 if starts[i] else GAMMA * LAMBDA
-                    traces[name][i] = [(decay * zw + coef * gw, decay * zb + coef * gb)
-                                       for (zw, zb), (gw, gb) in zip(traces[name][i], grads, strict=True)]  # fmt: skip
+                    traces[name][i] = [
+                        (decay * zw + coef * gw, decay * zb + coef * gb)
+                        for (zw, zb), (gw, gb) in zip(traces[name][i], grads, strict=True)
+                    ]
                     step = [(delta[i] * zw / n_envs, delta[i] * zb / n_envs) for zw, zb in traces[name][i]]
-                    directions = step if directions is None else [(a + c, b + d) for (a, b), (c, d) in zip(directions, step, strict=True)]
+                    directions = (
+                        step
+                        if directions is None
+                        else [(a + c, b + d) for (a, b), (c, d) in zip(directions, step, strict=True)]
+                    )
                 ref.ascend(name, directions)
     return ref
 
@@ -164,8 +187,10 @@ def assert_same_weights(model: MAPProp, ref: Reference, initial: dict, rel: floa
     for name in ("actor", "critic"):
         net, ref_net, start = getattr(model.policy, name), ref.nets[name], initial[name]
         for layer in range(net.n_layers):
-            for got, want, before in ((net.weights[layer], ref_net.weights[layer], start[layer][0]),
-                                      (net.biases[layer], ref_net.biases[layer], start[layer][1])):  # fmt: skip
+            for got, want, before in (
+                (net.weights[layer], ref_net.weights[layer], start[layer][0]),
+                (net.biases[layer], ref_net.biases[layer], start[layer][1]),
+            ):
                 moved = (want - before).abs().max().item()
                 assert moved > 1e-5, f"{name} layer {layer + 1} did not move: the test would see nothing"
                 err = (got - want).abs().max().item()
@@ -173,8 +198,10 @@ def assert_same_weights(model: MAPProp, ref: Reference, initial: dict, rel: floa
 
 
 def snapshot(model: MAPProp) -> dict:
-    return {name: [(w.detach().clone(), b.detach().clone()) for w, b in zip(net.weights, net.biases, strict=True)]
-            for name, net in (("actor", model.policy.actor), ("critic", model.policy.critic))}  # fmt: skip
+    return {
+        name: [(w.detach().clone(), b.detach().clone()) for w, b in zip(net.weights, net.biases, strict=True)]
+        for name, net in (("actor", model.policy.actor), ("critic", model.policy.critic))
+    }
 
 
 @pytest.mark.parametrize("fast", [True, False], ids=["kernel", "torch"])
@@ -196,8 +223,19 @@ class BufferSnapshot(BaseCallback):
 
     def _on_rollout_end(self) -> None:
         buf = self.model.rollout_buffer
-        self.data = {k: getattr(buf, k).copy() for k in ("observations", "actions", "advantages", "returns", "values",
-                                                          "actor_hidden", "critic_hidden", "critic_output")}  # fmt: skip
+        self.data = {
+            k: getattr(buf, k).copy()
+            for k in (
+                "observations",
+                "actions",
+                "advantages",
+                "returns",
+                "values",
+                "actor_hidden",
+                "critic_hidden",
+                "critic_output",
+            )
+        }
 
 
 @pytest.mark.parametrize("fast", [True, False], ids=["kernel", "torch"])
@@ -222,7 +260,9 @@ def test_gae_update_ascends_the_advantage_and_the_critic_targets_the_lambda_retu
             x = th.as_tensor(data["observations"][i : i + 1])
             hidden = th.as_tensor(data[f"{name}_hidden"][i : i + 1])
             out = th.as_tensor(data["actions"][i : i + 1, 0] if name == "actor" else data["critic_output"][i : i + 1])
-            grads, settled_mean = ref.local_gradients(name, x, list(th.split(hidden, net.hidden_sizes, 1)), out.reshape(1, -1) if name == "critic" else out)
+            grads, settled_mean = ref.local_gradients(
+                name, x, list(th.split(hidden, net.hidden_sizes, 1)), out.reshape(1, -1) if name == "critic" else out
+            )
             if name == "actor":
                 weight = float(advantages[i])
             else:
@@ -231,6 +271,8 @@ def test_gae_update_ascends_the_advantage_and_the_critic_targets_the_lambda_retu
             step = [(weight * gw / 16, weight * gb / 16) for gw, gb in grads]
             total = step if total is None else [(a + c, b + d) for (a, b), (c, d) in zip(total, step, strict=True)]
         ref.ascend(name, total)
-    initial = {name: [(w.detach().clone(), b.detach().clone()) for w, b in zip(net.weights, net.biases, strict=True)]
-               for name, net in Reference(sgd_model(make_env(4, box=False), n_steps=4, mode="gae", fast=fast)).nets.items()}  # fmt: skip
+    initial = {
+        name: [(w.detach().clone(), b.detach().clone()) for w, b in zip(net.weights, net.biases, strict=True)]
+        for name, net in Reference(sgd_model(make_env(4, box=False), n_steps=4, mode="gae", fast=fast)).nets.items()
+    }
     assert_same_weights(model, ref, initial)

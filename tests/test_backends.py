@@ -21,10 +21,16 @@ ACTION_SPACES = {"discrete": spaces.Discrete(3), "box": spaces.Box(-1, 1, (2,), 
 
 def make_policy(action_space, net_arch=(6, 5), activation_fn="softplus") -> MAPPropPolicy:
     th.manual_seed(0)
-    policy = MAPPropPolicy(spaces.Box(-3, 3, (4,), np.float32), action_space, lambda _: 1e-3, net_arch=list(net_arch),
-                           actor_variances=[0.05, 0.1, 0.2][: len(net_arch)] + [0.3],
-                           critic_variances=[0.02, 0.08, 0.1][: len(net_arch)] + [0.15], temperature=1.7,
-                           activation_fn=activation_fn)  # fmt: skip
+    policy = MAPPropPolicy(
+        spaces.Box(-3, 3, (4,), np.float32),
+        action_space,
+        lambda _: 1e-3,
+        net_arch=list(net_arch),
+        actor_variances=[*[0.05, 0.1, 0.2][: len(net_arch)], 0.3],
+        critic_variances=[*[0.02, 0.08, 0.1][: len(net_arch)], 0.15],
+        temperature=1.7,
+        activation_fn=activation_fn,
+    )
     for b in [*policy.actor.biases, *policy.critic.biases]:
         b.data.normal_(0, 0.3)
     policy.reseed(5)
@@ -85,9 +91,15 @@ def test_same_settling_traces_and_gradients(head, batch, settle_noise, net_arch,
             x = backend.features(obs)
             decay = np.full(batch, 0.0 if step == 0 else 0.9, dtype=np.float32)
             delta = np.random.default_rng(10 + step).standard_normal(batch).astype(np.float32)
-            actor = backend.settle("actor", x, s.actor_hidden, s.actions, 10, [0.025, 0.05, 0.1][: len(net_arch)], settle_noise)
-            critic = backend.settle("critic", x, s.critic_hidden, s.critic_output, 10, [0.01, 0.04, 0.05][: len(net_arch)], settle_noise)
-            coef = np.asarray(critic_coefficients("reference", s.critic_output, s.values, critic.output_mean), dtype=np.float32)
+            actor = backend.settle(
+                "actor", x, s.actor_hidden, s.actions, 10, [0.025, 0.05, 0.1][: len(net_arch)], settle_noise
+            )
+            critic = backend.settle(
+                "critic", x, s.critic_hidden, s.critic_output, 10, [0.01, 0.04, 0.05][: len(net_arch)], settle_noise
+            )
+            coef = np.asarray(
+                critic_coefficients("reference", s.critic_output, s.values, critic.output_mean), dtype=np.float32
+            )
             backend.write_gradients("actor", x, actor, np.ones(batch, dtype=np.float32), delta, traces, decay)
             backend.write_gradients("critic", x, critic, coef, delta, traces, decay)
             written.append(grads(policy))
@@ -128,21 +140,35 @@ def test_torch_path_and_kernel_path_give_the_same_update(mode):
     fast, slow = (
         # SGD keeps the update linear in the gradients, so float32 rounding is not amplified as by Adam
         MAPProp(
-            "MlpPolicy", "CartPole-v1", n_steps=3, seed=3, mode=mode,
+            "MlpPolicy",
+            "CartPole-v1",
+            n_steps=3,
+            seed=3,
+            mode=mode,
             policy_kwargs={"use_fast_kernel": kernel, "optimizer_class": th.optim.SGD, "optimizer_kwargs": {}},
         )
         for kernel in (True, False)
-    )  # fmt: skip
+    )
     slow.policy.load_state_dict(fast.policy.state_dict())
     start = params_of(fast)
     fast.learn(3)  # one rollout of 3 steps, then its updates through the kernel
-    for name in ("observations", "actions", "rewards", "episode_starts", "values", "advantages", "returns",
-                 "actor_hidden", "critic_hidden", "critic_output"):  # fmt: skip
+    for name in (
+        "observations",
+        "actions",
+        "rewards",
+        "episode_starts",
+        "values",
+        "advantages",
+        "returns",
+        "actor_hidden",
+        "critic_hidden",
+        "critic_output",
+    ):
         setattr(slow.rollout_buffer, name, getattr(fast.rollout_buffer, name).copy())
     slow.rollout_buffer.full = True
     slow.rollout_buffer.generator_ready = fast.rollout_buffer.generator_ready  # gae's get() flattened them
     slow.set_logger(Logger(folder=None, output_formats=[]))
     slow.train()  # the same rollout through the torch path
-    for a, b, s in zip(params_of(fast), params_of(slow), start):
+    for a, b, s in zip(params_of(fast), params_of(slow), start, strict=True):
         assert not th.equal(a, s)
         assert th.allclose(a, b, atol=1e-6)

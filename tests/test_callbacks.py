@@ -1,6 +1,5 @@
 """SB3 tooling: callbacks, VecNormalize, evaluation, checkpoints, the progress bar."""
 
-
 import numpy as np
 from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
 from stable_baselines3.common.env_util import make_vec_env
@@ -20,5 +19,5 @@ def test_sb3_tooling(tmp_path):
     model = MAPProp("MlpPolicy", env, n_steps=5, seed=0).learn(200, callback=callbacks, progress_bar=True)
     assert (tmp_path / "evaluations.npz").exists()
     assert list((tmp_path / "ckpt").glob("*.zip"))
-    mean, std = evaluate_policy(model, model.get_env(), n_eval_episodes=3)
+    mean, _std = evaluate_policy(model, model.get_env(), n_eval_episodes=3)
     assert np.isfinite(mean) and mean > 0

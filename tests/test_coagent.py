@@ -61,7 +61,7 @@ def test_hidden_gradient_equals_autograd(head, activation_fn):
     closed = net.hidden_gradient(hiddens, signals, means)
     total = sum(lp.sum() for lp in net.log_prob_layers(obs, hiddens, output))
     auto = torch.autograd.grad(total, hiddens)
-    for c, a in zip(closed, auto):
+    for c, a in zip(closed, auto, strict=True):
         assert torch.allclose(c, a, atol=1e-5, rtol=0)
 
 
@@ -73,7 +73,7 @@ def test_weight_gradients_is_the_weighted_batch_mean():
     inputs = net.layer_inputs(obs, hiddens)
     batched = weight_gradients(inputs, signals, coef)
     per = per_sample_weight_gradients(inputs, signals)
-    for (dw, db), (gw, gb) in zip(batched, per):
+    for (dw, db), (gw, gb) in zip(batched, per, strict=True):
         assert torch.allclose(dw, (coef[:, None, None] * gw).mean(0))
         assert torch.allclose(db, (coef[:, None] * gb).mean(0))
 
@@ -102,7 +102,7 @@ def test_zero_settle_steps_returns_the_samples():
     obs, hiddens, output = sample_state(net)
     with torch.no_grad():
         settled = net.settle(obs, hiddens, output, 0, [0.1, 0.1])
-    for a, b in zip(settled.hiddens, hiddens):
+    for a, b in zip(settled.hiddens, hiddens, strict=True):
         assert torch.equal(a, b)
 
 
@@ -120,7 +120,7 @@ def test_critic_coefficients():
 
 def test_glorot_init_and_zero_bias():
     net = CoagentNetwork(10, [64, 32], CategoricalHead(2, 1.0), [0.1, 0.1])
-    for w, b in zip(net.weights, net.biases):
+    for w, b in zip(net.weights, net.biases, strict=True):
         limit = (6.0 / sum(w.shape)) ** 0.5
         assert w.abs().max() <= limit
         assert w.abs().max() > 0.9 * limit

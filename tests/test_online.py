@@ -1,6 +1,5 @@
 """The online mode (Algorithm 2): traces, one step against an independent computation, schedules."""
 
-
 from pathlib import Path
 
 import gymnasium as gym
@@ -28,8 +27,9 @@ def settled_values(model, name, obs, t):
     hidden = torch.as_tensor(getattr(buf, f"{name}_hidden")[t])
     out = torch.as_tensor(buf.actions[t] if name == "actor" else buf.critic_output[t])
     with torch.no_grad():
-        settled = net.settle(obs, list(torch.split(hidden, net.hidden_sizes, 1)), out, model.n_settle_steps,
-                             model.settle_step_sizes(name))  # fmt: skip
+        settled = net.settle(
+            obs, list(torch.split(hidden, net.hidden_sizes, 1)), out, model.n_settle_steps, model.settle_step_sizes(name)
+        )
     return net, settled, out
 
 
@@ -41,8 +41,17 @@ def fill_buffer(model, episode_starts):
     for start in episode_starts:
         obs = rng.standard_normal((1, 4)).astype(np.float32)
         s = model.policy.sample(obs)
-        buf.add_sample(obs, s.actions, np.ones(1, dtype=np.float32), np.array([start], dtype=np.float32), s.values,
-                       s.log_probs, s.actor_hidden, s.critic_hidden, s.critic_output)  # fmt: skip
+        buf.add_sample(
+            obs,
+            s.actions,
+            np.ones(1, dtype=np.float32),
+            np.array([start], dtype=np.float32),
+            s.values,
+            s.log_probs,
+            s.actor_hidden,
+            s.critic_hidden,
+            s.critic_output,
+        )
     buf.compute_returns_and_advantage(torch.zeros(1), np.zeros(1))
 
 
@@ -74,8 +83,10 @@ def test_trace_bookkeeping_across_an_episode_boundary(second_start, decay):
 def test_one_step_equals_algorithm_2(critic_rule):
     """n_envs=1, n_steps=1: one environment step and one update of Algorithm 2, recomputed here."""
     model = MAPProp("MlpPolicy", "CartPole-v1", n_steps=1, seed=1, critic_rule=critic_rule)
-    before = {name: [(w.detach().clone(), b.detach().clone()) for w, b in zip(net.weights, net.biases)]
-              for name, net in (("actor", model.policy.actor), ("critic", model.policy.critic))}  # fmt: skip
+    before = {
+        name: [(w.detach().clone(), b.detach().clone()) for w, b in zip(net.weights, net.biases, strict=True)]
+        for name, net in (("actor", model.policy.actor), ("critic", model.policy.critic))
+    }
     model.learn(1)
     buf = model.rollout_buffer
     # TD error from the critic means of the forward passes at s and s'
@@ -87,14 +98,15 @@ def test_one_step_equals_algorithm_2(critic_rule):
         net = getattr(model.policy, name)
         # Algorithm 2 settles with the weights before this step's update: a copy holding them
         net_old = type(net)(4, net.hidden_sizes, net.head, net.hidden_variances)
-        for (w0, b0), w, b in zip(before[name], net_old.weights, net_old.biases):
+        for (w0, b0), w, b in zip(before[name], net_old.weights, net_old.biases, strict=True):
             w.data.copy_(w0)
             b.data.copy_(b0)
         hidden = torch.as_tensor(getattr(buf, f"{name}_hidden")[0])
         out = torch.as_tensor(buf.actions[0] if name == "actor" else buf.critic_output[0])
         with torch.no_grad():
-            settled = net_old.settle(obs, list(torch.split(hidden, net.hidden_sizes, 1)), out, 20,
-                                     [0.5 * v for v in net.hidden_variances])  # fmt: skip
+            settled = net_old.settle(
+                obs, list(torch.split(hidden, net.hidden_sizes, 1)), out, 20, [0.5 * v for v in net.hidden_variances]
+            )
         if name == "actor":
             coef = 1.0
         elif critic_rule == "paper":
@@ -106,7 +118,10 @@ def test_one_step_equals_algorithm_2(critic_rule):
         for layer, (gw, gb) in enumerate(grads):
             lr = model.learning_rate * scales[layer]
             # Adam's first step moves each weight by lr * g / (|g| + eps), g the ascent direction delta * z
-            for old, grad, new in ((before[name][layer][0], gw, after.weights[layer]), (before[name][layer][1], gb, after.biases[layer])):
+            for old, grad, new in (
+                (before[name][layer][0], gw, after.weights[layer]),
+                (before[name][layer][1], gb, after.biases[layer]),
+            ):
                 g = delta * coef * grad
                 want = old + lr * g / (g.abs() + 1e-9)
                 # where |g| is near Adam's eps, float32 rounding of g decides the step: only bound those
@@ -119,18 +134,28 @@ def test_one_step_equals_algorithm_2(critic_rule):
 def test_lr_schedule_gives_the_reference_values():
     """The reference's CartPole actor rates: [1e-2, 1e-5, 1e-6] -> [1e-3, 1e-6, 1e-8] over 50k steps."""
     model = MAPProp(
-        "MlpPolicy", "CartPole-v1", learning_rate=1e-2, actor_lr_scales=[1.0, 1e-3, 1e-4],
-        actor_lr_scales_end=[0.1, 1e-4, 1e-6], lr_anneal_steps=50_000,
-    )  # fmt: skip
+        "MlpPolicy",
+        "CartPole-v1",
+        learning_rate=1e-2,
+        actor_lr_scales=[1.0, 1e-3, 1e-4],
+        actor_lr_scales_end=[0.1, 1e-4, 1e-6],
+        lr_anneal_steps=50_000,
+    )
     model._current_progress_remaining = 1.0
-    for steps, want in ((0, [1e-2, 1e-5, 1e-6]), (25_000, [5.5e-3, 5.5e-6, 5.05e-7]), (50_000, [1e-3, 1e-6, 1e-8]),
-                        (80_000, [1e-3, 1e-6, 1e-8])):  # fmt: skip
+    for steps, want in (
+        (0, [1e-2, 1e-5, 1e-6]),
+        (25_000, [5.5e-3, 5.5e-6, 5.05e-7]),
+        (50_000, [1e-3, 1e-6, 1e-8]),
+        (80_000, [1e-3, 1e-6, 1e-8]),
+    ):
         model.num_timesteps = steps
         assert np.allclose(model.layer_learning_rates("actor"), want, rtol=1e-9)
     # the optimizer's groups receive them
     model.set_logger(Logger(folder=None, output_formats=[]))
     model._update_learning_rate()
-    assert [g["lr"] for g in model.policy.optimizer.param_groups if g["network"] == "actor"] == pytest.approx([1e-3, 1e-6, 1e-8])
+    assert [g["lr"] for g in model.policy.optimizer.param_groups if g["network"] == "actor"] == pytest.approx(
+        [1e-3, 1e-6, 1e-8]
+    )
 
 
 def test_traces_persist_across_rollouts_and_clear_on_episode_start():
@@ -147,7 +172,9 @@ def test_mountaincar_wrappers_from_the_yaml():
     import yaml
     from rl_zoo3.utils import get_wrapper_class
 
-    entry = yaml.safe_load((Path(__file__).parent.parent / "hyperparams" / "mapprop.yml").read_text())["MountainCarContinuous-v0"]
+    entry = yaml.safe_load((Path(__file__).parent.parent / "hyperparams" / "mapprop.yml").read_text())[
+        "MountainCarContinuous-v0"
+    ]
     env = get_wrapper_class(entry)(gym.make("MountainCarContinuous-v0"))
     assert env.action_space.low[0] == -1.0 and env.action_space.high[0] == 0.0
     plain = gym.make("MountainCarContinuous-v0")

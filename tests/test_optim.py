@@ -15,16 +15,16 @@ def test_kernel_adam_equals_torch_adam():
     params_b = [torch.nn.Parameter(p.detach().clone()) for p in params_a]
     groups = lambda ps: [{"params": ps[:2], "lr": 1e-2}, {"params": ps[2:], "lr": 1e-4}]  # noqa: E731
     opt_a, opt_b = KernelAdam(groups(params_a), eps=1e-8), torch.optim.Adam(groups(params_b), eps=1e-8)
-    for pa, pb in zip(params_a, params_b):
+    for pa, pb in zip(params_a, params_b, strict=True):
         pa.grad, pb.grad = torch.zeros_like(pa), torch.zeros_like(pb)
     for _ in range(5):
-        for pa, pb in zip(params_a, params_b):
+        for pa, pb in zip(params_a, params_b, strict=True):
             g = torch.randn_like(pa)
             pa.grad.copy_(g)
             pb.grad.copy_(g)
         opt_a.step()
         opt_b.step()
-    for pa, pb in zip(params_a, params_b):
+    for pa, pb in zip(params_a, params_b, strict=True):
         assert torch.allclose(pa, pb, atol=1e-6)
     state_b = opt_b.state_dict()["state"]
     for key, state in opt_a.state_dict()["state"].items():
@@ -61,12 +61,12 @@ def test_master_torch_path_equals_kernel_path():
     groups = lambda ps: [{"params": ps[:2], "lr": 1e-2}, {"params": ps[2:], "lr": 1e-7}]  # noqa: E731
     opt_a, opt_b = (KernelAdam(groups(ps), eps=1e-9, master_weights=True) for ps in (params_a, params_b))
     for _ in range(20):
-        for pa, pb in zip(params_a, params_b):
+        for pa, pb in zip(params_a, params_b, strict=True):
             pa.grad = torch.randn_like(pa)
             pb.grad = pa.grad.clone()
         opt_a.step()
         opt_b._master_step_torch()
-    for pa, pb in zip(params_a, params_b):
+    for pa, pb in zip(params_a, params_b, strict=True):
         # equal up to float32 rounding of Adam's moments (about 1e-7 of a step)
         torch.testing.assert_close(opt_a.state[pa]["master"], opt_b.state[pb]["master"], rtol=0, atol=2e-8)
         torch.testing.assert_close(pa, pb, rtol=0, atol=2e-7)
@@ -102,7 +102,7 @@ def test_mapprop_with_master_weights_saves_and_loads_them(tmp_path):
     assert not MAPProp("MlpPolicy", "CartPole-v1").policy.optimizer.master_weights  # opt-in
     model.save(tmp_path / "model")
     loaded = MAPProp.load(tmp_path / "model", env=model.get_env())
-    for p, q in zip(model.policy.parameters(), loaded.policy.parameters()):
+    for p, q in zip(model.policy.parameters(), loaded.policy.parameters(), strict=True):
         master = loaded.policy.optimizer.state[q]["master"]
         assert master.dtype == torch.float64 and torch.equal(model.policy.optimizer.state[p]["master"], master)
         assert torch.equal(p, q)

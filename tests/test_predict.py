@@ -1,6 +1,5 @@
 """Prediction and sampling: deterministic means, stochastic samples, log-probabilities, seeding."""
 
-
 import numpy as np
 import pytest
 import torch
@@ -38,5 +37,5 @@ def test_set_random_seed_reseeds_the_policy_sampler():
     again = [model.policy.sample(obs).actor_hidden for _ in range(3)]
     model.set_random_seed(4)
     other = model.policy.sample(obs).actor_hidden
-    assert all(np.array_equal(a, b) for a, b in zip(first, again))
+    assert all(np.array_equal(a, b) for a, b in zip(first, again, strict=True))
     assert not np.array_equal(first[0], other)

@@ -1,6 +1,5 @@
 """Learning runs, every action space, vectorised envs, no backprop, bad input refused."""
 
-
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -36,7 +35,7 @@ def test_short_learn(env_id, n_envs, mode):
     assert model.num_timesteps >= 200
     after = params_of(model)
     assert all(torch.isfinite(p).all() for p in after)
-    assert any(not torch.equal(a, b) for a, b in zip(before, after))
+    assert any(not torch.equal(a, b) for a, b in zip(before, after, strict=True))
     assert TRAIN_KEYS <= set(model.logger.name_to_value)
 
 
@@ -72,7 +71,7 @@ def test_train_uses_no_backward(monkeypatch):
         model = MAPProp("MlpPolicy", "CartPole-v1", n_steps=4, seed=0, **kwargs)
         before = params_of(model)
         model.learn(40)
-        assert any(not torch.equal(a, b) for a, b in zip(before, params_of(model)))
+        assert any(not torch.equal(a, b) for a, b in zip(before, params_of(model), strict=True))
 
 
 def test_subproc_vec_env():
@@ -131,6 +130,6 @@ def test_non_finite_update_is_refused_and_weights_kept(fast):
     opt_before = {k: {n: t.clone() for n, t in v.items()} for k, v in model.policy.optimizer.state_dict()["state"].items()}
     with pytest.raises(NonFiniteUpdateError, match=r"actor's layer \d.*lower"):
         model.learn(4)
-    for a, b in zip(before, params_of(model)):
+    for a, b in zip(before, params_of(model), strict=True):
         assert torch.equal(a, b)
     assert model.policy.optimizer.state_dict()["state"].keys() == opt_before.keys()

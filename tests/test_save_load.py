@@ -14,12 +14,24 @@ from sb3_mapprop import MAPProp
 DATA = Path(__file__).parent / "data"
 
 NON_DEFAULT = dict(
-    n_steps=3, gamma=0.95, gae_lambda=0.9, n_settle_steps=7, critic_rule="reference", temperature=1.3,
-    actor_variances=(0.05, 0.15, 0.2), critic_variances=(0.02, 0.07, 0.09), actor_lr_scales=(0.9, 2e-3, 3e-4),
-    critic_lr_scales=(1.5, 1e-3, 1e-4), actor_lr_scales_end=(0.2, 1e-4, 1e-5), critic_lr_scales_end=(0.3, 1e-4, 1e-5),
-    lr_anneal_steps=1000, actor_settle_lr=(0.02, 0.04), critic_settle_lr=(0.01, 0.03), settle_noise=0.01,
+    n_steps=3,
+    gamma=0.95,
+    gae_lambda=0.9,
+    n_settle_steps=7,
+    critic_rule="reference",
+    temperature=1.3,
+    actor_variances=(0.05, 0.15, 0.2),
+    critic_variances=(0.02, 0.07, 0.09),
+    actor_lr_scales=(0.9, 2e-3, 3e-4),
+    critic_lr_scales=(1.5, 1e-3, 1e-4),
+    actor_lr_scales_end=(0.2, 1e-4, 1e-5),
+    critic_lr_scales_end=(0.3, 1e-4, 1e-5),
+    lr_anneal_steps=1000,
+    actor_settle_lr=(0.02, 0.04),
+    critic_settle_lr=(0.01, 0.03),
+    settle_noise=0.01,
     policy_kwargs={"net_arch": [16, 8], "optimizer_kwargs": {"eps": 1e-7}},
-)  # fmt: skip
+)
 
 
 def test_every_setting_and_state_survives_save_and_load(tmp_path):
@@ -30,7 +42,9 @@ def test_every_setting_and_state_survives_save_and_load(tmp_path):
     for key, value in NON_DEFAULT.items():
         if key != "policy_kwargs":
             got = getattr(loaded, key)
-            assert (list(got) if isinstance(value, tuple) else got) == (list(value) if isinstance(value, tuple) else value), key
+            assert (list(got) if isinstance(value, tuple) else got) == (list(value) if isinstance(value, tuple) else value), (
+                key
+            )
     assert loaded.policy.net_arch == [16, 8] and loaded.policy.optimizer.defaults["eps"] == 1e-7
     assert loaded.num_timesteps == model.num_timesteps == 60
     for a, b in zip(model.policy.state_dict().values(), loaded.policy.state_dict().values(), strict=True):
@@ -41,8 +55,11 @@ def test_every_setting_and_state_survives_save_and_load(tmp_path):
         for key, value in state.items():
             assert th.equal(value, loaded_opt["state"][index][key]), (index, key)
     for name in ("actor", "critic"):
-        for a, b in zip(model.traces.weights[name] + model.traces.biases[name],
-                        loaded.traces.weights[name] + loaded.traces.biases[name], strict=True):  # fmt: skip
+        for a, b in zip(
+            model.traces.weights[name] + model.traces.biases[name],
+            loaded.traces.weights[name] + loaded.traces.biases[name],
+            strict=True,
+        ):
             assert th.equal(a, b) and a.abs().sum() > 0
     assert model.policy._rng.bit_generator.state == loaded.policy._rng.bit_generator.state
     assert loaded.layer_learning_rates("actor") == model.layer_learning_rates("actor")
@@ -68,7 +85,9 @@ def test_a_model_saved_by_version_0_1_0_loads_and_learns():
     with th.no_grad():
         _, _, a_pot = model.policy.actor.sample(obs, deterministic=True)
         _, _, c_pot = model.policy.critic.sample(obs, deterministic=True)
-    np.testing.assert_allclose(th.cat([a_pot, c_pot], 1).numpy(), np.load(DATA / "mapprop_0.1.0_cartpole_potentials.npy"), rtol=1e-6)
+    np.testing.assert_allclose(
+        th.cat([a_pot, c_pot], 1).numpy(), np.load(DATA / "mapprop_0.1.0_cartpole_potentials.npy"), rtol=1e-6
+    )
     model.learn(20, reset_num_timesteps=False)
     assert model.num_timesteps == 320
 
