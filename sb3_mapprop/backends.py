@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs
 
 from sb3_mapprop import kernel
 from sb3_mapprop.coagent import CoagentNetwork, gaussian_log_prob, per_sample_weight_gradients, weight_gradients
@@ -93,11 +94,11 @@ class Backend(ABC):
         return (noise_std * self.rng.standard_normal((n_steps, n, width))).astype(np.float32)
 
     @abstractmethod
-    def features(self, obs: np.ndarray) -> Any:
+    def features(self, obs: VecEnvObs) -> Any:
         """The networks' input ``H^0`` for a batch of raw observations."""
 
     @abstractmethod
-    def sample(self, obs: np.ndarray) -> PolicySample:
+    def sample(self, obs: VecEnvObs) -> PolicySample:
         """A forward sample of actor and critic (Algorithm 2, line 10) for observations as the VecEnv gives them."""
 
     @abstractmethod
@@ -154,10 +155,10 @@ class KernelBackend(Backend):
     def supports(policy: MAPPropPolicy) -> bool:
         return all(kernel.KernelNetwork.supports(net) for net in (policy.actor, policy.critic))
 
-    def features(self, obs: np.ndarray) -> np.ndarray:
+    def features(self, obs: VecEnvObs) -> np.ndarray:
         return self.policy.features_numpy(obs)
 
-    def sample(self, obs: np.ndarray) -> PolicySample:
+    def sample(self, obs: VecEnvObs) -> PolicySample:
         x = self.features(obs)
         actor, critic = self.kernels["actor"], self.kernels["critic"]
         a_h, a_pot, a_idx, a_val = actor.sample(x, self.rng)
@@ -228,10 +229,10 @@ class TorchBackend(Backend):
         tensor = th.as_tensor(array, device=self.device)
         return tensor.to(self.params[0].dtype) if tensor.is_floating_point() else tensor
 
-    def features(self, obs: np.ndarray) -> th.Tensor:
-        return self.policy.features(self.policy.obs_to_tensor(obs)[0])
+    def features(self, obs: VecEnvObs) -> th.Tensor:
+        return self.policy.features(self.policy.obs_to_tensor(self.policy.check_obs(obs))[0])
 
-    def sample(self, obs: np.ndarray) -> PolicySample:
+    def sample(self, obs: VecEnvObs) -> PolicySample:
         n = len(next(iter(obs.values()))) if isinstance(obs, dict) else len(obs)
         a_normal, a_uniform = self.draws("actor", n)
         c_normal, _ = self.draws("critic", n)
@@ -289,6 +290,7 @@ class TorchBackend(Backend):
         if traces is None:
             updates = weight_gradients(inputs, state.signals, self._tensor(np.asarray(signal * coef, dtype=np.float32)))
         else:
+            assert decay is not None, "traces need their decay"
             coef_t = self._tensor(np.asarray(coef, dtype=np.float32)).reshape(-1, 1)
             traces.accumulate(
                 name, per_sample_weight_gradients(inputs, [s * coef_t for s in state.signals]), self._tensor(decay)

@@ -10,6 +10,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.vec_env import VecNormalize
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs
 
 # what SB3's RolloutBuffer.get flattens, and the hidden values added here
 _ARRAYS = ("observations", "actions", "values", "log_probs", "advantages", "returns")
@@ -81,7 +82,7 @@ class MAPPropRolloutBuffer(RolloutBuffer):
 
     def add_sample(
         self,
-        obs: np.ndarray,
+        obs: VecEnvObs,
         action: np.ndarray,
         reward: np.ndarray,
         episode_start: np.ndarray,
@@ -95,6 +96,8 @@ class MAPPropRolloutBuffer(RolloutBuffer):
         self.actor_hidden[self.pos] = actor_hidden
         self.critic_hidden[self.pos] = critic_hidden
         self.critic_output[self.pos] = critic_output
+        if not isinstance(obs, np.ndarray):
+            raise TypeError(f"{type(self).__name__} stores array observations, got {type(obs).__name__}")
         if isinstance(self.observation_space, spaces.Discrete):
             obs = obs.reshape((self.n_envs, *self.obs_shape))
         self.observations[self.pos] = obs

@@ -5,8 +5,8 @@ from __future__ import annotations
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 
-from sb3_mapprop.diagnostics import compare, true_gradient_from_actions
 from sb3_mapprop.coagent import per_sample_weight_gradients
+from sb3_mapprop.diagnostics import compare, true_gradient_from_actions
 
 
 class GradientDiagnosticsCallback(BaseCallback):

@@ -24,12 +24,16 @@ import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TypeVar
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 ACTIVATIONS = ("softplus", "relu")
+# the few rules the CPU kernel path calls on numpy arrays are written with operators both share
+ArrayT = TypeVar("ArrayT", torch.Tensor, np.ndarray)
 
 
 def activation(name: str, potential: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -390,8 +394,10 @@ class CoagentNetwork(nn.Module):
                 hiddens = [h + noise_std * torch.randn_like(h) for h in hiddens]
             signals, means, out_potential = self.unit_signals(obs, hiddens, output)
         grads = self.hidden_gradient(hiddens, signals, means)
-        residual = torch.sqrt(sum((g**2).sum(-1) for g in grads)) if grads else torch.zeros(obs.shape[0])
-        return Settled(hiddens, signals, out_potential, residual)  # type: ignore[arg-type]
+        residual = torch.zeros(obs.shape[0], dtype=obs.dtype, device=obs.device)
+        for g in grads:
+            residual = residual + (g**2).sum(-1)
+        return Settled(hiddens, signals, out_potential, torch.sqrt(residual))
 
     def layer_inputs(self, obs: torch.Tensor, hiddens: Sequence[torch.Tensor]) -> list[torch.Tensor]:
         """``H^{l-1}`` for every layer l: the observation, then the hidden values."""
@@ -433,9 +439,7 @@ def per_sample_weight_gradients(
     return [(x.unsqueeze(-1) * s.unsqueeze(-2), s) for x, s in zip(inputs, signals, strict=True)]
 
 
-def critic_coefficients(
-    rule: str, output: torch.Tensor, mean_before: torch.Tensor, mean_settled: torch.Tensor, eps: float = 1e-6
-) -> torch.Tensor:
+def critic_coefficients(rule: str, output: ArrayT, mean_before: ArrayT, mean_settled: ArrayT, eps: float = 1e-6) -> ArrayT:
     """
     The factor the critic multiplies its local gradients by, besides the TD error.
 

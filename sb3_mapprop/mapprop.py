@@ -14,6 +14,7 @@ from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.vec_env import VecEnv
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs
 
 from sb3_mapprop import defaults
 from sb3_mapprop.backends import NETWORKS, PolicySample
@@ -109,8 +110,10 @@ class MAPProp(OnPolicyAlgorithm):
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MAPPropPolicy}
-    policy: MAPPropPolicy
+    policy: MAPPropPolicy  # type: ignore[assignment]  # SB3 types OnPolicyAlgorithm.policy as an ActorCriticPolicy
     rollout_buffer: MAPPropRolloutBuffer
+    # the forward sample of the next observation: Algorithm 2 takes the next step with it
+    _pending: tuple[VecEnvObs, PolicySample] | None
 
     def __init__(
         self,
@@ -146,7 +149,7 @@ class MAPProp(OnPolicyAlgorithm):
         _init_setup_model: bool = True,
     ) -> None:
         super().__init__(
-            policy,
+            policy,  # type: ignore[arg-type]  # any BasePolicy works; SB3 annotates ActorCriticPolicy
             env,
             learning_rate=learning_rate,
             n_steps=n_steps,
@@ -198,12 +201,16 @@ class MAPProp(OnPolicyAlgorithm):
         kwargs.update(
             actor_variances=self.actor_variances, critic_variances=self.critic_variances, temperature=self.temperature
         )
-        self.policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **kwargs)  # type: ignore[assignment]
-        self.policy = self.policy.to(self.device)
+        policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **kwargs)
+        if not isinstance(policy, MAPPropPolicy):
+            raise ValueError(
+                f"MAPProp needs a MAPPropPolicy (networks of stochastic units, no backprop), got {type(policy).__name__}"
+            )
+        self.policy = policy.to(self.device)
         self._validate_layer_lists()
         self.rollout_buffer = MAPPropRolloutBuffer(
             self.n_steps,
-            self.observation_space,  # type: ignore[arg-type]
+            self.observation_space,
             self.action_space,
             device=self.device,
             gamma=self.gamma,
@@ -238,8 +245,8 @@ class MAPProp(OnPolicyAlgorithm):
             self.policy._rng.bit_generator.state = sampler_state
         pending = getattr(self, "_pending", None)
         # the pending sample is reused for the observation it was drawn for (compared by identity)
-        if pending is not None and self._last_obs is not None and np.array_equal(pending[0], self._last_obs):
-            self._pending: tuple[np.ndarray, PolicySample] | None = (self._last_obs, pending[1])  # type: ignore[assignment]
+        if pending is not None and isinstance(self._last_obs, np.ndarray) and np.array_equal(pending[0], self._last_obs):
+            self._pending = (self._last_obs, pending[1])
         else:
             self._pending = None
 
@@ -317,7 +324,7 @@ class MAPProp(OnPolicyAlgorithm):
         return ["policy", "policy.optimizer"], []
 
     # ---------------------------------------------------------------- rollouts
-    def _sample_for(self, obs: np.ndarray) -> PolicySample:
+    def _sample_for(self, obs: VecEnvObs) -> PolicySample:
         # Algorithm 2 samples H_t once, before the update made with delta_{t-1}: reuse that sample.
         if self._pending is not None and self._pending[0] is obs:
             return self._pending[1]
@@ -326,18 +333,20 @@ class MAPProp(OnPolicyAlgorithm):
     def collect_rollouts(
         self, env: VecEnv, callback: BaseCallback, rollout_buffer: RolloutBuffer, n_rollout_steps: int
     ) -> bool:
-        assert self._last_obs is not None, "No previous observation was provided"
+        assert self._last_obs is not None and self._last_episode_starts is not None, "No previous observation was provided"
         assert isinstance(rollout_buffer, MAPPropRolloutBuffer)
+        obs: VecEnvObs = self._last_obs
+        episode_starts: np.ndarray = self._last_episode_starts
         self.policy.set_training_mode(False)
         n_steps = 0
         rollout_buffer.reset()
         callback.on_rollout_start()
-        box = isinstance(self.action_space, spaces.Box)
+        space = self.action_space
+        bounds = (space.low, space.high) if isinstance(space, spaces.Box) else None
         while n_steps < n_rollout_steps:
-            sample = self._sample_for(self._last_obs)  # type: ignore[arg-type]
+            sample = self._sample_for(obs)
             actions = sample.actions
-            clipped_actions = np.clip(actions, self.action_space.low, self.action_space.high) if box else actions  # type: ignore[attr-defined]
-            new_obs, rewards, dones, infos = env.step(clipped_actions)
+            new_obs, rewards, dones, infos = env.step(actions if bounds is None else np.clip(actions, *bounds))
             self.num_timesteps += env.num_envs
             callback.update_locals(locals())
             if not callback.on_step():
@@ -353,22 +362,22 @@ class MAPProp(OnPolicyAlgorithm):
                     terminal_obs = np.expand_dims(infos[idx]["terminal_observation"], 0)
                     rewards[idx] += self.gamma * self.policy.sample(terminal_obs).values[0]
             rollout_buffer.add_sample(
-                self._last_obs,  # type: ignore[arg-type]
+                obs,
                 actions,
                 rewards,
-                self._last_episode_starts,  # type: ignore[arg-type]
+                episode_starts,
                 sample.values,
                 sample.log_probs,
                 sample.actor_hidden,
                 sample.critic_hidden,
                 sample.critic_output,
             )
-            self._last_obs = new_obs  # type: ignore[assignment]
-            self._last_episode_starts = dones
+            obs, episode_starts = new_obs, dones
+            self._last_obs, self._last_episode_starts = self.policy.check_obs(new_obs), dones
         # The next observation's forward sample bootstraps this rollout; in online mode it is also
         # the next rollout's first step, taken with the weights the action was chosen under.
-        next_sample = self.policy.sample(new_obs)  # type: ignore[arg-type]
-        self._pending = (new_obs, next_sample) if self.mode == "online" else None  # type: ignore[assignment]
+        next_sample = self.policy.sample(obs)
+        self._pending = (obs, next_sample) if self.mode == "online" else None
         rollout_buffer.compute_returns_and_advantage(last_values=next_sample.values, dones=dones)
         callback.update_locals(locals())
         callback.on_rollout_end()

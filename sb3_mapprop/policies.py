@@ -12,6 +12,7 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs
 
 from sb3_mapprop import defaults
 from sb3_mapprop.backends import Backend, PolicySample, make_backend
@@ -192,14 +193,21 @@ class MAPPropPolicy(BasePolicy):
         """The networks' input ``H^0`` for a preprocessed-to-tensor batch of observations."""
         return self.extract_features(obs, self.features_extractor)  # type: ignore[arg-type]
 
-    def features_numpy(self, obs: np.ndarray) -> np.ndarray:
+    def features_numpy(self, obs: VecEnvObs) -> np.ndarray:
         """The networks' input ``H^0`` for a batch of raw observations, as float32 numpy."""
-        if self._flat_box_obs:
+        if self._flat_box_obs and isinstance(obs, np.ndarray):
             return np.ascontiguousarray(obs.reshape(obs.shape[0], -1), dtype=np.float32)
         with th.no_grad():
-            return self.features(self.obs_to_tensor(obs)[0]).cpu().numpy().astype(np.float32)
+            return self.features(self.obs_to_tensor(self.check_obs(obs))[0]).cpu().numpy().astype(np.float32)
 
-    def sample(self, obs: np.ndarray) -> PolicySample:
+    @staticmethod
+    def check_obs(obs: VecEnvObs) -> np.ndarray | dict[str, np.ndarray]:
+        """Array or dict observations; SB3 has no policy for tuple observations either."""
+        if isinstance(obs, tuple):
+            raise ValueError("tuple observations are not supported (use a Dict observation space)")
+        return obs
+
+    def sample(self, obs: VecEnvObs) -> PolicySample:
         """
         Sample actor and critic for a batch of observations (vectorised env layout), with the
         policy's own generator: what the rollouts store.
