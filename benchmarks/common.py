@@ -42,9 +42,9 @@ class EpisodeBudget(BaseCallback):
     def __init__(
         self,
         n_episodes: int,
-        on_progress: Callable[["EpisodeBudget"], None] | None = None,
+        on_progress: Callable[[EpisodeBudget], None] | None = None,
         every: int = 100,
-        on_checkpoint: Callable[["EpisodeBudget"], None] | None = None,
+        on_checkpoint: Callable[[EpisodeBudget], None] | None = None,
         returns: list[float] | None = None,
         lengths: list[int] | None = None,
     ) -> None:

@@ -26,18 +26,24 @@ def measure(env: str, warmup: int, steps: int, seed: int) -> list[tuple[str, flo
     opt = model.policy.optimizer
     groups = [g for g in opt.param_groups for _ in g["params"]]
     params = [p for g in opt.param_groups for p in g["params"]]
-    names = [f"{g['network']} layer {g['layer'] + 1} {'weight' if i == 0 else 'bias'}" for g in opt.param_groups for i in range(len(g["params"]))]
+    names = [
+        f"{g['network']} layer {g['layer'] + 1} {'weight' if i == 0 else 'bias'}"
+        for g in opt.param_groups
+        for i in range(len(g["params"]))
+    ]
     intended, applied, lost, count = (np.zeros(len(params)) for _ in range(4))
     step = opt.step
 
     def recording_step(*args, **kwargs):
         before = [p.detach().double().clone() for p in params]
         out = step(*args, **kwargs)
-        for i, (p, g) in enumerate(zip(params, groups)):
+        for i, (p, g) in enumerate(zip(params, groups, strict=True)):
             s = opt.state[p]
             t = float(s["step"])
             beta1, beta2 = g["betas"]
-            meant = g["lr"] * (s["exp_avg"].double() / (1 - beta1**t)) / ((s["exp_avg_sq"].double() / (1 - beta2**t)).sqrt() + g["eps"])
+            first_moment = s["exp_avg"].double() / (1 - beta1**t)
+            second_moment = s["exp_avg_sq"].double() / (1 - beta2**t)
+            meant = g["lr"] * first_moment / (second_moment.sqrt() + g["eps"])
             made = p.detach().double() - before[i]
             intended[i] += meant.abs().sum().item()
             applied[i] += made.abs().sum().item()
@@ -47,7 +53,10 @@ def measure(env: str, warmup: int, steps: int, seed: int) -> list[tuple[str, flo
 
     opt.step = recording_step  # type: ignore[method-assign]
     model.learn(steps, reset_num_timesteps=False)
-    return [(n, g["lr"], a, b, c / k) for n, g, a, b, c, k in zip(names, groups, intended, applied, lost, count)]
+    return [
+        (name, group["lr"], meant, made, n_lost / n_elements)
+        for name, group, meant, made, n_lost, n_elements in zip(names, groups, intended, applied, lost, count, strict=True)
+    ]
 
 
 def main() -> None:

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import itertools
 import sys
 import types
 from pathlib import Path
@@ -215,7 +216,7 @@ class Replay:
         self.steps_c = [0.5 * v for v in var_c]
         self.steps_a = [0.5 * v for v in var_a]
         for name, net in self.nets():
-            for layer, w, b in zip(net.layers, *init[name]):
+            for layer, w, b in zip(net.layers, *init[name], strict=True):
                 layer._w, layer._b = w.copy(), b.copy()
         self.dummy_rng = np.random.default_rng(7)
         self.n_hidden = sum(hidden)
@@ -238,10 +239,10 @@ class Replay:
         else:
             an, au, cn, _ = draws
         cuts = np.cumsum([0, *[layer.output_size for layer in self.actor.layers[:-1]]])
-        for a, b in zip(cuts[:-1], cuts[1:]):
+        for a, b in itertools.pairwise(cuts):
             self.queue.append(an[:, a:b].astype(float))
         self.queue.append(au)
-        for a, b in zip(cuts[:-1], cuts[1:]):
+        for a, b in itertools.pairwise(cuts):
             self.queue.append(cn[:, a:b].astype(float))
         self.queue.append(cn[:, self.n_hidden : self.n_hidden + 1].astype(float))
 
@@ -278,7 +279,7 @@ class Replay:
 
     def run(self, log, draws, snaps: Snapshots, n_steps: int, sync: set[int]) -> dict[str, Any]:
         """Returns the TD errors, action disagreements and one-step comparisons at the ``sync`` steps."""
-        draws = iter(zip(*[iter(draws)] * 4))
+        draws = iter(zip(*[iter(draws)] * 4, strict=True))  # complete groups of 4, see _feed
         state = log[0]["reset"][None].astype(float)
         pos, learned, pending = 1, 0, None
         end = prev_end = trunc = np.array([False])
@@ -420,7 +421,8 @@ def main() -> None:
     )
     print(
         # relative to the mean size: a TD error near zero would make a per-step ratio meaningless
-        f"TD errors, first {n} steps: max |ours - authors| / mean |authors| = {np.max(np.abs(ours - theirs)) / np.mean(np.abs(theirs)):.1e}"
+        f"TD errors, first {n} steps: max |ours - authors| / mean |authors| = "
+        f"{np.max(np.abs(ours - theirs)) / np.mean(np.abs(theirs)):.1e}"
     )
     print(f"actions the authors' network would have chosen differently: {out['disagree']} of {out['actions']}")
     for t, rel in out["one_step"]:

@@ -191,7 +191,7 @@ def is_complete(path: Path) -> bool:
 def _run_star(job: tuple) -> str:
     try:
         return run_one(*job)
-    except Exception as e:  # noqa: BLE001 - one failed run must not stop the others
+    except Exception as e:  # one failed run must not stop the others
         return f"FAILED {job}: {type(e).__name__}: {e}"
 
 
@@ -214,7 +214,8 @@ def report(results: Path, figures: Path) -> str:
 
     table = load_results(results)
     lines = [
-        "| task | algorithm | runs | mean return over all episodes, mean (std) | per run (seed order) | final-100 mean | env steps per run | wall s per run |",
+        "| task | algorithm | runs | mean return over all episodes, mean (std) | per run (seed order) | final-100 mean "
+        "| env steps per run | wall s per run |",
         "|---|---|---|---|---|---|---|---|",
     ]
     figures.mkdir(parents=True, exist_ok=True)

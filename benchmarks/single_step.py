@@ -18,6 +18,7 @@ Results go to benchmarks/results/single_step/ (one file per run, kept and skippe
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import time
 from pathlib import Path
@@ -27,6 +28,7 @@ import torch as th
 
 from benchmarks.common import write_json_atomic
 from sb3_mapprop.coagent import CategoricalHead, CoagentNetwork, GaussianHead, weight_gradients
+from sb3_mapprop.defaults import ADAM_EPS, settle_step_sizes
 from sb3_mapprop.envs import MultiplexerEnv, ScalarRegressionEnv
 from sb3_mapprop.kernel import KernelNetwork
 from sb3_mapprop.optim import KernelAdam
@@ -49,10 +51,10 @@ def multiplexer_batch(env: MultiplexerEnv, rng: np.random.Generator) -> tuple[np
 
 
 def make_optimizer(net: CoagentNetwork, lrs: list[float]) -> KernelAdam:
-    groups = [{"params": [w, b], "lr": lr} for w, b, lr in zip(net.weights, net.biases, lrs)]
+    groups = [{"params": [w, b], "lr": lr} for w, b, lr in zip(net.weights, net.biases, lrs, strict=True)]
     for p in net.parameters():
         p.grad = th.zeros_like(p)
-    return KernelAdam(groups, eps=1e-9)
+    return KernelAdam(groups, eps=ADAM_EPS)
 
 
 def reparam_forward(net: CoagentNetwork, x: th.Tensor) -> th.Tensor:
@@ -71,7 +73,7 @@ def run_multiplexer(method: str, seed: int, samples: int, log_every: int, hook=N
     env = MultiplexerEnv(5)
     net = CoagentNetwork(37, [64, 32], CategoricalHead(2, MUX["temperature"]), MUX["variances"][:2])
     n_steps = 0 if method == "reinforce" else 20
-    steps = [0.5 * v for v in MUX["variances"][:2]]
+    steps = settle_step_sizes(MUX["variances"][:2])
     if method == "backprop":
         for p in net.parameters():
             p.grad = None
@@ -98,10 +100,10 @@ def run_multiplexer(method: str, seed: int, samples: int, log_every: int, hook=N
             reward = th.from_numpy((actions == answers) * 2.0 - 1.0).float()
             _, sig, _ = kernel.settle(obs, h, actions, n_steps, steps)
             hiddens = [th.from_numpy(a.copy()) for a in kernel.split(h)]
-            signals = [th.from_numpy(sig[:, i:j].copy()) for i, j in zip(kernel.uoffs[:-1], kernel.uoffs[1:])]
+            signals = [th.from_numpy(sig[:, i:j].copy()) for i, j in itertools.pairwise(kernel.uoffs)]
             updates = weight_gradients(net.layer_inputs(th.from_numpy(obs), hiddens), signals, reward)
             with th.no_grad():
-                for (dw, db), w, b in zip(updates, net.weights, net.biases):
+                for (dw, db), w, b in zip(updates, net.weights, net.biases, strict=True):
                     w.grad.copy_(-dw)  # type: ignore[union-attr]
                     b.grad.copy_(-db)  # type: ignore[union-attr]
             optimizer.step()
@@ -204,7 +206,8 @@ def main() -> None:
             result = run(method, seed, args.samples, args.log_every)
             result.update(task=args.task, method=method, seed=seed, samples=args.samples, wall_s=time.time() - start)
             write_json_atomic(path, result)
-            print(f"{args.task} {method} seed {seed}: final {result['curve'][-1][1]:.4f} in {result['wall_s']:.0f}s", flush=True)
+            final = result["curve"][-1][1]
+            print(f"{args.task} {method} seed {seed}: final {final:.4f} in {result['wall_s']:.0f}s", flush=True)
 
 
 if __name__ == "__main__":

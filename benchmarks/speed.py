@@ -22,7 +22,12 @@ CASES = [
     ("8 envs, n_steps 5, MAPProp gae", 8, 5, {"mode": "gae"}),
     ("8 envs, n_steps 5, MAPProp online", 8, 5, {"mode": "online"}),
     ("1 env, n_steps 1, MAPProp online", 1, 1, {"mode": "online"}),
-    ("1 env, n_steps 1, MAPProp online, torch path (no kernel)", 1, 1, {"mode": "online", "policy_kwargs": {"use_fast_kernel": False}}),
+    (
+        "1 env, n_steps 1, MAPProp online, torch path (no kernel)",
+        1,
+        1,
+        {"mode": "online", "policy_kwargs": {"use_fast_kernel": False}},
+    ),
 ]
 
 
@@ -57,7 +62,8 @@ def main() -> None:
                 rates[name].append(steps_per_second(model, steps))
         m, a = np.median(rates["mapprop"]), np.median(rates["a2c"])
         ratios = np.array(rates["mapprop"]) / np.array(rates["a2c"])
-        print(f"| {label} | {m:.0f} | {a:.0f} | {np.median(ratios):.2f} (range {ratios.min():.2f}-{ratios.max():.2f}) |", flush=True)
+        spread = f"range {ratios.min():.2f}-{ratios.max():.2f}"
+        print(f"| {label} | {m:.0f} | {a:.0f} | {np.median(ratios):.2f} ({spread}) |", flush=True)
 
 
 if __name__ == "__main__":

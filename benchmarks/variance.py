@@ -36,7 +36,8 @@ def measure(net, n_states: int, repeats: int, n_draws: int, seed: int) -> dict:
     for n in NS:
         stats = compare(map_updates(net, obs, signal, n), true)
         out[str(n)] = dict(cosine=stats.cosine, layer_cosines=stats.layer_cosines, variance=stats.variance)
-        print(f"  N={n:2d} cosine {stats.cosine:.3f} layers {np.round(stats.layer_cosines, 3)} variance {stats.variance:.3g}", flush=True)
+        layers = np.round(stats.layer_cosines, 3)
+        print(f"  N={n:2d} cosine {stats.cosine:.3f} layers {layers} variance {stats.variance:.3g}", flush=True)
     return out
 
 

@@ -5,8 +5,9 @@ from __future__ import annotations
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 
+from sb3_mapprop.coagent import GaussianHead, per_sample_weight_gradients
 from sb3_mapprop.diagnostics import compare, true_gradient_from_actions
-from sb3_mapprop.coagent import per_sample_weight_gradients
+from sb3_mapprop.mapprop import MAPProp
 
 
 class GradientDiagnosticsCallback(BaseCallback):
@@ -28,6 +29,11 @@ class GradientDiagnosticsCallback(BaseCallback):
         self.n_draws = n_draws
         self._rollouts = 0
 
+    def _init_callback(self) -> None:
+        if not isinstance(self.model, MAPProp):
+            raise TypeError(f"GradientDiagnosticsCallback needs a MAPProp model, got {type(self.model).__name__}")
+        self.mapprop: MAPProp = self.model
+
     def _on_step(self) -> bool:
         return True
 
@@ -35,12 +41,12 @@ class GradientDiagnosticsCallback(BaseCallback):
         self._rollouts += 1
         if self._rollouts % self.every:
             return
-        model = self.model
+        model = self.mapprop
         buf = model.rollout_buffer
         net = model.policy.actor
         obs = model.policy.features(model.policy.obs_to_tensor(buf.observations.reshape(-1, *buf.obs_shape))[0])
         actions = th.as_tensor(buf.actions.reshape(len(obs), -1), device=obs.device)
-        if actions.shape[1] == 1 and not model.policy.actor.head.__class__.__name__.startswith("Gaussian"):
+        if actions.shape[1] == 1 and not isinstance(net.head, GaussianHead):
             actions = actions[:, 0]
         signal = th.as_tensor(buf.advantages.reshape(-1), device=obs.device)
         hidden = th.as_tensor(buf.actor_hidden.reshape(len(obs), -1), device=obs.device)
@@ -48,7 +54,9 @@ class GradientDiagnosticsCallback(BaseCallback):
             settled = net.settle(obs, list(th.split(hidden, net.hidden_sizes, 1)), actions, model.n_settle_steps,
                                  model.settle_step_sizes("actor"))  # fmt: skip
             per_sample = per_sample_weight_gradients(net.layer_inputs(obs, settled.hiddens), settled.signals)
-        updates = [signal.reshape(-1, 1, 1) * gw for gw, _ in per_sample] + [signal.reshape(-1, 1) * gb for _, gb in per_sample]
+        weight_updates = [signal.reshape(-1, 1, 1) * gw for gw, _ in per_sample]
+        bias_updates = [signal.reshape(-1, 1) * gb for _, gb in per_sample]
+        updates = weight_updates + bias_updates
         stats = compare(updates, true_gradient_from_actions(net, obs, actions, signal, self.n_draws))
         self.logger.record("diagnostics/cosine", stats.cosine)
         for layer, cos in enumerate(stats.layer_cosines):

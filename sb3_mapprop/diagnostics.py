@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import torch
 
 from sb3_mapprop.coagent import CoagentNetwork, activation, per_sample_weight_gradients
+from sb3_mapprop.defaults import settle_step_sizes
 
 
 @dataclass
@@ -93,7 +94,7 @@ def map_updates(
     :param signal_fn: maps the sampled outputs to the per-sample signal (e.g. the reward)
     :return: per-sample updates of every parameter, ``(batch, *param.shape)``, weights then biases
     """
-    steps = step_sizes or [0.5 * v for v in net.hidden_variances]
+    steps = step_sizes or settle_step_sizes(net.hidden_variances)
     with torch.no_grad():
         hiddens, output, _ = net.sample(obs)
         signal = signal_fn(output)
@@ -116,5 +117,5 @@ def compare(per_sample: list[torch.Tensor], true_grad: list[torch.Tensor]) -> Es
         m = torch.cat([means[layer].reshape(-1), means[n_layers + layer].reshape(-1)])
         g = torch.cat([true_grad[layer].reshape(-1), true_grad[n_layers + layer].reshape(-1)])
         layer_cos.append(float(torch.nn.functional.cosine_similarity(m, g, dim=0)))
-    variance = float(sum(((u - m) ** 2).sum(tuple(range(1, u.dim()))).mean() for u, m in zip(per_sample, means)))
+    variance = float(sum(((u - m) ** 2).sum(tuple(range(1, u.dim()))).mean() for u, m in zip(per_sample, means, strict=True)))
     return EstimatorStats(cos, layer_cos, variance, float((flat_mean - flat_true).norm()))

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
@@ -17,8 +15,6 @@ class MultiplexerEnv(gym.Env):
 
     :param k: number of address bits (k = 5 gives the paper's 37 inputs)
     """
-
-    metadata: dict[str, Any] = {"render_modes": []}
 
     def __init__(self, k: int = 5) -> None:
         if int(k) != k or k < 1:
@@ -54,8 +50,6 @@ class ScalarRegressionEnv(gym.Env):
     :param hidden: width of the target network's hidden layer
     :param target_seed: seed of the target network's weights (the same seed, the same task)
     """
-
-    metadata: dict[str, Any] = {"render_modes": []}
 
     def __init__(self, input_dim: int = 8, hidden: int = 16, target_seed: int = 0) -> None:
         rng = np.random.default_rng(target_seed)

@@ -14,6 +14,7 @@ import numpy as np
 import torch as th
 
 from sb3_mapprop.coagent import CoagentNetwork, GaussianHead, critic_weight_gradients, weight_gradients
+from sb3_mapprop.defaults import ADAM_EPS, settle_step_sizes
 from sb3_mapprop.optim import KernelAdam
 from sb3_mapprop.policies import check_positive_list
 
@@ -60,11 +61,14 @@ class MAPPropRegressor:
             th.manual_seed(seed)
         self.net = CoagentNetwork(input_dim, hidden_sizes, GaussianHead(1, variances[-1]), variances[:-1])
         self.n_settle_steps = int(n_settle_steps)
-        self.step_sizes = [0.5 * v for v in variances[:-1]]
+        self.step_sizes = settle_step_sizes(variances[:-1])
         self.signal = signal
         self.rule = rule
-        groups = [{"params": [w, b], "lr": lr} for w, b, lr in zip(self.net.weights, self.net.biases, learning_rates)]
-        self.optimizer = KernelAdam(groups, eps=1e-9)
+        groups = [
+            {"params": [w, b], "lr": lr}
+            for w, b, lr in zip(self.net.weights, self.net.biases, learning_rates, strict=True)
+        ]
+        self.optimizer = KernelAdam(groups, eps=ADAM_EPS)
         for p in self.net.parameters():
             p.grad = th.zeros_like(p)
 
@@ -83,7 +87,7 @@ class MAPPropRegressor:
         else:
             reward = -((output - target) ** 2)
             updates = weight_gradients(self.net.layer_inputs(x, settled.hiddens), settled.signals, reward)
-        for (dw, db), w, b in zip(updates, self.net.weights, self.net.biases):
+        for (dw, db), w, b in zip(updates, self.net.weights, self.net.biases, strict=True):
             w.grad.copy_(-dw)  # type: ignore[union-attr]
             b.grad.copy_(-db)  # type: ignore[union-attr]
         self.optimizer.step()

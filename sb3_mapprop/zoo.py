@@ -19,12 +19,15 @@ import copy
 import os
 import time
 from collections.abc import Iterator
-from typing import Any
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import optuna
 from optuna.storages import RDBStorage, RetryFailedTrialCallback
 
 from sb3_mapprop.mapprop import MAPProp, NonFiniteUpdateError
+
+if TYPE_CHECKING:
+    from rl_zoo3.exp_manager import ExperimentManager
 
 ALGO_NAME = "mapprop"
 # Seconds; a killed worker's trial is marked failed once its heartbeat is older than the grace period.
@@ -66,9 +69,9 @@ def sample_mapprop_params(trial: optuna.Trial, n_actions: int, n_envs: int, addi
     )
 
 
-def convert_mapprop_params(sampled: dict[str, Any]) -> dict[str, Any]:
+def convert_mapprop_params(sampled_params: dict[str, Any]) -> dict[str, Any]:
     """Turn the sampler's flat values into MAPProp keyword arguments (also used by ``--trial-id`` loading)."""
-    params = dict(sampled)
+    params = dict(sampled_params)
     var1, ratio = params.pop("var1"), params.pop("var_ratio")
     cvar1, cratio = params.pop("critic_var1"), params.pop("critic_var_ratio")
     lr, decay, critic_mult = params.pop("lr"), params.pop("lr_decay"), params.pop("critic_lr_mult")
@@ -124,11 +127,13 @@ def heartbeat_storage() -> Iterator[None]:
         optuna.create_study = original  # type: ignore[assignment]
 
 
-def make_experiment_manager_class() -> type:
+def make_experiment_manager_class() -> type[ExperimentManager]:
     """The zoo's ExperimentManager with robust trials and heartbeat storages (imported lazily)."""
     from rl_zoo3.exp_manager import ExperimentManager
 
     class MAPPropExperimentManager(ExperimentManager):
+        _mapprop: ClassVar[bool] = True  # marks the zoo as patched (register() runs once)
+
         def __init__(self, *args: Any, **kwargs: Any) -> None:
             super().__init__(*args, **kwargs)
             if self.optimize_hyperparameters and self.storage is None:
@@ -151,7 +156,7 @@ def make_experiment_manager_class() -> type:
             except NonFiniteUpdateError as e:
                 trial.set_user_attr("pruned_reason", f"{type(e).__name__}: {e}")
                 raise optuna.TrialPruned(str(e)) from e
-            except Exception as e:  # noqa: BLE001 - a failed trial must not end the study
+            except Exception as e:  # a failed trial must not end the study
                 trial.set_user_attr("fail_reason", f"{type(e).__name__}: {e}")
                 print(f"Trial {trial.number} failed: {type(e).__name__}: {e}")
                 return float("nan")  # Optuna records a NaN objective as a failed trial and goes on
@@ -162,6 +167,8 @@ def make_experiment_manager_class() -> type:
                     super().hyperparameters_optimization()
                 except ValueError:
                     # the zoo's report needs a best trial; without one, list what happened instead
+                    if self.storage is None:  # nothing stored to list
+                        raise
                     study = optuna.load_study(study_name=self.study_name, storage=self.storage)
                     if any(t.state == optuna.trial.TrialState.COMPLETE for t in study.trials):
                         raise
@@ -186,6 +193,5 @@ def register() -> None:
     rl_zoo3.hyperparams_opt.HYPERPARAMS_SAMPLER[ALGO_NAME] = sample_mapprop_params
     rl_zoo3.hyperparams_opt.HYPERPARAMS_CONVERTER[ALGO_NAME] = convert_mapprop_params
     if not getattr(rl_zoo3.train.ExperimentManager, "_mapprop", False):
-        manager = make_experiment_manager_class()
-        manager._mapprop = True  # type: ignore[attr-defined]
-        rl_zoo3.train.ExperimentManager = manager  # type: ignore[attr-defined]
+        # rl_zoo3.train looks the class up by name when it runs, so rebinding the name is the hook
+        rl_zoo3.train.ExperimentManager = make_experiment_manager_class()  # type: ignore[misc]

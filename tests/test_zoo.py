@@ -67,7 +67,8 @@ def _study(storage, name):
 
 def test_optimize_local_sqlite_by_default(tmp_path):
     run(["--env", "CartPole-v1", "-optimize", "--n-trials", "3", "--n-jobs", "2", "--sampler", "tpe",
-         "--pruner", "median", "-n", "400", "--n-evaluations", "2", "--eval-episodes", "2", "-f", "logs"], tmp_path)  # fmt: skip
+         "--pruner", "median", "-n", "400", "--n-evaluations", "2", "--eval-episodes", "2", "-f", "logs"],
+        tmp_path)  # fmt: skip
     db = tmp_path / "logs" / "optuna.db"
     study = _study(f"sqlite:///{db}", "mapprop-CartPole-v1")
     assert len(study.trials) == 3
@@ -117,13 +118,16 @@ def test_two_postgres_workers_share_a_study_and_survive_a_killed_worker(tmp_path
 
     # a worker killed in the middle of a long trial
     victim = _worker(postgres_url, name, 1, 10**7, tmp_path, env)
+    def running(study):
+        return [t.number for t in study.trials if t.state == optuna.trial.TrialState.RUNNING]
+
     deadline = time.time() + 120
-    while time.time() < deadline and not any(t.state == optuna.trial.TrialState.RUNNING for t in _study(postgres_url, name).trials):
+    while time.time() < deadline and not running(_study(postgres_url, name)):
         time.sleep(0.5)
     time.sleep(2)
     victim.send_signal(signal.SIGKILL)
     victim.wait()
-    killed = [t.number for t in _study(postgres_url, name).trials if t.state == optuna.trial.TrialState.RUNNING]
+    killed = running(_study(postgres_url, name))
     assert len(killed) == 1
     time.sleep(4)  # past the heartbeat grace period
 
