@@ -11,7 +11,12 @@ from pathlib import Path
 import numpy as np
 import optuna
 import pytest
+from optuna.distributions import CategoricalDistribution, FloatDistribution
+from optuna.trial import FixedTrial
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from sb3_mapprop import MAPProp
+from sb3_mapprop.zoo import N_ENVS_CHOICES, convert_mapprop_params, sample_mapprop_params
 
 ROOT = Path(__file__).resolve().parent.parent
 TRAIN = [sys.executable, str(ROOT / "train.py")]
@@ -22,6 +27,93 @@ def run(args, cwd, timeout=300, env=None):
     proc = subprocess.run([*TRAIN, *args], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return proc.stdout + proc.stderr
+
+
+# the sampler's search space: first-layer values and per-layer ratios on log scales, the rest categorical
+SEARCH_SPACE = {
+    "var1": FloatDistribution(1e-3, 0.3, log=True),
+    "var_ratio": FloatDistribution(1.0, 10.0, log=True),
+    "critic_var1": FloatDistribution(1e-3, 0.3, log=True),
+    "critic_var_ratio": FloatDistribution(1.0, 10.0, log=True),
+    "lr": FloatDistribution(1e-3, 5e-2, log=True),
+    "lr_decay": FloatDistribution(1e-4, 1e-1, log=True),
+    "critic_lr_mult": FloatDistribution(0.5, 4.0, log=True),
+    "n_settle_steps": CategoricalDistribution([5, 10, 20, 40]),
+    "temperature": FloatDistribution(0.5, 8.0, log=True),
+    "gae_lambda": CategoricalDistribution([0.8, 0.9, 0.95, 0.97, 0.99]),
+    "gamma": CategoricalDistribution([0.95, 0.98, 0.99, 0.995]),
+    "n_steps": CategoricalDistribution([1, 2, 4, 8]),
+    "n_envs": CategoricalDistribution(N_ENVS_CHOICES),
+}
+PASSED_THROUGH = ("n_settle_steps", "temperature", "gae_lambda", "gamma", "n_steps")
+
+
+def expected_kwargs(p):
+    """What MAPProp must get for the sampled values ``p``, written out: variances grow by the ratio past
+    the first layer, rates shrink by lr_decay per layer, the critic's rates are the actor's times the multiplier."""
+    v, r, cv, cr = p["var1"], p["var_ratio"], p["critic_var1"], p["critic_var_ratio"]
+    d, m = p["lr_decay"], p["critic_lr_mult"]
+    return {
+        "learning_rate": p["lr"],
+        "actor_variances": [v, v * r, v * r],
+        "critic_variances": [cv, cv * cr, cv * cr],
+        "actor_lr_scales": [1.0, d, d * d],
+        "critic_lr_scales": [m, m * d, m * d * d],
+        **{key: p[key] for key in PASSED_THROUGH},
+    }
+
+
+@pytest.mark.filterwarnings("error")  # FixedTrial warns about a value outside its declared range
+def test_sampler_kwargs_follow_the_sampled_values():
+    values = {"var1": 0.02, "var_ratio": 3.0, "critic_var1": 0.005, "critic_var_ratio": 7.0, "lr": 0.01,
+              "lr_decay": 0.05, "critic_lr_mult": 2.5, "n_settle_steps": 10, "temperature": 2.0, "gae_lambda": 0.9,
+              "gamma": 0.98, "n_steps": 4, "n_envs": 2}  # fmt: skip
+    kwargs = sample_mapprop_params(FixedTrial(values), n_actions=2, n_envs=1, additional_args={})
+    assert set(kwargs) == set(expected_kwargs(values))  # the raw draws and n_envs (read by the zoo) do not reach MAPProp
+    assert kwargs["actor_variances"] == pytest.approx([0.02, 0.06, 0.06])
+    assert kwargs["critic_variances"] == pytest.approx([0.005, 0.035, 0.035])
+    assert kwargs["actor_lr_scales"] == pytest.approx([1.0, 0.05, 0.0025])
+    assert kwargs["critic_lr_scales"] == pytest.approx([2.5, 0.125, 0.00625])
+    assert kwargs["learning_rate"] == 0.01
+    assert {k: kwargs[k] for k in PASSED_THROUGH} == {k: values[k] for k in PASSED_THROUGH}
+
+    # the kwargs build a MAPProp that uses them: per-layer rates, settle steps (half the variance), head
+    model = MAPProp("MlpPolicy", "CartPole-v1", **kwargs)
+    assert model.layer_learning_rates("actor") == pytest.approx([0.01, 5e-4, 2.5e-5])
+    assert model.layer_learning_rates("critic") == pytest.approx([0.025, 1.25e-3, 6.25e-5])
+    assert model.policy.actor.hidden_variances == pytest.approx([0.02, 0.06])
+    assert model.policy.critic.hidden_variances == pytest.approx([0.005, 0.035])
+    assert model.policy.critic.head.variance == pytest.approx(0.035)
+    assert model.settle_step_sizes("critic") == pytest.approx([0.0025, 0.0175])
+    assert model.policy.actor.head.temperature == 2.0
+    assert (model.n_settle_steps, model.gamma, model.gae_lambda, model.n_steps) == (10, 0.98, 0.9, 4)
+
+
+def test_sampler_in_a_real_study_draws_the_declared_space_and_converts_like_trial_loading():
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0), direction="maximize")
+    for _ in range(40):
+        trial = study.ask()
+        # the ExperimentManager draws n_envs first, with its own call: the sampler's must be the same distribution
+        n_envs = trial.suggest_categorical("n_envs", N_ENVS_CHOICES)
+        kwargs = sample_mapprop_params(trial, n_actions=2, n_envs=n_envs, additional_args={})
+        study.tell(trial, 0.0)
+        frozen = study.trials[-1]
+        assert frozen.distributions == SEARCH_SPACE
+        for name, value in frozen.params.items():
+            assert SEARCH_SPACE[name]._contains(SEARCH_SPACE[name].to_internal_repr(value)), (name, value)
+        expected = expected_kwargs(frozen.params)
+        assert set(kwargs) == set(expected)
+        for key, value in expected.items():
+            assert kwargs[key] == pytest.approx(value), key
+        # `--trial-id` / best-trial loading converts the stored params: it must rebuild what the trial ran
+        assert convert_mapprop_params(frozen.params) == kwargs
+    draws = [t.params for t in study.trials]
+    assert len({d["var_ratio"] for d in draws}) == len(draws)  # sampled, not fixed
+    for name, dist in SEARCH_SPACE.items():  # 40 random draws cover the spread of every range
+        if isinstance(dist, FloatDistribution):
+            lo, hi = np.log(dist.low), np.log(dist.high)
+            logs = np.log([d[name] for d in draws])
+            assert logs.min() < lo + 0.25 * (hi - lo) and logs.max() > hi - 0.25 * (hi - lo), name
 
 
 def test_train_with_zoo_flags_then_tensorboard_enjoy_and_plot(tmp_path):
