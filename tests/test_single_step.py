@@ -29,6 +29,7 @@ def test_multiplexer_spaces_and_rewards():
         assert env.step(1 - right)[1] == -1.0
     with pytest.raises(ValueError, match="k must be"):
         MultiplexerEnv(k=0)
+    assert MultiplexerEnv.metadata["render_modes"] == [] and ScalarRegressionEnv.metadata["render_modes"] == []
 
 
 def test_scalar_regression_rewards_and_fixed_target():
