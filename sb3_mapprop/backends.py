@@ -57,6 +57,11 @@ class SettledBatch:
     residual: float
 
 
+def batch_mean(values: np.ndarray) -> float:
+    """The mean of a small array; for one sample (the per-step algorithm) without numpy's reduction machinery."""
+    return float(values[0]) if values.size == 1 else float(values.mean())
+
+
 class Backend(ABC):
     """
     The arithmetic MAPProp needs, on the policy's networks and the optimizer's gradient buffers.
@@ -184,7 +189,7 @@ class KernelBackend(Backend):
         h = np.array(hidden, dtype=np.float32, order="C")  # settled in place: a copy, the buffer keeps the sample
         k = self.kernels[name]
         pot, sig, residual = k.settle(x, h, output, n_steps, step_sizes, noise_std, self.rng)
-        return SettledBatch((h, sig), pot[:, k.uoffs[-2]], float(residual.mean()))
+        return SettledBatch((h, sig), pot[:, k.uoffs[-2]], batch_mean(residual))
 
     def write_gradients(
         self,

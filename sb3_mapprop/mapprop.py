@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator, Sequence
 from typing import Any, ClassVar, NamedTuple, TypeVar
 
@@ -20,6 +21,7 @@ from sb3_mapprop import defaults
 from sb3_mapprop.backends import NETWORKS, PolicySample
 from sb3_mapprop.buffers import MAPPropRolloutBuffer
 from sb3_mapprop.coagent import critic_coefficients
+from sb3_mapprop.optim import KernelAdam
 from sb3_mapprop.policies import SUPPORTED_ACTION_SPACES, MAPPropPolicy
 from sb3_mapprop.traces import EligibilityTraces
 from sb3_mapprop.utils import WindowedExplainedVariance, check_integer, check_positive_list, check_real
@@ -312,13 +314,30 @@ class MAPProp(OnPolicyAlgorithm):
         return [base * (s + (e - s) * frac) for s, e in zip(start, end, strict=True)]
 
     def _update_learning_rate(self, optimizers: Any = None) -> None:
-        rates = {name: self.layer_learning_rates(name) for name in NETWORKS}
-        for group in self.policy.optimizer.param_groups:
-            group["lr"] = rates[group["network"]][group["layer"]]
-        self.logger.record("train/learning_rate", self.lr_schedule(self._current_progress_remaining))
+        base = self.lr_schedule(self._current_progress_remaining)
+        frac = min(1.0, self.num_timesteps / self.lr_anneal_steps) if self.lr_anneal_steps > 0 else 1.0
+        scales = tuple(
+            None if s is None else tuple(s)
+            for s in (self.actor_lr_scales, self.actor_lr_scales_end, self.critic_lr_scales, self.critic_lr_scales_end)
+        )
+        if (base, frac, scales) == getattr(self, "_rates_key", None):
+            return  # the per-step default: nothing changed since the last update
+        groups = self.policy.optimizer.param_groups
+        if scales != getattr(self, "_rates_key", (None, None, None))[2]:
+            start = {name: getattr(self, f"{name}_lr_scales") for name in NETWORKS}
+            end = {name: getattr(self, f"{name}_lr_scales_end") or start[name] for name in NETWORKS}
+            self._group_scales = (
+                np.array([start[g["network"]][g["layer"]] for g in groups], dtype=np.float64),
+                np.array([end[g["network"]][g["layer"]] for g in groups], dtype=np.float64),
+            )
+        self._rates_key = (base, frac, scales)
+        first, last = self._group_scales
+        # layer_learning_rates' float64 arithmetic, every group at once
+        for group, rate in zip(groups, (base * (first + (last - first) * frac)).tolist(), strict=True):
+            group["lr"] = rate
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_explained_variance"]
+        return [*super()._excluded_save_params(), "_explained_variance", "_rates_key", "_group_scales", "_train_log"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer"], []
@@ -433,6 +452,11 @@ class MAPProp(OnPolicyAlgorithm):
         self.policy.set_training_mode(True)
         self._update_learning_rate()
         backend, optimizer = self.policy.backend, self.policy.optimizer
+        # torch wraps every optimizer step in a profiler record and hook dispatch; skip it when unused
+        step = (
+            optimizer.step_unhooked if isinstance(optimizer, KernelAdam) and not optimizer.has_step_hooks() else optimizer.step
+        )
+        step_sizes = {name: self.settle_step_sizes(name) for name in NETWORKS}
         n_actor = 2 * self.policy.actor.n_layers
         sums = dict.fromkeys(
             ("actor_update_norm", "critic_update_norm", "settle_residual_actor", "settle_residual_critic"), 0.0
@@ -442,48 +466,49 @@ class MAPProp(OnPolicyAlgorithm):
             for batch in self._update_batches():
                 x = backend.features(batch.observations)
                 actor = backend.settle(
-                    "actor",
-                    x,
-                    batch.actor_hidden,
-                    batch.actions,
-                    self.n_settle_steps,
-                    self.settle_step_sizes("actor"),
-                    self.settle_noise,
+                    "actor", x, batch.actor_hidden, batch.actions, self.n_settle_steps, step_sizes["actor"], self.settle_noise
                 )
                 critic = backend.settle(
-                    "critic",
-                    x,
-                    batch.critic_hidden,
-                    batch.critic_output,
-                    self.n_settle_steps,
-                    self.settle_step_sizes("critic"),
+                    "critic", x, batch.critic_hidden, batch.critic_output, self.n_settle_steps, step_sizes["critic"],
                     self.settle_noise,
-                )
+                )  # fmt: skip
                 critic_coef = critic_coefficients(self.critic_rule, batch.critic_output, batch.values, critic.output_mean)
                 traces = None if batch.decay is None else self.traces
+                ones = np.ones_like(batch.actor_signal)
+                backend.write_gradients("actor", x, actor, ones, batch.actor_signal, traces, batch.decay)
                 backend.write_gradients(
-                    "actor", x, actor, np.ones_like(batch.actor_signal), batch.actor_signal, traces, batch.decay
-                )
-                backend.write_gradients(
-                    "critic", x, critic, np.asarray(critic_coef, dtype=np.float32), batch.critic_signal, traces, batch.decay
+                    "critic", x, critic, critic_coef.astype(np.float32), batch.critic_signal, traces, batch.decay
                 )
                 squares = backend.squared_norms()
                 if not np.isfinite(squares).all():
                     self._refuse(squares)
-                optimizer.step()
-                sums["actor_update_norm"] += float(np.sqrt(squares[:n_actor].sum()))
-                sums["critic_update_norm"] += float(np.sqrt(squares[n_actor:].sum()))
+                step()
+                sums["actor_update_norm"] += math.sqrt(squares[:n_actor].sum())
+                sums["critic_update_norm"] += math.sqrt(squares[n_actor:].sum())
                 sums["settle_residual_actor"] += actor.residual
                 sums["settle_residual_critic"] += critic.residual
-                advantages += float(np.mean(batch.actor_signal))
+                advantages += float(batch.actor_signal.sum()) / batch.actor_signal.size
                 n_updates += 1
         self._n_updates += n_updates
-        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         buf = self.rollout_buffer
-        self.logger.record("train/explained_variance", self._explained_variance.update(buf.values, buf.returns))
-        self.logger.record("train/mean_advantage", advantages / n_updates)
-        for key, value in sums.items():
-            self.logger.record(f"train/{key}", value / n_updates)
+        # recorded when the logs are dumped (dump_logs): a logger.record per key and step costs more than a settle
+        self._train_log = {f"train/{key}": value / n_updates for key, value in sums.items()}
+        self._train_log["train/explained_variance"] = self._explained_variance.update(buf.values, buf.returns)
+        self._train_log["train/mean_advantage"] = advantages / n_updates
+
+    def dump_logs(self, iteration: int = 0) -> None:
+        """SB3's rollout and time logs, with the statistics of the last update (``train/``).
+
+        :param iteration: number of rollouts so far
+        """
+        self._record_train_log()
+        super().dump_logs(iteration)
+
+    def _record_train_log(self) -> None:
+        for key, value in getattr(self, "_train_log", {}).items():
+            self.logger.record(key, value)
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/learning_rate", self.lr_schedule(self._current_progress_remaining))
 
     def _refuse(self, squares: np.ndarray) -> None:
         """Refuse a step whose gradients are not finite: nothing is applied, the traces are cleared."""
@@ -509,7 +534,7 @@ class MAPProp(OnPolicyAlgorithm):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfMAPProp:
-        return super().learn(
+        super().learn(
             total_timesteps=total_timesteps,
             callback=callback,
             log_interval=log_interval,
@@ -517,3 +542,5 @@ class MAPProp(OnPolicyAlgorithm):
             reset_num_timesteps=reset_num_timesteps,
             progress_bar=progress_bar,
         )
+        self._record_train_log()  # the last update's statistics, also where no dump came after it
+        return self

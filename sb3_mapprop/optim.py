@@ -162,9 +162,42 @@ class KernelAdam(th.optim.Adam):
                 return None
             return super().step(closure)
         params, grads, exp_avgs, exp_avg_sqs, steps, masters, _, _ = views
-        lrs = np.array([g["lr"] for g in self.param_groups for _ in g["params"]], dtype=np.float64)
-        adam_step(params, grads, exp_avgs, exp_avg_sqs, steps, lrs, beta1, beta2, eps, masters)
+        adam_step(params, grads, exp_avgs, exp_avg_sqs, steps, self._learning_rates(), beta1, beta2, eps, masters)
         return None
+
+    def _learning_rates(self) -> np.ndarray:
+        """Every parameter's rate, rebuilt only when a group's rate changed."""
+        rates = tuple(g["lr"] for g in self.param_groups)
+        if rates != getattr(self, "_rates_key", None):
+            self._rates = np.array([g["lr"] for g in self.param_groups for _ in g["params"]], dtype=np.float64)
+            self._rates_key = rates
+        return self._rates
+
+    def has_step_hooks(self) -> bool:
+        """Whether any optimizer step hook (this optimizer's or torch's global ones) is registered."""
+        from torch.optim import optimizer as torch_optimizer
+
+        return bool(
+            self._optimizer_step_pre_hooks
+            or self._optimizer_step_post_hooks
+            or torch_optimizer._global_optimizer_pre_hooks
+            or torch_optimizer._global_optimizer_post_hooks
+        )
+
+    def step_unhooked(self) -> None:
+        """
+        :meth:`step` without torch's per-step profiler record and hook dispatch, which at batch 1 cost
+        more than the compiled update itself. The caller holds ``torch.no_grad`` and has checked
+        :meth:`has_step_hooks`; anything the compiled step does not cover goes through :meth:`step`.
+        """
+        views = self._prepare()
+        group = self.param_groups[0]
+        if views is None or any(g["betas"] != group["betas"] or g["eps"] != group["eps"] for g in self.param_groups):
+            self.step()
+            return
+        params, grads, exp_avgs, exp_avg_sqs, steps, masters = views[:6]
+        beta1, beta2 = group["betas"]
+        adam_step(params, grads, exp_avgs, exp_avg_sqs, steps, self._learning_rates(), beta1, beta2, group["eps"], masters)
 
     @th.no_grad()
     def _master_step_torch(self) -> None:

@@ -173,8 +173,13 @@ class MAPPropPolicy(BasePolicy):
         return data
 
     def set_training_mode(self, mode: bool) -> None:
-        # No dropout or batch norm here; skip nn.Module.train's recursion, it costs more than a settle.
+        # The networks have no dropout or batch norm, and nn.Module.train's recursion costs more than a
+        # settle: only a features extractor that could care is told, and only on a change.
+        if mode == self.training:
+            return
         self.training = mode
+        if not isinstance(self.features_extractor, FlattenExtractor):
+            self.features_extractor.train(mode)
 
     @property
     def backend(self) -> Backend:

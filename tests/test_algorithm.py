@@ -276,3 +276,12 @@ def test_gae_update_ascends_the_advantage_and_the_critic_targets_the_lambda_retu
         for name, net in Reference(sgd_model(make_env(4, box=False), n_steps=4, mode="gae", fast=fast)).nets.items()
     }
     assert_same_weights(model, ref, initial)
+
+
+@pytest.mark.parametrize("n_epochs, batch_size, expected", [(1, None, 1), (3, 4, 12), (2, 16, 2)])
+def test_gae_makes_one_step_per_minibatch_and_epoch(n_epochs, batch_size, expected):
+    model = sgd_model(make_env(4, box=False), n_steps=4, mode="gae", n_epochs=n_epochs, batch_size=batch_size)
+    steps = []
+    model.policy.optimizer.register_step_post_hook(lambda opt, args, kwargs: steps.append(1))
+    model.learn(16)
+    assert len(steps) == expected == model._n_updates

@@ -1,0 +1,134 @@
+"""Does the test suite catch bugs? Apply small deliberate bugs (mutants), one at a time, to a scratch copy
+of the repository and run the tests on it; a mutant the tests let through is a gap in the suite.
+
+    python -m benchmarks.mutants                    # every mutant, the whole suite (-x), ~15 min on 2 cores
+    python -m benchmarks.mutants --only 3 7         # some of them
+    python -m benchmarks.mutants --tests tests/test_algorithm.py
+
+The scratch copy holds the tracked files of the working tree (``git ls-files``), so uncommitted edits count.
+Each mutant is a literal text replacement; one whose text is no longer found is reported as stale (the
+code changed: update the list).
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import NamedTuple
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+class Mutant(NamedTuple):
+    description: str
+    path: str
+    old: str
+    new: str
+
+
+MUTANTS = [
+    Mutant("kernel forward sample uses layer 1's noise std for every hidden layer", "sb3_mapprop/kernel.py",
+           "mean[n, k] + stds[l] * normal[n, k]", "mean[n, k] + stds[0] * normal[n, k]"),
+    Mutant("kernel Gaussian output noise std set to the variance", "sb3_mapprop/kernel.py",
+           "np.sqrt(self.out_var), normal, uniform", "self.out_var, normal, uniform"),
+    Mutant("kernel trace step drops the mean over envs", "sb3_mapprop/kernel.py", "w = delta[e] / n_env", "w = delta[e]"),
+    Mutant("traces reset at every rollout, not only at episode starts", "sb3_mapprop/mapprop.py",
+           "decay = (decay_rate * (1.0 - buf.episode_starts[t]))", "decay = (decay_rate * (1.0 - buf.episode_starts[t]) * (t > 0))"),
+    Mutant("the pending forward sample H_t is not reused", "sb3_mapprop/mapprop.py",
+           "if self._pending is not None and self._pending[0] is obs:", "if False:"),
+    Mutant("GAE actor update's sign flipped", "sb3_mapprop/mapprop.py",
+           "                    advantages,\n                    data.returns - data.old_values,",
+           "                    -advantages,\n                    data.returns - data.old_values,"),
+    Mutant("GAE critic uses A* instead of A* - A_bar", "sb3_mapprop/mapprop.py",
+           "                    data.returns - data.old_values,", "                    data.returns,"),
+    Mutant("advantage normalisation flips the sign", "sb3_mapprop/mapprop.py",
+           "advantages = (advantages - advantages.mean())", "advantages = (advantages.mean() - advantages)"),
+    Mutant("n_epochs ignored", "sb3_mapprop/mapprop.py", "for _ in range(self.n_epochs):", "for _ in range(1):"),
+    Mutant("batch_size ignored", "sb3_mapprop/mapprop.py", "for data in buf.get(self.batch_size):", "for data in buf.get(None):"),
+    Mutant("truncated episodes not bootstrapped", "sb3_mapprop/mapprop.py",
+           "rewards[idx] += self.gamma * self.policy.sample(terminal_obs).values[0]",
+           "rewards[idx] += 0.0 * self.policy.sample(terminal_obs).values[0]"),
+    Mutant("torch backend's mean over envs dropped", "sb3_mapprop/traces.py", "scaled = delta / self.n_envs", "scaled = delta"),
+    Mutant("critic_rule left out of the save", "sb3_mapprop/mapprop.py",
+           'return [*super()._excluded_save_params(), "_explained_variance"]',
+           'return [*super()._excluded_save_params(), "_explained_variance", "critic_rule"]'),
+    Mutant("the sampler's state is not saved", "sb3_mapprop/mapprop.py",
+           "self._sampler_state = self.policy._rng.bit_generator.state", "self._sampler_state = None"),
+    Mutant("the paper's critic coefficient has the wrong sign", "sb3_mapprop/coagent.py",
+           "return output - mean_before", "return mean_before - output"),
+    Mutant("learning-rate annealing never progresses", "sb3_mapprop/mapprop.py",
+           "frac = min(1.0, self.num_timesteps / self.lr_anneal_steps)", "frac = min(0.0, self.num_timesteps / self.lr_anneal_steps)"),
+    Mutant("the non-finite guard is off", "sb3_mapprop/mapprop.py",
+           "if not np.isfinite(squares).all():", "if False:"),
+    Mutant("default settle step a quarter of the variance, not a half", "sb3_mapprop/defaults.py",
+           "SETTLE_STEP_FRACTION = 0.5", "SETTLE_STEP_FRACTION = 0.25"),
+    Mutant("torch backend ignores settle noise", "sb3_mapprop/backends.py",
+           "noise=None if noise is None else self._tensor(noise)", "noise=None"),
+    Mutant("zoo sampler ignores its variance ratio", "sb3_mapprop/zoo.py",
+           "actor_variances=[var1, var1 * ratio, var1 * ratio]", "actor_variances=[var1, var1, var1]"),
+    Mutant("diagnostics callback's update sign flipped", "sb3_mapprop/callbacks.py",
+           "weight_updates = [signal.reshape(-1, 1, 1) * gw", "weight_updates = [-signal.reshape(-1, 1, 1) * gw"),
+    Mutant("regressor's reward signal has the wrong sign", "sb3_mapprop/regression.py",
+           "reward = -((output - target) ** 2)", "reward = (output - target) ** 2"),
+]  # fmt: skip
+
+
+def scratch_copy(dest: Path) -> None:
+    files = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
+    for name in files:
+        src = ROOT / name
+        if src.is_file():
+            (dest / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, dest / name)
+
+
+def run_tests(workdir: Path, tests: list[str], timeout: float) -> tuple[bool, float]:
+    """:return: whether the suite failed (the mutant was caught), and the seconds it took."""
+    start = time.perf_counter()
+    cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *tests]
+    try:
+        result = subprocess.run(cmd, cwd=workdir, capture_output=True, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return True, time.perf_counter() - start  # a hang counts as caught
+    return result.returncode != 0, time.perf_counter() - start
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--only", type=int, nargs="+", help="mutant numbers (1-based) to run")
+    parser.add_argument("--tests", nargs="+", default=["tests"], help="pytest arguments (default: the whole suite)")
+    parser.add_argument("--timeout", type=float, default=900.0, help="seconds per mutant")
+    args = parser.parse_args()
+    chosen = [(i, m) for i, m in enumerate(MUTANTS, 1) if not args.only or i in args.only]
+    with tempfile.TemporaryDirectory(prefix="mapprop-mutants-") as tmp:
+        work = Path(tmp)
+        scratch_copy(work)
+        caught_before, _ = run_tests(work, args.tests, args.timeout)
+        if caught_before:
+            sys.exit("the suite fails without any mutant; fix it first")
+        caught = stale = 0
+        for number, mutant in chosen:
+            target = work / mutant.path
+            original = target.read_text()
+            if mutant.old not in original:
+                stale += 1
+                print(f"{number:2d} STALE   {mutant.description} ({mutant.path}: text not found)", flush=True)
+                continue
+            target.write_text(original.replace(mutant.old, mutant.new, 1))
+            for cache in work.rglob("__pycache__"):
+                shutil.rmtree(cache, ignore_errors=True)  # numba's and Python's caches of the unmutated code
+            failed, seconds = run_tests(work, args.tests, args.timeout)
+            target.write_text(original)
+            caught += failed
+            print(f"{number:2d} {'caught ' if failed else 'MISSED '} {mutant.description} ({seconds:.0f} s)", flush=True)
+        tried = len(chosen) - stale
+        print(f"caught {caught} of {tried} mutants ({stale} stale)")
+
+
+if __name__ == "__main__":
+    main()
