@@ -235,7 +235,7 @@ class TorchBackend(Backend):
         return tensor.to(self.params[0].dtype) if tensor.is_floating_point() else tensor
 
     def features(self, obs: VecEnvObs) -> th.Tensor:
-        return self.policy.features(self.policy.obs_to_tensor(self.policy.check_obs(obs))[0])
+        return self.policy.features_tensor(obs)
 
     def sample(self, obs: VecEnvObs) -> PolicySample:
         n = len(next(iter(obs.values()))) if isinstance(obs, dict) else len(obs)

@@ -20,6 +20,19 @@ ADAM_EPS = 1e-9
 EXPLAINED_VARIANCE_WINDOW = 1000
 
 
+def variances(n_hidden: int) -> list[float]:
+    """sigma^2 per layer, output last, for ``n_hidden`` hidden layers: the reference's first-layer value,
+    then its upper-layer value for every further layer (``VARIANCES`` for two hidden layers)."""
+    return [VARIANCES[0], *[VARIANCES[1]] * (n_hidden - 1), VARIANCES[-1]]
+
+
+def lr_scales(n_hidden: int, critic: bool = False) -> list[float]:
+    """Per-layer multiples of ``learning_rate`` for ``n_hidden`` hidden layers: 1 for the first layer,
+    1e-3 for further hidden layers, 1e-4 for the output (the reference's pattern; twice that for the critic)."""
+    base = CRITIC_LR_SCALES if critic else ACTOR_LR_SCALES
+    return [base[0], *[base[1]] * (n_hidden - 1), base[-1]]
+
+
 def settle_step_sizes(hidden_variances: Sequence[float]) -> list[float]:
     """alpha_h of each hidden layer: ``SETTLE_STEP_FRACTION * sigma_l^2``."""
     return [SETTLE_STEP_FRACTION * float(v) for v in hidden_variances]

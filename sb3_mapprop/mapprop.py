@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Iterator, Sequence
 from typing import Any, ClassVar, NamedTuple, TypeVar
 
@@ -22,7 +23,7 @@ from sb3_mapprop.backends import NETWORKS, PolicySample
 from sb3_mapprop.buffers import MAPPropRolloutBuffer
 from sb3_mapprop.coagent import critic_coefficients
 from sb3_mapprop.optim import KernelAdam
-from sb3_mapprop.policies import SUPPORTED_ACTION_SPACES, MAPPropPolicy
+from sb3_mapprop.policies import SUPPORTED_ACTION_SPACES, CnnPolicy, MAPPropPolicy, MultiInputPolicy
 from sb3_mapprop.traces import EligibilityTraces
 from sb3_mapprop.utils import WindowedExplainedVariance, check_integer, check_positive_list, check_real
 
@@ -30,6 +31,51 @@ SelfMAPProp = TypeVar("SelfMAPProp", bound="MAPProp")
 
 MODES = ("online", "gae")
 CRITIC_RULES = ("paper", "reference")
+
+
+# GAE-mode settings and their defaults (online mode warns when one is changed)
+GAE_ONLY = {"n_epochs": 1, "batch_size": None, "normalize_advantage": False}
+# a mean settle residual above this, over RESIDUAL_WINDOW updates, warns once per run
+RESIDUAL_WARNING = 0.25
+RESIDUAL_WINDOW = 1000
+# a base learning rate below this warns: A2C's 7e-4 leaves the upper layers at ~1e-7 per step
+LOW_BASE_RATE = 1e-3
+# A2C/PPO arguments without a meaning here, and why
+UNSUPPORTED = {
+    "ent_coef": "exploration comes from the stochastic units (their variances and the softmax temperature)",
+    "vf_coef": "actor and critic are separate networks with their own learning rates (critic_lr_scales)",
+    "max_grad_norm": "there are no backpropagated gradients to clip; the local updates are checked for finiteness",
+    "use_sde": "exploration comes from the stochastic units, not from state-dependent noise",
+    "sde_sample_freq": "exploration comes from the stochastic units, not from state-dependent noise",
+    "use_rms_prop": "the local updates are applied by Adam (policy_kwargs optimizer_class to change it)",
+    "rms_prop_eps": "the local updates are applied by Adam (policy_kwargs optimizer_kwargs to change it)",
+    "clip_range": "MAPProp is not PPO: no clipped surrogate objective",
+    "clip_range_vf": "MAPProp is not PPO: no clipped value objective",
+    "target_kl": "MAPProp is not PPO: no KL early stopping",
+}
+
+
+def refuse_unsupported(kwargs: dict[str, Any]) -> None:
+    """A clear error for an argument MAPProp does not take (naming why, for A2C/PPO arguments)."""
+    for key in kwargs:
+        if key in UNSUPPORTED:
+            raise ValueError(f"MAPProp does not take {key}: {UNSUPPORTED[key]}")
+    if kwargs:
+        raise TypeError(f"MAPProp got unexpected keyword arguments {sorted(kwargs)}")
+
+
+def check_env_output(obs: VecEnvObs, rewards: np.ndarray) -> None:
+    """Refuse non-finite observations or rewards before anything is stored or learned from them."""
+    # one sum per array: NaN or inf anywhere makes it non-finite (cheaper than isfinite().all() per step)
+    arrays = [rewards, *(obs.values() if isinstance(obs, dict) else obs if isinstance(obs, tuple) else [obs])]
+    for array in arrays:
+        if array.dtype.kind == "f" and not math.isfinite(float(array.sum())) and not np.isfinite(array).all():
+            what = "rewards" if array is rewards else "observations"
+            raise ValueError(
+                f"the environment returned non-finite {what} ({array.ravel()[~np.isfinite(array.ravel())][:3].tolist()}...): "
+                "the env is the cause, nothing was learned from them (check its dynamics, or wrap it, e.g. in "
+                "VecCheckNan to find the step)"
+            )
 
 
 class UpdateBatch(NamedTuple):
@@ -87,11 +133,15 @@ class MAPProp(OnPolicyAlgorithm):
     :param actor_settle_lr: step size of each actor hidden layer's settling, default ``0.5 * variance``
     :param critic_settle_lr: the same for the critic
     :param settle_noise: std of noise added at each settling step (stochastic gradient ascent)
-    :param actor_variances: sigma^2 of each actor layer, output last (ignored by a softmax output)
-    :param critic_variances: sigma^2 of each critic layer, output last
+    :param actor_variances: sigma^2 of each actor layer, output last (ignored by a softmax output); None:
+        0.03 for the first hidden layer, 0.1 for every further layer (the reference's CartPole values)
+    :param critic_variances: sigma^2 of each critic layer, output last; None: as for the actor
     :param temperature: T of the actor's softmax ``softmax(z / T)``
-    :param actor_lr_scales: per actor layer, its rate as a multiple of ``learning_rate``
-    :param critic_lr_scales: the same for the critic
+    :param actor_lr_scales: per actor layer, its rate as a multiple of ``learning_rate``; None: 1 for the
+        first layer, 1e-3 for further hidden layers, 1e-4 for the output (Adam's step is about the rate, and
+        the upper layers of these networks want far smaller steps: a plain A2C-style ``learning_rate=7e-4``
+        leaves them nearly still, hence MAPProp's base rate of 1e-2)
+    :param critic_lr_scales: the same for the critic; None: twice the actor's
     :param actor_lr_scales_end: per-layer scales reached after ``lr_anneal_steps`` env steps
         (linear from ``actor_lr_scales``, then constant); None keeps them constant
     :param critic_lr_scales_end: the same for the critic
@@ -111,7 +161,11 @@ class MAPProp(OnPolicyAlgorithm):
     :param _init_setup_model: build the networks at construction
     """
 
-    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MAPPropPolicy}
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
+        "MlpPolicy": MAPPropPolicy,
+        "CnnPolicy": CnnPolicy,
+        "MultiInputPolicy": MultiInputPolicy,
+    }
     policy: MAPPropPolicy  # type: ignore[assignment]  # SB3 types OnPolicyAlgorithm.policy as an ActorCriticPolicy
     rollout_buffer: MAPPropRolloutBuffer
     # the forward sample of the next observation: Algorithm 2 takes the next step with it
@@ -130,11 +184,11 @@ class MAPProp(OnPolicyAlgorithm):
         actor_settle_lr: Sequence[float] | None = None,
         critic_settle_lr: Sequence[float] | None = None,
         settle_noise: float = 0.0,
-        actor_variances: Sequence[float] = defaults.VARIANCES,
-        critic_variances: Sequence[float] = defaults.VARIANCES,
+        actor_variances: Sequence[float] | None = None,
+        critic_variances: Sequence[float] | None = None,
         temperature: float = 2.0,
-        actor_lr_scales: Sequence[float] = defaults.ACTOR_LR_SCALES,
-        critic_lr_scales: Sequence[float] = defaults.CRITIC_LR_SCALES,
+        actor_lr_scales: Sequence[float] | None = None,
+        critic_lr_scales: Sequence[float] | None = None,
         actor_lr_scales_end: Sequence[float] | None = None,
         critic_lr_scales_end: Sequence[float] | None = None,
         lr_anneal_steps: int = 0,
@@ -149,7 +203,9 @@ class MAPProp(OnPolicyAlgorithm):
         seed: int | None = None,
         device: th.device | str = "cpu",
         _init_setup_model: bool = True,
+        **unsupported: Any,
     ) -> None:
+        refuse_unsupported(unsupported)
         super().__init__(
             policy,  # type: ignore[arg-type]  # any BasePolicy works; SB3 annotates ActorCriticPolicy
             env,
@@ -176,11 +232,11 @@ class MAPProp(OnPolicyAlgorithm):
         self.actor_settle_lr = actor_settle_lr
         self.critic_settle_lr = critic_settle_lr
         self.settle_noise = settle_noise
-        self.actor_variances = list(actor_variances)
-        self.critic_variances = list(critic_variances)
+        self.actor_variances = None if actor_variances is None else list(actor_variances)
+        self.critic_variances = None if critic_variances is None else list(critic_variances)
         self.temperature = temperature
-        self.actor_lr_scales = list(actor_lr_scales)
-        self.critic_lr_scales = list(critic_lr_scales)
+        self.actor_lr_scales = None if actor_lr_scales is None else list(actor_lr_scales)
+        self.critic_lr_scales = None if critic_lr_scales is None else list(critic_lr_scales)
         self.actor_lr_scales_end = None if actor_lr_scales_end is None else list(actor_lr_scales_end)
         self.critic_lr_scales_end = None if critic_lr_scales_end is None else list(critic_lr_scales_end)
         self.lr_anneal_steps = lr_anneal_steps
@@ -203,12 +259,19 @@ class MAPProp(OnPolicyAlgorithm):
         kwargs.update(
             actor_variances=self.actor_variances, critic_variances=self.critic_variances, temperature=self.temperature
         )
+        if not (isinstance(self.policy_class, type) and issubclass(self.policy_class, MAPPropPolicy)):
+            name = getattr(self.policy_class, "__name__", repr(self.policy_class))
+            raise ValueError(
+                f"MAPProp needs a MAPPropPolicy (networks of stochastic units, no backprop), got {name}; "
+                "a model saved by another algorithm (A2C, PPO, ...) loads with that algorithm's class"
+            )
         policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **kwargs)
         if not isinstance(policy, MAPPropPolicy):
             raise ValueError(
                 f"MAPProp needs a MAPPropPolicy (networks of stochastic units, no backprop), got {type(policy).__name__}"
             )
         self.policy = policy.to(self.device)
+        self._fill_layer_defaults()
         self._validate_layer_lists()
         self.rollout_buffer = MAPPropRolloutBuffer(
             self.n_steps,
@@ -277,6 +340,18 @@ class MAPProp(OnPolicyAlgorithm):
         self.gamma = check_real("gamma", self.gamma, 0.0, 1.0)
         self.gae_lambda = check_real("gae_lambda", self.gae_lambda, 0.0, 1.0)
         self.settle_noise = check_real("settle_noise", self.settle_noise, low=0.0)
+        if self.mode == "online":
+            ignored = [
+                f"{name}={getattr(self, name)!r}" for name, default in GAE_ONLY.items() if getattr(self, name) != default
+            ]
+            if ignored:
+                warnings.warn(f"{', '.join(ignored)} only apply to mode='gae'; online mode ignores them", stacklevel=4)
+
+    def _setup_learn(self, *args: Any, **kwargs: Any) -> tuple[int, BaseCallback]:
+        total_timesteps, callback = super()._setup_learn(*args, **kwargs)
+        if self._last_obs is not None:
+            check_env_output(self._last_obs, np.zeros(1, dtype=np.float32))  # the first observation, from reset
+        return total_timesteps, callback
 
     def set_random_seed(self, seed: int | None = None) -> None:
         """SB3's seeding (torch, numpy, random, action space, env), plus the policy's own sampler.
@@ -286,6 +361,23 @@ class MAPProp(OnPolicyAlgorithm):
         super().set_random_seed(seed)
         if seed is not None and getattr(self, "policy", None) is not None:
             self.policy.reseed(seed)
+
+    def _fill_layer_defaults(self) -> None:
+        """Per-layer settings not given follow the networks' depth (see the class docstring)."""
+        self.actor_variances, self.critic_variances = self.policy.actor_variances, self.policy.critic_variances
+        for name in NETWORKS:
+            if getattr(self, f"{name}_lr_scales") is None:
+                n_hidden = len(getattr(self.policy, name).hidden_sizes)
+                setattr(self, f"{name}_lr_scales", defaults.lr_scales(n_hidden, critic=name == "critic"))
+        rate = self.learning_rate if not callable(self.learning_rate) else self.learning_rate(1.0)
+        if 0 < rate < LOW_BASE_RATE:
+            warnings.warn(
+                f"learning_rate={rate:g} is MAPProp's base rate, multiplied per layer by actor_lr_scales "
+                f"{self.actor_lr_scales} and critic_lr_scales {self.critic_lr_scales}: the upper layers then move by "
+                f"about {rate * min(self.actor_lr_scales or [1.0]):.1e} per step. An A2C-sized rate is too small here; "
+                "MAPProp's default is 1e-2 (or raise the upper layers' scales).",
+                stacklevel=3,
+            )
 
     def _validate_layer_lists(self) -> None:
         for name in NETWORKS:
@@ -337,7 +429,14 @@ class MAPProp(OnPolicyAlgorithm):
             group["lr"] = rate
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_explained_variance", "_rates_key", "_group_scales", "_train_log"]
+        return [
+            *super()._excluded_save_params(),
+            "_explained_variance",
+            "_rates_key",
+            "_group_scales",
+            "_train_log",
+            "_residual_sums",
+        ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer"], []
@@ -366,6 +465,7 @@ class MAPProp(OnPolicyAlgorithm):
             sample = self._sample_for(obs)
             actions = sample.actions
             new_obs, rewards, dones, infos = env.step(actions if bounds is None else np.clip(actions, *bounds))
+            check_env_output(new_obs, rewards)
             self.num_timesteps += env.num_envs
             callback.update_locals(locals())
             if not callback.on_step():
@@ -495,6 +595,28 @@ class MAPProp(OnPolicyAlgorithm):
         self._train_log = {f"train/{key}": value / n_updates for key, value in sums.items()}
         self._train_log["train/explained_variance"] = self._explained_variance.update(buf.values, buf.returns)
         self._train_log["train/mean_advantage"] = advantages / n_updates
+        self._watch_residual(sums["settle_residual_actor"], sums["settle_residual_critic"], n_updates)
+
+    def _watch_residual(self, actor_sum: float, critic_sum: float, n_updates: int) -> None:
+        """Warn once per run when the settling stays far from the MAP point (the residual stays large)."""
+        total = getattr(self, "_residual_sums", (0.0, 0.0, 0))
+        total = (total[0] + actor_sum, total[1] + critic_sum, total[2] + n_updates)
+        if total[2] < RESIDUAL_WINDOW:
+            self._residual_sums = total
+            return
+        self._residual_sums = (0.0, 0.0, 0)
+        means = {"actor": total[0] / total[2], "critic": total[1] / total[2]}
+        high = {name: value for name, value in means.items() if value > RESIDUAL_WARNING}
+        if high and self.n_settle_steps > 0 and not getattr(self, "_residual_warned", False):
+            self._residual_warned = True
+            found = ", ".join(f"{name} {value:.2f}" for name, value in high.items())
+            warnings.warn(
+                f"the settle residual (norm of grad_H log Pr(H | S, A) after settling) stayed at {found} over the last "
+                f"{total[2]} updates, above {RESIDUAL_WARNING}: the hidden values do not reach the MAP estimate. "
+                f"Raise n_settle_steps (now {self.n_settle_steps}) or the settle step sizes (actor_settle_lr / "
+                "critic_settle_lr, default 0.5 * variance)",
+                stacklevel=2,
+            )
 
     def dump_logs(self, iteration: int = 0) -> None:
         """SB3's rollout and time logs, with the statistics of the last update (``train/``).

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -31,12 +32,60 @@ from sb3_mapprop.utils import check_positive_list
 SUPPORTED_ACTION_SPACES = (spaces.Discrete, spaces.Box, spaces.MultiDiscrete, spaces.MultiBinary)
 
 
+# float32 variances below this round to 0 or make the inverse variance overflow
+MIN_VARIANCE = 1e-30
+
+
+def parse_net_arch(
+    net_arch: list[int] | dict[str, list[int]] | list[dict[str, list[int]]] | None,
+) -> tuple[list[int], list[int]]:
+    """
+    The hidden sizes of the actor (``pi``) and the critic (``vf``) from any of SB3's ``net_arch`` forms:
+    one list for both, ``dict(pi=[...], vf=[...])``, or the legacy ``[dict(pi=..., vf=...)]`` (with SB3's warning).
+
+    :param net_arch: the policy's ``net_arch`` argument (None: the default, [64, 32] for both)
+    """
+    if net_arch is None:
+        return list(defaults.NET_ARCH), list(defaults.NET_ARCH)
+    arch: Any = net_arch
+    if isinstance(arch, list) and len(arch) > 0 and isinstance(arch[0], dict):
+        warnings.warn(
+            "As shared layers in the mlp_extractor are removed since SB3 v1.8.0, you should now pass directly a "
+            "dictionary and not a list (net_arch=dict(pi=..., vf=...) instead of net_arch=[dict(pi=..., vf=...)])",
+            stacklevel=3,
+        )
+        arch = arch[0]
+    if isinstance(arch, dict):
+        missing = {"pi", "vf"} - set(arch)
+        if missing:
+            raise ValueError(
+                f"net_arch as a dict needs both 'pi' and 'vf' (missing {sorted(missing)}): MAP propagation needs at "
+                f"least one hidden layer in the actor and in the critic, got {arch}"
+            )
+        pi_arch, vf_arch = arch["pi"], arch["vf"]
+    else:
+        pi_arch = vf_arch = arch
+    for name, sizes in (("net_arch pi", pi_arch), ("net_arch vf", vf_arch)):
+        if (
+            not isinstance(sizes, (list, tuple))
+            or len(sizes) == 0
+            or not all(isinstance(h, (int, np.integer)) and not isinstance(h, bool) and h > 0 for h in sizes)
+        ):
+            raise ValueError(f"{name} must list at least one hidden layer, each a positive integer width, got {sizes}")
+    return [int(h) for h in pi_arch], [int(h) for h in vf_arch]
+
+
 def make_head(action_space: spaces.Space, temperature: float, output_variance: float) -> OutputHead:
     """The actor's output distribution for an action space."""
     if isinstance(action_space, spaces.Discrete):
         return CategoricalHead(int(action_space.n), temperature)
     if isinstance(action_space, spaces.MultiDiscrete):
-        return MultiCategoricalHead(action_space.nvec.ravel().tolist(), temperature)
+        if action_space.nvec.ndim != 1:
+            raise ValueError(
+                "MultiDiscrete action spaces must have a 1-d nvec (as for SB3's policies), "
+                f"got nvec {action_space.nvec.tolist()}"
+            )
+        return MultiCategoricalHead(action_space.nvec.tolist(), temperature)
     if isinstance(action_space, spaces.MultiBinary):
         return BernoulliHead(int(np.prod(action_space.shape)), temperature)
     if isinstance(action_space, spaces.Box):
@@ -80,8 +129,8 @@ class MAPPropPolicy(BasePolicy):
         action_space: spaces.Space,
         lr_schedule: Schedule,
         net_arch: list[int] | dict[str, list[int]] | None = None,
-        actor_variances: Sequence[float] = defaults.VARIANCES,
-        critic_variances: Sequence[float] = defaults.VARIANCES,
+        actor_variances: Sequence[float] | None = None,
+        critic_variances: Sequence[float] | None = None,
         temperature: float = 2.0,
         activation_fn: str = "softplus",
         features_extractor_class: type[BaseFeaturesExtractor] = FlattenExtractor,
@@ -97,6 +146,9 @@ class MAPPropPolicy(BasePolicy):
         if optimizer_kwargs is None:
             # The reference code's Adam: beta 0.9/0.999, eps 1e-9 (upper layers use rates near 1e-6).
             optimizer_kwargs = {"eps": defaults.ADAM_EPS}
+        eps = optimizer_kwargs.get("eps", defaults.ADAM_EPS)
+        if issubclass(optimizer_class, KernelAdam) and not (isinstance(eps, (int, float)) and np.isfinite(eps) and eps > 0):
+            raise ValueError(f"optimizer_kwargs eps must be a finite number > 0 (Adam divides by sqrt(v) + eps), got {eps!r}")
         super().__init__(
             observation_space,
             action_space,
@@ -109,19 +161,18 @@ class MAPPropPolicy(BasePolicy):
         )
         if not isinstance(action_space, SUPPORTED_ACTION_SPACES):
             make_head(action_space, 1.0, 1.0)  # raises with the list of supported spaces
-        if net_arch is None:
-            net_arch = list(defaults.NET_ARCH)
-        pi_arch, vf_arch = (net_arch["pi"], net_arch["vf"]) if isinstance(net_arch, dict) else (net_arch, net_arch)
-        for name, arch in (("net_arch pi", pi_arch), ("net_arch vf", vf_arch)):
-            if len(arch) == 0 or any(int(h) <= 0 for h in arch):
-                raise ValueError(f"{name} must list at least one hidden layer of positive width, got {arch}")
+        pi_arch, vf_arch = parse_net_arch(net_arch)
         if activation_fn not in ACTIVATIONS:
             raise ValueError(f"activation_fn must be one of {ACTIVATIONS}, got {activation_fn!r}")
         if not (np.isfinite(temperature) and temperature > 0):
             raise ValueError(f"temperature must be > 0, got {temperature}")
         self.net_arch = net_arch
-        self.actor_variances = check_positive_list("actor_variances", actor_variances, len(pi_arch) + 1)
-        self.critic_variances = check_positive_list("critic_variances", critic_variances, len(vf_arch) + 1)
+        if actor_variances is None:
+            actor_variances = defaults.variances(len(pi_arch))
+        if critic_variances is None:
+            critic_variances = defaults.variances(len(vf_arch))
+        self.actor_variances = check_positive_list("actor_variances", actor_variances, len(pi_arch) + 1, MIN_VARIANCE)
+        self.critic_variances = check_positive_list("critic_variances", critic_variances, len(vf_arch) + 1, MIN_VARIANCE)
         self.temperature = float(temperature)
         self.activation_fn = activation_fn
         self.use_fast_kernel = use_fast_kernel
@@ -162,6 +213,7 @@ class MAPPropPolicy(BasePolicy):
         data = super()._get_constructor_parameters()
         data.update(
             dict(
+                lr_schedule=self._dummy_schedule,  # not needed to load the policy alone
                 net_arch=self.net_arch,
                 actor_variances=self.actor_variances,
                 critic_variances=self.critic_variances,
@@ -203,7 +255,18 @@ class MAPPropPolicy(BasePolicy):
         if self._flat_box_obs and isinstance(obs, np.ndarray):
             return np.ascontiguousarray(obs.reshape(obs.shape[0], -1), dtype=np.float32)
         with th.no_grad():
-            return self.features(self.obs_to_tensor(self.check_obs(obs))[0]).cpu().numpy().astype(np.float32)
+            return self.features_tensor(obs).cpu().numpy().astype(np.float32)
+
+    def features_tensor(self, obs: VecEnvObs) -> th.Tensor:
+        """The networks' input ``H^0`` for a batch of raw observations (a VecEnv's, or the rollout
+        buffer's, where a Discrete observation is stored as ``(n, 1)``), preprocessed as SB3 does
+        (one-hot for discrete spaces, images scaled)."""
+        obs = self.check_obs(obs)
+        if isinstance(obs, dict):
+            tensors: PyTorchObs = {key: th.as_tensor(value, device=self.device) for key, value in obs.items()}
+        else:
+            tensors = th.as_tensor(obs, device=self.device)
+        return self.features(tensors)
 
     @staticmethod
     def check_obs(obs: VecEnvObs) -> np.ndarray | dict[str, np.ndarray]:
@@ -239,3 +302,24 @@ class MAPPropPolicy(BasePolicy):
 
 
 MlpPolicy = MAPPropPolicy
+
+
+class CnnPolicy(MAPPropPolicy):
+    """Refused with the reason: there is no trainable convolutional extractor without backprop."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        raise ValueError(
+            "MAPProp has no CnnPolicy: a convolutional feature extractor is trained by backpropagation, which MAP "
+            "propagation replaces. Use 'MlpPolicy' on vector observations (for images: downsample and flatten them, "
+            "or feed features from a fixed, pre-trained extractor)"
+        )
+
+
+class MultiInputPolicy(MAPPropPolicy):
+    """Refused with the alternative: Dict observations are not supported yet."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        raise ValueError(
+            "MAPProp does not support Dict observations yet: wrap the env in gymnasium.wrappers.FlattenObservation "
+            "(one Box of every key, flattened and concatenated) and use 'MlpPolicy'"
+        )

@@ -1,9 +1,9 @@
 """MAP-propagation regression on plain arrays (section 3.3, eq. 16): the rule the critic learns by.
 
-    reg = MAPPropRegressor(input_dim=8)
-    for X, y in batches:
-        reg.fit_batch(X, y)
-    y_hat = reg.predict(X)
+reg = MAPPropRegressor(input_dim=8)
+for X, y in batches:
+    reg.fit_batch(X, y)
+y_hat = reg.predict(X)
 """
 
 from __future__ import annotations
@@ -65,8 +65,7 @@ class MAPPropRegressor:
         self.signal = signal
         self.rule = rule
         groups = [
-            {"params": [w, b], "lr": lr}
-            for w, b, lr in zip(self.net.weights, self.net.biases, learning_rates, strict=True)
+            {"params": [w, b], "lr": lr} for w, b, lr in zip(self.net.weights, self.net.biases, learning_rates, strict=True)
         ]
         self.optimizer = KernelAdam(groups, eps=ADAM_EPS)
         for p in self.net.parameters():

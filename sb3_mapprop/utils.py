@@ -8,20 +8,25 @@ import numpy as np
 from stable_baselines3.common.utils import explained_variance
 
 
-def check_positive_list(name: str, values: Sequence[float], length: int) -> list[float]:
-    """Validate a per-layer list: ``length`` entries, all finite and > 0.
+def check_positive_list(name: str, values: Sequence[float], length: int, minimum: float = 0.0) -> list[float]:
+    """Validate a per-layer list: ``length`` numbers, all finite and > ``minimum``.
 
     :param name: the parameter's name, for the error message
     :param values: the list
     :param length: the number of layers it must cover
+    :param minimum: the values must be above it
     :return: the values as floats
     """
-    values = [float(v) for v in values]
-    if len(values) != length:
-        raise ValueError(f"{name} must have {length} entries (one per layer, output last), got {len(values)}: {values}")
-    if not all(np.isfinite(v) and v > 0 for v in values):
-        raise ValueError(f"{name} must be finite and > 0, got {values}")
-    return values
+    if isinstance(values, (str, bytes)) or not isinstance(values, Sequence | np.ndarray):
+        raise ValueError(f"{name} must be a list of {length} numbers (one per layer, output last), got {values!r}")
+    if not all(isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) for v in values):
+        raise ValueError(f"{name} must be a list of numbers, got {list(values)}")
+    floats = [float(v) for v in values]
+    if len(floats) != length:
+        raise ValueError(f"{name} must have {length} entries (one per layer, output last), got {len(floats)}: {floats}")
+    if not all(np.isfinite(v) and v > minimum for v in floats):
+        raise ValueError(f"{name} must be finite and > {minimum}, got {floats}")
+    return floats
 
 
 def check_integer(name: str, value: object, minimum: int) -> int:

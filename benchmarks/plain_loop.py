@@ -1,0 +1,96 @@
+"""The in-process ceiling for MAPProp's per-step algorithm: the same backend and optimizer calls as
+``MAPProp.learn`` with ``n_envs=1, n_steps=1``, driven by a plain loop over a gymnasium env (no VecEnv,
+Monitor, rollout buffer, callbacks or logger). With the same seed it ends on bit-identical weights,
+so the time difference is what SB3's machinery costs.
+
+    python -m benchmarks.plain_loop --env CartPole-v1 --steps 3000
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from stable_baselines3.common.env_util import make_vec_env
+
+from benchmarks.common import mapprop_kwargs
+from sb3_mapprop import MAPProp
+from sb3_mapprop.coagent import critic_coefficients
+
+
+def make_model(env_id: str, seed: int) -> MAPProp:
+    """MAPProp with the YAML settings, one env, one step per update (what the plain loop reproduces)."""
+    kwargs = mapprop_kwargs(env_id) if env_id in ("CartPole-v1", "Acrobot-v1") else {}
+    kwargs.update(n_steps=1)
+    return MAPProp("MlpPolicy", make_vec_env(env_id, n_envs=1, seed=seed), seed=seed, **kwargs)
+
+
+def plain_loop(model: MAPProp, env: gym.Env, steps: int, seed: int) -> None:
+    """Algorithm 2 on ``model``'s networks, ``steps`` env steps (``model`` must be freshly built)."""
+    backend, optimizer, traces = model.policy.backend, model.policy.optimizer, model.traces
+    box = isinstance(env.action_space, gym.spaces.Box)
+    gamma, decay_rate = model.gamma, np.float32(model.gamma * model.gae_lambda)
+    step_sizes = {name: model.settle_step_sizes(name) for name in ("actor", "critic")}
+    obs = env.reset(seed=seed)[0][None]
+    start = np.ones(1, dtype=np.float32)
+    sample = backend.sample(obs)
+    with th.no_grad():
+        for t in range(steps):
+            action = np.clip(sample.actions, env.action_space.low, env.action_space.high)[0] if box else sample.actions[0]
+            next_obs, reward, terminated, truncated, _ = env.step(action)
+            rewards = np.array([reward], dtype=np.float32)
+            done = terminated or truncated
+            if truncated:
+                rewards += gamma * backend.sample(next_obs[None]).values[0]
+            if done:
+                next_obs = env.reset()[0]
+            next_sample = backend.sample(next_obs[None])
+            dones = np.array([done], dtype=np.float32)
+            delta = rewards + gamma * next_sample.values * (1.0 - dones) - sample.values
+            model.num_timesteps = t + 1
+            model._current_progress_remaining = 1.0 - (t + 1) / steps
+            model._update_learning_rate()
+            x = backend.features(obs)
+            decay = (decay_rate * (1.0 - start)).astype(np.float32)
+            actor = backend.settle(
+                "actor", x, sample.actor_hidden, sample.actions, model.n_settle_steps, step_sizes["actor"], 0.0
+            )
+            critic = backend.settle(
+                "critic", x, sample.critic_hidden, sample.critic_output, model.n_settle_steps, step_sizes["critic"], 0.0
+            )
+            coef = critic_coefficients(model.critic_rule, sample.critic_output, sample.values, critic.output_mean)
+            backend.write_gradients("actor", x, actor, np.ones(1, dtype=np.float32), delta, traces, decay)
+            backend.write_gradients("critic", x, critic, coef.astype(np.float32), delta, traces, decay)
+            if not np.isfinite(backend.squared_norms()).all():
+                raise FloatingPointError("non-finite update")
+            optimizer.step_unhooked()
+            obs, sample, start = next_obs[None], next_sample, dones
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--env", default="CartPole-v1")
+    parser.add_argument("--steps", type=int, default=3000)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    th.set_num_threads(1)
+    sb3 = make_model(args.env, args.seed)
+    begin = time.perf_counter()
+    sb3.learn(args.steps)
+    sb3_s = time.perf_counter() - begin
+    plain = make_model(args.env, args.seed)
+    begin = time.perf_counter()
+    plain_loop(plain, gym.make(args.env), args.steps, args.seed)
+    plain_s = time.perf_counter() - begin
+    same = all(th.equal(a, b) for a, b in zip(sb3.policy.parameters(), plain.policy.parameters(), strict=True))
+    print(
+        f"{args.env}, {args.steps} steps: MAPProp.learn {1e6 * sb3_s / args.steps:.0f} us/step, "
+        f"plain loop {1e6 * plain_s / args.steps:.0f} us/step, ratio {plain_s / sb3_s:.2f}; identical weights: {same}"
+    )
+
+
+if __name__ == "__main__":
+    main()
