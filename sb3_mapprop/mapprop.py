@@ -557,6 +557,7 @@ class MAPProp(OnPolicyAlgorithm):
             optimizer.step_unhooked if isinstance(optimizer, KernelAdam) and not optimizer.has_step_hooks() else optimizer.step
         )
         step_sizes = {name: self.settle_step_sizes(name) for name in NETWORKS}
+        guard = self.policy.step_guard
         n_actor = 2 * self.policy.actor.n_layers
         sums = dict.fromkeys(
             ("actor_update_norm", "critic_update_norm", "settle_residual_actor", "settle_residual_critic"), 0.0
@@ -581,8 +582,10 @@ class MAPProp(OnPolicyAlgorithm):
                 )
                 squares = backend.squared_norms()
                 if not np.isfinite(squares).all():
-                    self._refuse(squares)
-                step()
+                    self._refuse(int(np.flatnonzero(~np.isfinite(squares))[0]), "update")
+                bad = guard.step(step)
+                if bad >= 0:
+                    self._refuse(bad, "weights")
                 sums["actor_update_norm"] += math.sqrt(squares[:n_actor].sum())
                 sums["critic_update_norm"] += math.sqrt(squares[n_actor:].sum())
                 sums["settle_residual_actor"] += actor.residual
@@ -632,17 +635,18 @@ class MAPProp(OnPolicyAlgorithm):
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/learning_rate", self.lr_schedule(self._current_progress_remaining))
 
-    def _refuse(self, squares: np.ndarray) -> None:
-        """Refuse a step whose gradients are not finite: nothing is applied, the traces are cleared."""
-        bad = int(np.flatnonzero(~np.isfinite(squares))[0])
+    def _refuse(self, bad: int, what: str) -> None:
+        """Refuse a step: its gradients (``what="update"``) or the weights it would give (``"weights"``) are
+        not finite. Weights and optimizer state stay as they were; the traces are cleared."""
         group = self.policy.optimizer.param_groups[bad // 2]
         network, layer = group["network"], group["layer"] + 1
         for p in self.policy.parameters():
             if p.grad is not None:
                 p.grad.zero_()
         self.traces.reset()
+        found = "a non-finite update" if what == "update" else "an update that would make weights non-finite"
         raise NonFiniteUpdateError(
-            f"refused a non-finite update of the {network}'s layer {layer} (weights and optimizer state unchanged); "
+            f"refused {found} of the {network}'s layer {layer} (weights and optimizer state unchanged); "
             f"lower learning_rate or {network}_lr_scales[{layer - 1}], or the settle step sizes "
             f"({network}_settle_lr, default 0.5 * variance), or raise {network}_variances"
         )

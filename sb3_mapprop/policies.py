@@ -26,7 +26,7 @@ from sb3_mapprop.coagent import (
     MultiCategoricalHead,
     OutputHead,
 )
-from sb3_mapprop.optim import KernelAdam
+from sb3_mapprop.optim import KernelAdam, StepGuard
 from sb3_mapprop.utils import check_positive_list
 
 SUPPORTED_ACTION_SPACES = (spaces.Discrete, spaces.Box, spaces.MultiDiscrete, spaces.MultiBinary)
@@ -186,6 +186,7 @@ class MAPPropPolicy(BasePolicy):
         )
         self.optimizer = self.optimizer_class(self.param_groups(lr_schedule(1)), **self.optimizer_kwargs)
         self._backend: Backend | None = None
+        self._step_guard: StepGuard | None = None
         # Plain vector observations skip torch entirely on the fast path.
         self._flat_box_obs = (
             isinstance(observation_space, spaces.Box)
@@ -241,9 +242,18 @@ class MAPPropPolicy(BasePolicy):
             self._backend = make_backend(self)
         return self._backend
 
+    @property
+    def step_guard(self) -> StepGuard:
+        """Keeps an optimizer step only if every resulting weight is finite (see :class:`StepGuard`)."""
+        guard = getattr(self, "_step_guard", None)
+        if guard is None:
+            guard = self._step_guard = StepGuard(self.optimizer)
+        return guard
+
     def _apply(self, fn: Callable[[th.Tensor], th.Tensor], recurse: bool = True) -> MAPPropPolicy:  # type: ignore[override]
         # .to(), .double(), ... may replace the parameters' storage the backend holds views of
         self._backend = None
+        self._step_guard = None
         return super()._apply(fn, recurse)
 
     def features(self, obs: PyTorchObs) -> th.Tensor:

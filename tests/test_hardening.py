@@ -10,7 +10,7 @@ from gymnasium import spaces
 from stable_baselines3 import A2C
 from stable_baselines3.common.env_util import make_vec_env
 
-from sb3_mapprop import MAPProp
+from sb3_mapprop import MAPProp, NonFiniteUpdateError
 from sb3_mapprop.policies import MAPPropPolicy
 
 
@@ -148,3 +148,25 @@ def test_no_residual_warning_at_the_defaults():
     with warnings.catch_warnings():
         warnings.simplefilter("error", UserWarning)
         model.learn(1100)
+
+
+@pytest.mark.parametrize("fast", [True, False], ids=["kernel", "torch"])
+@pytest.mark.parametrize("master_weights", [False, True])
+def test_a_step_that_would_make_weights_non_finite_is_refused_before_any_weight_changes(fast, master_weights):
+    # finite gradients, but a rate so large that the first layer's Adam step overflows float32
+    model = MAPProp(
+        "MlpPolicy",
+        "CartPole-v1",
+        n_steps=1,
+        seed=0,
+        learning_rate=1e20,
+        actor_lr_scales=(1e20, 1e-3, 1e-4),
+        policy_kwargs={"use_fast_kernel": fast, "optimizer_kwargs": {"eps": 1e-9, "master_weights": master_weights}},
+    )
+    before = [p.detach().clone() for p in model.policy.parameters()]
+    with pytest.raises(NonFiniteUpdateError, match="would make weights non-finite of the actor's layer 1"):
+        model.learn(3)
+    assert all(th.equal(a, b) for a, b in zip(before, model.policy.parameters(), strict=True))
+    state = model.policy.optimizer.state_dict()["state"]
+    assert all(float(s["step"]) == 0 and not s["exp_avg"].any() for s in state.values())
+    assert all(th.isfinite(p).all() for p in model.policy.parameters())
