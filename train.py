@@ -5,8 +5,12 @@
     python train.py --env CartPole-v1 -optimize --n-trials 20 --n-jobs 2 --sampler tpe --pruner median
     python train.py enjoy --env CartPole-v1 -f logs/ --no-render -n 1000       # rl_zoo3.enjoy
     python train.py plot -a mapprop -e CartPole-v1 -f logs/ --output curve.png # rl_zoo3 plot_train
+
+Training shows a progress bar by default (``--no-progress`` turns it off; it needs tqdm and rich), MAPProp prints
+SB3's table about every 2,000 env steps (``--log-interval N`` overrides) and ends with a summary line.
 """
 
+import importlib.util
 import sys
 from pathlib import Path
 
@@ -19,13 +23,27 @@ def _with_default_algo(args: list[str]) -> list[str]:
     return args if "--algo" in args or "-a" in args else ["--algo", ALGO_NAME, *args]
 
 
+def _has_progress_bar() -> bool:
+    return all(importlib.util.find_spec(name) is not None for name in ("tqdm", "rich"))
+
+
+def train_args(args: list[str]) -> list[str]:
+    """The zoo's arguments for ``args``: ``--algo mapprop``, its hyperparameter file, and a progress bar by default."""
+    args = _with_default_algo(args)
+    algo = args[args.index("--algo") + 1] if "--algo" in args else args[args.index("-a") + 1]
+    if algo == ALGO_NAME and "--conf-file" not in args and "-conf" not in args:
+        args += ["--conf-file", str(HYPERPARAMS)]
+    if "--no-progress" in args:
+        args = [a for a in args if a != "--no-progress"]
+    elif not {"-P", "--progress", "-optimize", "--optimize-hyperparameters"} & set(args) and _has_progress_bar():
+        args += ["--progress"]
+    return args
+
+
 def train(args: list[str]) -> None:
     import rl_zoo3.train
 
-    args = _with_default_algo(args)
-    algo = args[args.index("--algo") + 1]
-    if algo == ALGO_NAME and "--conf-file" not in args and "-conf" not in args:
-        args += ["--conf-file", str(HYPERPARAMS)]
+    args = train_args(args)
     sys.argv = [sys.argv[0], *args]
     rl_zoo3.train.train()
 

@@ -9,22 +9,47 @@ rl_zoo3 has no plugin hook, so :func:`register` adds MAPProp to the tables its t
 * a database storage (``sqlite://``, ``postgresql://``, ``mysql://``) gets Optuna's heartbeat, so a
   trial whose worker was killed is marked failed and retried by a live worker;
 * with ``-optimize`` and no ``--storage``, trials go to a local sqlite file (no server needed), so
-  none is lost when the process stops.
+  none is lost when the process stops;
+* no storage password reaches the disk or the console: it is redacted (``postgresql://user:***@host/db``)
+  in ``args.yml``, ``command.txt``, the study's ``command`` attribute, the zoo's warnings and the report;
+  the report files (``report_*.csv`` / ``.pkl``) are private to the user (mode 0600) and uniquely named
+  (pid and a counter), so workers finishing in the same second do not overwrite each other's; the
+  report's pickle holds an in-memory copy of the study, which loads without a database;
+* ``--save-freq`` checkpoints and the final model are written atomically (temporary file, fsync,
+  ``os.replace``): a process killed mid-write leaves no unreadable ``.zip``;
+* ``mapprop``'s default ``--log-interval`` prints SB3's table about every 2,000 env steps, and training ends
+  with a one-line summary (episodes, evaluation returns, where the model was saved).
 """
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import copy
 import os
+import pickle
+import re
+import sys
 import time
+import warnings
 from collections.abc import Iterator
 from typing import TYPE_CHECKING, Any, ClassVar
 
+import numpy as np
 import optuna
-from optuna.storages import RDBStorage, RetryFailedTrialCallback
+from optuna.storages import RDBStorage
 
+from sb3_mapprop.callbacks import AtomicCheckpointCallback, EpisodeCounterCallback, atomic_save
 from sb3_mapprop.mapprop import MAPProp, NonFiniteUpdateError
+
+try:  # Optuna >= 4.9; RetryFailedTrialCallback and failed_trial_callback are deprecated there
+    from optuna.storages import RetryHeartbeatStaleTrialCallback as _RetryCallback
+
+    _RETRY_KWARG = "heartbeat_stale_trial_callback"
+except ImportError:  # pragma: no cover - older Optuna
+    from optuna.storages import RetryFailedTrialCallback as _RetryCallback
+
+    _RETRY_KWARG = "failed_trial_callback"
 
 if TYPE_CHECKING:
     from rl_zoo3.exp_manager import ExperimentManager
@@ -35,6 +60,79 @@ ALGO_NAME = "mapprop"
 HEARTBEAT_INTERVAL = int(os.environ.get("MAPPROP_OPTUNA_HEARTBEAT_INTERVAL", "10"))
 HEARTBEAT_GRACE = int(os.environ.get("MAPPROP_OPTUNA_HEARTBEAT_GRACE", "30"))
 N_ENVS_CHOICES = [1, 2, 4]
+# about how many env steps between two of SB3's log tables in `train.py` (mapprop's default --log-interval)
+LOG_EVERY_STEPS = 2000
+# the study system attribute that records that a stale trial was retried (at most one retry per trial)
+RETRY_CLAIM_PREFIX = "mapprop:retried:"
+
+# scheme://user:password@ -> scheme://user:***@ (the password runs to the token's last "@")
+_URL_PASSWORD = re.compile(r"(?P<head>\b[A-Za-z][A-Za-z0-9+.\-]*://[^:/@\s]*):(?P<password>\S*)@")
+
+
+def redact(value: Any) -> Any:
+    """
+    ``value`` with the password of every URL in it replaced by ``***`` (strings, and lists, tuples and dicts
+    of them, recursively); anything else is returned unchanged.
+
+    >>> redact("--storage postgresql://user:pw@host/db")
+    '--storage postgresql://user:***@host/db'
+    """
+    if isinstance(value, str):
+        return _URL_PASSWORD.sub(r"\g<head>:***@", value)
+    if type(value) in (list, tuple):
+        return type(value)(redact(v) for v in value)
+    if isinstance(value, dict):
+        return {k: redact(v) for k, v in value.items()}
+    return value
+
+
+@contextlib.contextmanager
+def redacted_argv() -> Iterator[None]:
+    """While active, ``sys.argv`` and ``sys.orig_argv`` (which the zoo writes to disk) carry no password."""
+    argv, orig_argv = sys.argv, getattr(sys, "orig_argv", None)
+    sys.argv = redact(argv)
+    if orig_argv is not None:
+        sys.orig_argv = redact(orig_argv)
+    try:
+        yield
+    finally:
+        sys.argv = argv
+        if orig_argv is not None:
+            sys.orig_argv = orig_argv
+
+
+def _open_private(path: str) -> int:
+    """A new file, readable by the user only (0600), that did not exist before (``O_EXCL``)."""
+    return os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+
+
+def write_report(study: optuna.Study, log_path: str) -> str:
+    """
+    The zoo's tuning report, safe to share a folder: ``{log_path}_{pid}[-{k}].csv`` (the trials) and ``.pkl``
+    (an in-memory copy of the study: it unpickles without the database, and holds no storage URL). Both are
+    created mode 0600 and never overwrite a file (the counter ``k`` grows until the names are free).
+
+    :return: the path the two files share, without extension
+    """
+    snapshot = optuna.create_study(directions=study.directions, study_name=study.study_name)
+    for key, value in study.user_attrs.items():
+        snapshot.set_user_attr(key, redact(value))
+    snapshot.add_trials(study.get_trials(deepcopy=False))
+    csv = study.trials_dataframe().to_csv()
+    os.makedirs(os.path.dirname(log_path) or ".", exist_ok=True)
+    base = f"{log_path}_{os.getpid()}"
+    for k in range(1000):
+        path = base if k == 0 else f"{base}-{k}"
+        try:
+            fd = _open_private(f"{path}.pkl")
+        except FileExistsError:
+            continue
+        with os.fdopen(fd, "wb") as f:
+            pickle.dump(snapshot, f)
+        with os.fdopen(_open_private(f"{path}.csv"), "w") as f:
+            f.write(redact(csv))
+        return path
+    raise FileExistsError(f"no free report name for {base}")
 
 
 def sample_mapprop_params(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
@@ -86,9 +184,51 @@ def convert_mapprop_params(sampled_params: dict[str, Any]) -> dict[str, Any]:
     return params
 
 
+class RetryStaleTrialOnce:
+    """
+    Optuna's heartbeat-stale callback (``RetryHeartbeatStaleTrialCallback``: the stale trial is re-queued as
+    a WAITING trial with the same parameters, ``system_attrs["failed_trial"]`` naming it), run at most once
+    per stale trial across all workers.
+
+    Optuna runs the callback in every worker that marked the trial failed, and on sqlite (no row locks) two
+    workers, or two ``--n-jobs`` threads, can both do so: each would queue a retry of the same trial. Here
+    a worker first claims the retry by inserting a study system attribute, which the table's unique
+    ``(study_id, key)`` constraint lets only one insert succeed; the others skip it.
+    """
+
+    def __init__(self, max_retry: int | None = 1) -> None:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+            self._retry = _RetryCallback(max_retry=max_retry)
+        self.storage: RDBStorage | None = None
+
+    def claim(self, study: optuna.Study, trial: optuna.trial.FrozenTrial) -> bool:
+        """True for the one caller that may retry ``trial`` (a unique insert); False for every other."""
+        from optuna.storages._rdb import models
+        from sqlalchemy.exc import IntegrityError
+
+        assert self.storage is not None, "RetryStaleTrialOnce.storage must be set"
+        study_id = self.storage.get_study_id_from_name(study.study_name)
+        session = self.storage.scoped_session()
+        try:
+            key = f"{RETRY_CLAIM_PREFIX}{trial.number}"
+            session.add(models.StudySystemAttributeModel(study_id=study_id, key=key, value_json="true"))
+            session.commit()
+            return True
+        except IntegrityError:
+            session.rollback()
+            return False
+        finally:
+            session.close()
+
+    def __call__(self, study: optuna.Study, trial: optuna.trial.FrozenTrial) -> None:
+        if self.claim(study, trial):
+            self._retry(study, trial)
+
+
 def rdb_storage(url: str, attempts: int = 5) -> RDBStorage:
     """
-    An RDBStorage with a heartbeat and a retry of trials whose worker died.
+    An RDBStorage with a heartbeat and one retry of each trial whose worker died (:class:`RetryStaleTrialOnce`).
 
     Workers started together on a new database race to create its tables; the losers see an
     integrity error, so creation is retried (the tables exist by then).
@@ -97,17 +237,20 @@ def rdb_storage(url: str, attempts: int = 5) -> RDBStorage:
 
     for attempt in range(attempts):
         try:
-            return RDBStorage(
-                url,
-                heartbeat_interval=HEARTBEAT_INTERVAL,
-                grace_period=HEARTBEAT_GRACE,
-                failed_trial_callback=RetryFailedTrialCallback(max_retry=1),
-            )
+            retry = RetryStaleTrialOnce(max_retry=1)
+            kwargs: dict[str, Any] = {_RETRY_KWARG: retry}
+            storage = RDBStorage(url, heartbeat_interval=HEARTBEAT_INTERVAL, grace_period=HEARTBEAT_GRACE, **kwargs)
+            retry.storage = storage
+            return storage
         except (IntegrityError, OperationalError, ProgrammingError):
             if attempt == attempts - 1:
                 raise
             time.sleep(0.5 * (attempt + 1))
     raise AssertionError("unreachable")
+
+
+def _is_database_url(storage: Any) -> bool:
+    return isinstance(storage, str) and storage.split(":", 1)[0].split("+", 1)[0] in ("sqlite", "postgresql", "mysql")
 
 
 @contextlib.contextmanager
@@ -116,7 +259,7 @@ def heartbeat_storage() -> Iterator[None]:
     original = optuna.create_study
 
     def create_study(*args: Any, storage: Any = None, **kwargs: Any) -> optuna.Study:
-        if isinstance(storage, str) and storage.split(":", 1)[0].split("+", 1)[0] in ("sqlite", "postgresql", "mysql"):
+        if _is_database_url(storage):
             storage = rdb_storage(storage)
         return original(*args, storage=storage, **kwargs)
 
@@ -127,20 +270,100 @@ def heartbeat_storage() -> Iterator[None]:
         optuna.create_study = original  # type: ignore[assignment]
 
 
-def make_experiment_manager_class() -> type[ExperimentManager]:
+def log_interval_for(n_envs: int, n_steps: int, every: int = LOG_EVERY_STEPS) -> int:
+    """SB3's ``log_interval`` (in rollouts of ``n_envs * n_steps`` env steps) for a table about every ``every`` steps."""
+    return max(1, every // (n_envs * n_steps))
+
+
+def make_experiment_manager_class() -> type[ExperimentManager]:  # noqa: C901 (the methods of one class)
     """The zoo's ExperimentManager with robust trials and heartbeat storages (imported lazily)."""
+    from optuna.study import MaxTrialsCallback
+    from optuna.trial import TrialState
     from rl_zoo3.exp_manager import ExperimentManager
+    from stable_baselines3.common.base_class import BaseAlgorithm
+    from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
 
     class MAPPropExperimentManager(ExperimentManager):
         _mapprop: ClassVar[bool] = True  # marks the zoo as patched (register() runs once)
 
         def __init__(self, *args: Any, **kwargs: Any) -> None:
             super().__init__(*args, **kwargs)
+            # the zoo dumps these arguments to args.yml: no password there (self.storage keeps the real URL)
+            self.args = argparse.Namespace(**redact(vars(self.args)))
+            self.episode_counter: EpisodeCounterCallback | None = None
+            self.train_seconds = 0.0
             if self.optimize_hyperparameters and self.storage is None:
                 os.makedirs(self.log_folder, exist_ok=True)
                 self.storage = f"sqlite:///{os.path.abspath(os.path.join(self.log_folder, 'optuna.db'))}"
                 if self.study_name is None:
                     self.study_name = f"{self.algo}-{self.env_name}"
+
+        def _save_config(self, saved_hyperparams: dict[str, Any]) -> None:
+            with redacted_argv():  # command.txt is the command line
+                super()._save_config(saved_hyperparams)
+
+        def create_callbacks(self) -> None:
+            super().create_callbacks()
+            # --save-freq: the same checkpoints, written atomically
+            self.callbacks = [
+                AtomicCheckpointCallback(
+                    save_freq=cb.save_freq,
+                    save_path=cb.save_path,
+                    name_prefix=cb.name_prefix,
+                    save_replay_buffer=cb.save_replay_buffer,
+                    save_vecnormalize=cb.save_vecnormalize,
+                    verbose=cb.verbose,
+                )
+                if type(cb) is CheckpointCallback
+                else cb
+                for cb in self.callbacks
+            ]
+            if not self.optimize_hyperparameters:
+                self.episode_counter = EpisodeCounterCallback()
+                self.callbacks.append(self.episode_counter)  # last: the zoo ends callbacks[0], the progress bar
+
+        def learn(self, model: BaseAlgorithm) -> None:
+            if self.log_interval == -1 and self.algo == ALGO_NAME:  # the zoo's "no change": SB3's 100 rollouts
+                self.log_interval = log_interval_for(model.n_envs, getattr(model, "n_steps", 1))
+            start = time.perf_counter()
+            try:
+                super().learn(model)
+            finally:
+                self.train_seconds = time.perf_counter() - start
+
+        def save_trained_model(self, model: BaseAlgorithm) -> None:
+            print(f"Saving to {self.save_path}")
+            model_path = os.path.join(self.save_path, f"{self.env_name}.zip")
+            atomic_save(model.save, model_path)
+            if hasattr(model, "save_replay_buffer") and self.save_replay_buffer:
+                print("Saving replay buffer")
+                atomic_save(model.save_replay_buffer, os.path.join(self.save_path, "replay_buffer.pkl"))
+            if self.normalize:
+                vec_normalize = model.get_vec_normalize_env()
+                assert vec_normalize is not None
+                atomic_save(vec_normalize.save, os.path.join(self.params_path, "vecnormalize.pkl"))
+            print(self.summary(model, model_path))
+
+        def summary(self, model: BaseAlgorithm, model_path: str) -> str:
+            """One line at the end of training: episodes, steps, time, evaluation returns, saved files."""
+            episodes = "?" if self.episode_counter is None else str(self.episode_counter.episodes)
+            minutes, seconds = divmod(round(self.train_seconds), 60)
+            parts = [f"Done: {episodes} episodes, {model.num_timesteps} steps in {minutes}m{seconds:02d}s"]
+            evals = [cb for cb in self.callbacks if isinstance(cb, EvalCallback) and np.isfinite(cb.best_mean_reward)]
+            if evals:
+                ev = evals[0]
+                parts.append(
+                    f"evaluation return ({ev.n_eval_episodes} episodes): final {ev.last_mean_reward:.1f}, "
+                    f"best {ev.best_mean_reward:.1f}"
+                )
+            else:
+                parts.append("no evaluation ran (--eval-freq)")
+            saved = f"model saved to {model_path}"
+            best = os.path.join(self.save_path, "best_model.zip")
+            if evals and os.path.exists(best):
+                saved += f", best model to {best}"
+            parts.append(saved)
+            return "; ".join(parts)
 
         def objective(self, trial: optuna.Trial) -> float:
             # n_envs decides the envs the zoo builds, so it is drawn before them, on a copy of the
@@ -157,25 +380,110 @@ def make_experiment_manager_class() -> type[ExperimentManager]:
                 trial.set_user_attr("pruned_reason", f"{type(e).__name__}: {e}")
                 raise optuna.TrialPruned(str(e)) from e
             except Exception as e:  # a failed trial must not end the study
-                trial.set_user_attr("fail_reason", f"{type(e).__name__}: {e}")
-                print(f"Trial {trial.number} failed: {type(e).__name__}: {e}")
+                trial.set_user_attr("fail_reason", redact(f"{type(e).__name__}: {e}"))
+                print(redact(f"Trial {trial.number} failed: {type(e).__name__}: {e}"))
                 return float("nan")  # Optuna records a NaN objective as a failed trial and goes on
 
+        def _study_storage(self) -> Any:
+            storage: Any = self.storage
+            if _is_database_url(storage):
+                return rdb_storage(storage)
+            if isinstance(storage, str) and storage.endswith(".log"):
+                os.makedirs(os.path.dirname(os.path.abspath(storage)), exist_ok=True)
+                return optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(storage))  # type: ignore[attr-defined]
+            return storage
+
         def hyperparameters_optimization(self) -> None:
-            with heartbeat_storage():
-                try:
-                    super().hyperparameters_optimization()
-                except ValueError:
-                    # the zoo's report needs a best trial; without one, list what happened instead
-                    if self.storage is None:  # nothing stored to list
-                        raise
-                    study = optuna.load_study(study_name=self.study_name, storage=self.storage)
-                    if any(t.state == optuna.trial.TrialState.COMPLETE for t in study.trials):
-                        raise
-                    print(f"No trial of study {self.study_name!r} completed:")
-                    for t in study.trials:
-                        reason = t.user_attrs.get("pruned_reason") or t.user_attrs.get("fail_reason", "")
-                        print(f"  trial {t.number}: {t.state.name} {reason}")
+            """
+            rl_zoo3 2.9.2's tuning loop, with a heartbeat storage, no password in the study's ``command``
+            attribute, the warnings or the report (:func:`write_report`: private, uniquely named), and a
+            list of what happened instead of an error when no trial completed.
+            """
+            if self.verbose > 0:
+                print("Optimizing hyperparameters")
+            if self.storage is not None and self.study_name is None:
+                warnings.warn(
+                    f"You passed a remote storage: {redact(self.storage)} but no `--study-name`."
+                    "The study name will be generated by Optuna, make sure to re-use the same study name "
+                    "when you want to do distributed hyperparameter optimization."
+                )
+            if self.tensorboard_log is not None:
+                warnings.warn("Tensorboard log is deactivated when running hyperparameter optimization")
+                self.tensorboard_log = None
+
+            sampler = self._create_sampler(self.sampler)
+            pruner = self._create_pruner(self.pruner)
+            if self.verbose > 0:
+                print(f"Sampler: {self.sampler} - Pruner: {self.pruner}")
+            study = optuna.create_study(
+                sampler=sampler,
+                pruner=pruner,
+                storage=self._study_storage(),
+                study_name=self.study_name,
+                load_if_exists=True,
+                direction="maximize",
+            )
+            if "command" not in study.user_attrs:
+                study.set_user_attr("command", redact(" ".join(getattr(sys, "orig_argv", sys.argv))))
+                for key in sorted(self._hyperparams):
+                    study.set_user_attr(key, redact(str(self._hyperparams[key])))
+
+            try:
+                if self.max_total_trials is not None:
+                    # running trials count, otherwise there are max_total_trials + number of workers in total
+                    counted_states = [TrialState.COMPLETE, TrialState.RUNNING, TrialState.PRUNED]
+                    if len(study.get_trials(states=counted_states)) < self.max_total_trials:
+                        study.optimize(
+                            self.objective,
+                            n_jobs=self.n_jobs,
+                            callbacks=[MaxTrialsCallback(self.max_total_trials, states=counted_states)],
+                            gc_after_trial=True,
+                        )
+                else:
+                    study.optimize(self.objective, n_jobs=self.n_jobs, n_trials=self.n_trials, gc_after_trial=True)
+            except KeyboardInterrupt:
+                pass
+
+            print("Number of finished trials: ", len(study.trials))
+            if not any(t.state == TrialState.COMPLETE for t in study.trials):
+                print(f"No trial of study {study.study_name!r} completed:")
+                for t in study.trials:
+                    reason = t.user_attrs.get("pruned_reason") or t.user_attrs.get("fail_reason", "")
+                    print(f"  trial {t.number}: {t.state.name} {reason}")
+                return
+            self._report(study)
+
+        def _report(self, study: optuna.Study) -> None:
+            """The zoo's printout of the best trial, the report files (:func:`write_report`) and the plots."""
+            print("Best trial:")
+            trial = study.best_trial
+            print("Value: ", trial.value)
+            print("Params: ")
+            for key, value in trial.params.items():
+                print(f"    {key}: {value}")
+            print("User Attributes: ")
+            for key, value in trial.user_attrs.items():
+                print(f"    {key}: {value}")
+
+            report_name = (
+                f"report_{self.env_name}_{self.n_trials}-trials-{self.n_timesteps}"
+                f"-{self.sampler}-{self.pruner}_{int(time.time())}"
+            )
+            log_path = write_report(study, os.path.join(self.log_folder, self.algo, report_name))
+            if self.verbose:
+                print(f"Wrote report to {log_path}.csv and .pkl")
+
+            if self.no_optim_plots:
+                return
+            try:
+                from optuna.visualization import plot_optimization_history, plot_param_importances
+
+                fig1 = plot_optimization_history(study)
+                fig2 = plot_param_importances(study)
+                fig1.show()
+                fig2.show()
+            except (ValueError, ImportError, RuntimeError):
+                pass
 
     return MAPPropExperimentManager
 
