@@ -239,7 +239,9 @@ def rdb_storage(url: str, attempts: int = 5) -> RDBStorage:
         try:
             retry = RetryStaleTrialOnce(max_retry=1)
             kwargs: dict[str, Any] = {_RETRY_KWARG: retry}
-            storage = RDBStorage(url, heartbeat_interval=HEARTBEAT_INTERVAL, grace_period=HEARTBEAT_GRACE, **kwargs)
+            with warnings.catch_warnings():  # the heartbeat is Optuna's way to detect dead workers, still "experimental"
+                warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+                storage = RDBStorage(url, heartbeat_interval=HEARTBEAT_INTERVAL, grace_period=HEARTBEAT_GRACE, **kwargs)
             retry.storage = storage
             return storage
         except (IntegrityError, OperationalError, ProgrammingError):

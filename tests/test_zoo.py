@@ -1,12 +1,17 @@
 """train.py and the RL Zoo: training flags, TensorBoard, enjoy, plots, Optuna tuning (sqlite and PostgreSQL)."""
 
+import copy
 import math
 import os
+import pickle
 import signal
+import stat
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
+from urllib.parse import urlsplit
 
 import numpy as np
 import optuna
@@ -16,7 +21,15 @@ from optuna.trial import FixedTrial
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from sb3_mapprop import MAPProp
-from sb3_mapprop.zoo import N_ENVS_CHOICES, convert_mapprop_params, sample_mapprop_params
+from sb3_mapprop.zoo import (
+    N_ENVS_CHOICES,
+    RETRY_CLAIM_PREFIX,
+    convert_mapprop_params,
+    rdb_storage,
+    redact,
+    sample_mapprop_params,
+    write_report,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 TRAIN = [sys.executable, str(ROOT / "train.py")]
@@ -233,5 +246,107 @@ def test_two_postgres_workers_share_a_study_and_survive_a_killed_worker(tmp_path
     assert len(trials) == 4 + 1 + 2
     assert sum(s == optuna.trial.TrialState.COMPLETE for s in states.values()) == 6
     retried = [t for t in trials if t.system_attrs.get("failed_trial") == killed[0]]
-    assert retried and retried[0].state == optuna.trial.TrialState.COMPLETE
+    assert len(retried) == 1 and retried[0].state == optuna.trial.TrialState.COMPLETE  # retried once, not per worker
     assert np.isfinite([t.value for t in trials if t.state == optuna.trial.TrialState.COMPLETE]).all()
+
+
+# a small, fast MAPProp: one hidden layer of 8 units (per-layer lists have len(net_arch) + 1 entries), N = 2
+SMALL = ["-params", "n_settle_steps:2", "policy_kwargs:dict(net_arch=[8])", "actor_variances:[0.03,0.1]",
+         "critic_variances:[0.03,0.1]", "actor_lr_scales:[1.0,0.001]", "actor_lr_scales_end:[0.1,0.0001]",
+         "critic_lr_scales:[2.0,0.002]", "critic_lr_scales_end:[0.2,0.0002]"]  # fmt: skip
+
+
+def test_redact_hides_url_passwords_only():
+    assert redact("postgresql://user:PASSWORD@host/db") == "postgresql://user:***@host/db"
+    assert redact("postgresql+psycopg://u:p%40ss:w@h:5432/db?x=1") == "postgresql+psycopg://u:***@h:5432/db?x=1"
+    assert redact("--storage=mysql://root:pw@127.0.0.1/o") == "--storage=mysql://root:***@127.0.0.1/o"
+    assert redact("a postgresql://a:x@h/d b postgresql://b:y@h/d") == "a postgresql://a:***@h/d b postgresql://b:***@h/d"
+    for unchanged in ("sqlite:///logs/optuna.db", "postgresql://host/db", "postgresql://user@host/db", "a:b@c", 3, None):
+        assert redact(unchanged) == unchanged
+    nested = {"storage": ["x", ("postgresql://u:s@h/d",)], "n": 1}
+    assert redact(nested) == {"storage": ["x", ("postgresql://u:***@h/d",)], "n": 1}
+
+
+def _files_containing(root, secret):
+    return [p for p in Path(root).rglob("*") if p.is_file() and secret.encode() in p.read_bytes()]
+
+
+def test_training_with_a_storage_url_writes_no_password(tmp_path):
+    """args.yml and command.txt hold the command line, --storage included: the password is redacted there."""
+    url = "postgresql://someone:s3cr3t-pw@127.0.0.1:1/nowhere"  # never connected to: training only records it
+    out = run(["--env", "CartPole-v1", "-n", "100", "--eval-freq", "-1", "--storage", url, "--study-name", "x",
+               "-f", "logs", *SMALL], tmp_path)  # fmt: skip
+    params = tmp_path / "logs" / "mapprop" / "CartPole-v1_1" / "CartPole-v1"
+    assert "postgresql://someone:***@127.0.0.1:1/nowhere" in (params / "args.yml").read_text()
+    assert "--storage postgresql://someone:***@127.0.0.1:1/nowhere" in (params / "command.txt").read_text()
+    assert _files_containing(tmp_path, "s3cr3t") == []
+    assert "s3cr3t" not in out
+
+
+def test_report_is_private_unique_redacted_and_loads_without_the_database(tmp_path):
+    storage = f"sqlite:///{tmp_path / 'study.db'}"
+    study = optuna.create_study(storage=storage, study_name="s", direction="maximize")
+    study.set_user_attr("command", "train.py -optimize --storage postgresql://u:hunter2@db/x")
+    study.optimize(lambda t: t.suggest_float("x", 0, 1), n_trials=3)
+    base = str(tmp_path / "logs" / "mapprop" / "report_CartPole-v1_3-trials-100-tpe-median_1700000000")
+    paths = [write_report(study, base) for _ in range(2)]  # two workers, the same second
+    assert len(set(paths)) == 2
+    for path in paths:
+        for ext in (".csv", ".pkl"):
+            assert stat.S_IMODE(os.stat(path + ext).st_mode) == 0o600, path + ext
+    assert _files_containing(tmp_path / "logs", "hunter2") == []
+    (tmp_path / "study.db").unlink()  # the report stands alone
+    with open(paths[0] + ".pkl", "rb") as f:
+        report = pickle.load(f)
+    assert report.best_value == study.best_value and len(report.trials) == 3
+    assert report.user_attrs["command"] == "train.py -optimize --storage postgresql://u:***@db/x"
+
+
+def test_retry_callback_is_optunas_current_one_without_deprecation_warning(tmp_path):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", FutureWarning)  # Optuna's deprecation warnings
+        storage = rdb_storage(f"sqlite:///{tmp_path / 's.db'}")
+    assert storage.get_heartbeat_stale_trial_callback() is not None
+
+
+def test_a_stale_trial_is_retried_once_when_two_workers_both_fail_it(tmp_path):
+    """sqlite has no row locks: two workers (or two --n-jobs threads) can both mark a stale trial failed and
+    both run the retry callback; only one retry may be queued."""
+    url = f"sqlite:///{tmp_path / 's.db'}"
+    storages = [rdb_storage(url), rdb_storage(url)]  # two workers
+    studies = [optuna.create_study(storage=storages[0], study_name="s")]
+    studies.append(optuna.load_study(storage=storages[1], study_name="s"))
+    trial = studies[0].ask()
+    trial.suggest_float("x", 0.0, 1.0)
+    storages[0].set_trial_state_values(trial._trial_id, optuna.trial.TrialState.FAIL)
+    failed = storages[0].get_trial(trial._trial_id)
+    for storage, study in zip(storages, studies, strict=True):
+        storage.get_heartbeat_stale_trial_callback()(study, copy.deepcopy(failed))
+    retries = [t for t in studies[1].get_trials() if t.system_attrs.get("failed_trial") == trial.number]
+    assert len(retries) == 1, [t.system_attrs for t in retries]
+    assert retries[0].state == optuna.trial.TrialState.WAITING and retries[0].params == failed.params
+    claims = storages[0].get_study_system_attrs(storages[0].get_study_id_from_name("s"))
+    assert claims[f"{RETRY_CLAIM_PREFIX}{trial.number}"] is True
+
+
+def test_tuning_with_postgres_writes_no_password_anywhere(tmp_path, postgres_url):
+    """A tiny tuning and a training from one of its trials, both with --storage URL: the password is in no file
+    under the working folder, not in the output, not in the study's command; the reports are private."""
+    password = urlsplit(postgres_url).password
+    assert password
+    secret = f":{password}@"  # the password as it appears in the URL (a bare "mapprop" is also the algo's name)
+    name = f"redact-{os.getpid()}-{int(time.time())}"
+    common = ["--env", "CartPole-v1", "--storage", postgres_url, "--study-name", name, "-f", "logs"]
+    out = run([*common, "-optimize", "--n-trials", "2", "-n", "200", "--n-evaluations", "1", "--eval-episodes", "1",
+               "--sampler", "random", "--pruner", "none", "--no-optim-plots"], tmp_path)  # fmt: skip
+    out += run([*common, "--trial-id", "1", "-n", "100", "--eval-freq", "-1"], tmp_path)
+    reports = sorted((tmp_path / "logs" / "mapprop").glob("report_*"))
+    assert {p.suffix for p in reports} == {".csv", ".pkl"}
+    assert all(stat.S_IMODE(p.stat().st_mode) == 0o600 for p in reports)
+    written = {p.name for p in tmp_path.rglob("*")}
+    assert {"args.yml", "command.txt", "config.yml", "CartPole-v1.zip"} <= written  # the training from trial 1
+    files = [p for p in tmp_path.rglob("*") if p.is_file()]
+    assert len(files) > 5
+    assert [p for p in files if secret.encode() in p.read_bytes()] == []
+    assert secret not in out
+    assert secret not in _study(postgres_url, name).user_attrs["command"]
