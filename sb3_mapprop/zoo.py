@@ -114,7 +114,12 @@ def write_report(study: optuna.Study, log_path: str) -> str:
 
     :return: the path the two files share, without extension
     """
-    snapshot = optuna.create_study(directions=study.directions, study_name=study.study_name)
+    verbosity = optuna.logging.get_verbosity()
+    optuna.logging.set_verbosity(optuna.logging.WARNING)  # no "A new study created in memory" line
+    try:
+        snapshot = optuna.create_study(directions=study.directions, study_name=study.study_name)
+    finally:
+        optuna.logging.set_verbosity(verbosity)
     for key, value in study.user_attrs.items():
         snapshot.set_user_attr(key, redact(value))
     snapshot.add_trials(study.get_trials(deepcopy=False))
@@ -291,7 +296,8 @@ def make_experiment_manager_class() -> type[ExperimentManager]:  # noqa: C901 (t
         def __init__(self, *args: Any, **kwargs: Any) -> None:
             super().__init__(*args, **kwargs)
             # the zoo dumps these arguments to args.yml: no password there (self.storage keeps the real URL)
-            self.args = argparse.Namespace(**redact(vars(self.args)))
+            if isinstance(self.args, argparse.Namespace):
+                self.args = argparse.Namespace(**redact(vars(self.args)))
             self.episode_counter: EpisodeCounterCallback | None = None
             self.train_seconds = 0.0
             if self.optimize_hyperparameters and self.storage is None:
