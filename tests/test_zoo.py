@@ -132,10 +132,10 @@ def test_sampler_in_a_real_study_draws_the_declared_space_and_converts_like_tria
 def test_train_with_zoo_flags_then_tensorboard_enjoy_and_plot(tmp_path):
     out = run(
         ["--env", "CartPole-v1", "-n", "600", "--seed", "3", "-f", "logs", "--tensorboard-log", "tb",
-         "--eval-freq", "300", "--eval-episodes", "2", "--save-freq", "300", "-P",
+         "--eval-freq", "300", "--eval-episodes", "2", "--save-freq", "300", "-P", "--log-interval", "100",
          "-params", "n_settle_steps:5", "--env-kwargs", "sutton_barto_reward:False"],
         tmp_path,
-    )  # fmt: skip
+    )  # fmt: skip  (--log-interval 100: the default, about every 2,000 steps, would log nothing in 600 steps)
     assert "n_settle_steps" in out
     run_dir = tmp_path / "logs" / "mapprop" / "CartPole-v1_1"
     assert (run_dir / "CartPole-v1.zip").exists() and (run_dir / "evaluations.npz").exists()
@@ -309,6 +309,7 @@ def test_retry_callback_is_optunas_current_one_without_deprecation_warning(tmp_p
     assert storage.get_heartbeat_stale_trial_callback() is not None
 
 
+@pytest.mark.filterwarnings("ignore:Heartbeat of storage is supposed to be used with Study.optimize")
 def test_a_stale_trial_is_retried_once_when_two_workers_both_fail_it(tmp_path):
     """sqlite has no row locks: two workers (or two --n-jobs threads) can both mark a stale trial failed and
     both run the retry callback; only one retry may be queued."""
