@@ -15,6 +15,7 @@ potentials and unit signals of all layers (output last) likewise with ``uoffs``.
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 from numba import njit
 
@@ -23,164 +24,940 @@ HEAD_GAUSSIAN = 1
 ACT_SOFTPLUS = 0
 ACT_RELU = 1
 
+# Everything below is float32: every literal is one of these constants (a bare Python float is a
+# float64 in numba and would promote the arithmetic it touches). The fast-math flags allow FMA
+# contraction and fast reciprocals, not reassociation, so the range reductions below stay as written
+# (the axpy loops vectorise without it).
+_FM = {"nnan", "ninf", "nsz", "arcp", "contract", "afn"}
+_FM_SUM = _FM | {"reassoc"}  # for reductions only: lets a sum vectorise (in another order)
 
-@njit(cache=True, fastmath=True)
-def _potential(src, src_col, W, b, out, col):
-    # out[:, col:col+fan_out] = src[:, src_col:src_col+fan_in] @ W + b; indexing whole C-contiguous
-    # arrays (not slices) with the inner loop over contiguous j lets the compiler vectorise
+
+def _with_slp(dispatcher):
+    """Compile ``dispatcher`` (and what it compiles inside) with LLVM's SLP vectoriser, which numba leaves
+    off by default (``NUMBA_SLP_VECTORIZE``): it turns the unrolled register blocks of :func:`_vm4` /
+    :func:`_vm1` into vector instructions (4x there). Only this dispatcher's compilations see the
+    setting; the global is restored after each."""
+    compile_ = dispatcher.compile
+
+    def compile_with_slp(sig):
+        old = numba.config.SLP_VECTORIZE
+        numba.config.SLP_VECTORIZE = 1
+        try:
+            return compile_(sig)
+        finally:
+            numba.config.SLP_VECTORIZE = old
+
+    dispatcher.compile = compile_with_slp
+    return dispatcher
+
+
+def _kernel(fn=None, *, fastmath=_FM, inline="never"):
+    """``njit`` (cached, float32 fast math without reassociation, numpy's error model: no division
+    checks in the loops) with the SLP vectoriser on."""
+    if fn is None:
+        return lambda f: _kernel(f, fastmath=fastmath, inline=inline)
+    return _with_slp(njit(cache=True, fastmath=fastmath, error_model="numpy", inline=inline)(fn))
+
+
+_F0 = np.float32(0.0)
+_F1 = np.float32(1.0)
+_HALF = np.float32(0.5)
+# exp: Cody-Waite reduction by ln 2 and Cephes' expf polynomial (about 1 ulp on [-ln2/2, ln2/2])
+_LOG2E = np.float32(1.4426950408889634)
+_LN2_HI = np.float32(0.693359375)
+_LN2_LO = np.float32(-2.12194440e-4)
+_EXP_MIN = np.float32(-87.0)  # e^-87 = 1.6e-38 is still a normal float32: no denormals downstream
+_E5 = np.float32(1.9875691500e-4)
+_E4 = np.float32(1.3981999507e-3)
+_E3 = np.float32(8.3334519073e-3)
+_E2 = np.float32(4.1665795894e-2)
+_E1 = np.float32(1.6666665459e-1)
+_E0 = np.float32(5.0000001201e-1)
+# log(1 + f), f in [sqrt(1/2) - 1, sqrt(2) - 1]: Cephes' logf polynomial
+_SQRT2_M1 = np.float32(0.41421356)
+_LN2 = np.float32(0.6931471805599453)
+_L8 = np.float32(7.0376836292e-2)
+_L7 = np.float32(-1.1514610310e-1)
+_L6 = np.float32(1.1676998740e-1)
+_L5 = np.float32(-1.2420140846e-1)
+_L4 = np.float32(1.4249322787e-1)
+_L3 = np.float32(-1.6668057665e-1)
+_L2 = np.float32(2.0000714765e-1)
+_L1 = np.float32(-2.4999993993e-1)
+_L0 = np.float32(3.3333331174e-1)
+
+
+@_kernel(inline="always")
+def _exp_nonpos(x):
+    """e^x for x <= 0 in float32 without a libm call (so a loop over it vectorises); e^-87 below -87."""
+    x = max(x, _EXP_MIN)
+    n = np.floor(x * _LOG2E + _HALF)
+    r = x - n * _LN2_HI - n * _LN2_LO
+    p = (((((_E5 * r + _E4) * r + _E3) * r + _E2) * r + _E1) * r + _E0) * r * r + r + _F1
+    scale = np.int32((np.int32(n) + 127) << 23).view(np.float32)  # 2^n, n in [-126, 0]
+    return p * scale
+
+
+@_kernel(inline="always")
+def _log1p_unit(e):
+    """log(1 + e) for 0 <= e <= 1 in float32 (1 + e in (1, 2]: no exponent to extract)."""
+    big = e > _SQRT2_M1
+    f = (e - _F1) * _HALF if big else e  # (1 + e) / 2 - 1
+    z = f * f
+    y = ((((((((_L8 * f + _L7) * f + _L6) * f + _L5) * f + _L4) * f + _L3) * f + _L2) * f + _L1) * f + _L0) * f * z
+    r = f + (y - _HALF * z)
+    return r + _LN2 if big else r
+
+
+@_kernel(inline="always")
+def _softplus(p):
+    """softplus(p) and sigmoid(p) from one exponential, ``e = exp(-|p|)``: ``max(p, 0) + log1p(e)`` and
+    ``1 / (1 + e)`` (``e / (1 + e)`` for p <= 0); branch-free."""
+    e = _exp_nonpos(-abs(p))
+    s = _F1 / (_F1 + e)
+    return max(p, _F0) + _log1p_unit(e), (s if p > _F0 else e * s)
+
+
+@_kernel(inline="always")
+def _relu(p):
+    return max(p, _F0), (_F1 if p > _F0 else _F0)
+
+
+@_kernel(inline="always")
+def _softplus16(p_row, m_row, s_row, k0):
+    """``_softplus_at`` on 16 consecutive columns: all loads, then the arithmetic, then all stores (the
+    views may alias for all LLVM knows, so only this order lets the SLP vectoriser combine them)."""
+    p0, p1, p2, p3, p4, p5, p6, p7, p8, p9, p10, p11, p12, p13, p14, p15 = p_row[k0 + 0], p_row[k0 + 1], p_row[k0 + 2], p_row[k0 + 3], p_row[k0 + 4], p_row[k0 + 5], p_row[k0 + 6], p_row[k0 + 7], p_row[k0 + 8], p_row[k0 + 9], p_row[k0 + 10], p_row[k0 + 11], p_row[k0 + 12], p_row[k0 + 13], p_row[k0 + 14], p_row[k0 + 15]
+    m0, s0 = _softplus(p0)
+    m1, s1 = _softplus(p1)
+    m2, s2 = _softplus(p2)
+    m3, s3 = _softplus(p3)
+    m4, s4 = _softplus(p4)
+    m5, s5 = _softplus(p5)
+    m6, s6 = _softplus(p6)
+    m7, s7 = _softplus(p7)
+    m8, s8 = _softplus(p8)
+    m9, s9 = _softplus(p9)
+    m10, s10 = _softplus(p10)
+    m11, s11 = _softplus(p11)
+    m12, s12 = _softplus(p12)
+    m13, s13 = _softplus(p13)
+    m14, s14 = _softplus(p14)
+    m15, s15 = _softplus(p15)
+    m_row[k0 + 0] = m0
+    m_row[k0 + 1] = m1
+    m_row[k0 + 2] = m2
+    m_row[k0 + 3] = m3
+    m_row[k0 + 4] = m4
+    m_row[k0 + 5] = m5
+    m_row[k0 + 6] = m6
+    m_row[k0 + 7] = m7
+    m_row[k0 + 8] = m8
+    m_row[k0 + 9] = m9
+    m_row[k0 + 10] = m10
+    m_row[k0 + 11] = m11
+    m_row[k0 + 12] = m12
+    m_row[k0 + 13] = m13
+    m_row[k0 + 14] = m14
+    m_row[k0 + 15] = m15
+    s_row[k0 + 0] = s0
+    s_row[k0 + 1] = s1
+    s_row[k0 + 2] = s2
+    s_row[k0 + 3] = s3
+    s_row[k0 + 4] = s4
+    s_row[k0 + 5] = s5
+    s_row[k0 + 6] = s6
+    s_row[k0 + 7] = s7
+    s_row[k0 + 8] = s8
+    s_row[k0 + 9] = s9
+    s_row[k0 + 10] = s10
+    s_row[k0 + 11] = s11
+    s_row[k0 + 12] = s12
+    s_row[k0 + 13] = s13
+    s_row[k0 + 14] = s14
+    s_row[k0 + 15] = s15
+
+
+@_kernel(inline="always")
+def _relu16(p_row, m_row, s_row, k0):
+    """``_relu_at`` on 16 consecutive columns (see ``_softplus16``)."""
+    p0, p1, p2, p3, p4, p5, p6, p7, p8, p9, p10, p11, p12, p13, p14, p15 = p_row[k0 + 0], p_row[k0 + 1], p_row[k0 + 2], p_row[k0 + 3], p_row[k0 + 4], p_row[k0 + 5], p_row[k0 + 6], p_row[k0 + 7], p_row[k0 + 8], p_row[k0 + 9], p_row[k0 + 10], p_row[k0 + 11], p_row[k0 + 12], p_row[k0 + 13], p_row[k0 + 14], p_row[k0 + 15]
+    m0, s0 = _relu(p0)
+    m1, s1 = _relu(p1)
+    m2, s2 = _relu(p2)
+    m3, s3 = _relu(p3)
+    m4, s4 = _relu(p4)
+    m5, s5 = _relu(p5)
+    m6, s6 = _relu(p6)
+    m7, s7 = _relu(p7)
+    m8, s8 = _relu(p8)
+    m9, s9 = _relu(p9)
+    m10, s10 = _relu(p10)
+    m11, s11 = _relu(p11)
+    m12, s12 = _relu(p12)
+    m13, s13 = _relu(p13)
+    m14, s14 = _relu(p14)
+    m15, s15 = _relu(p15)
+    m_row[k0 + 0] = m0
+    m_row[k0 + 1] = m1
+    m_row[k0 + 2] = m2
+    m_row[k0 + 3] = m3
+    m_row[k0 + 4] = m4
+    m_row[k0 + 5] = m5
+    m_row[k0 + 6] = m6
+    m_row[k0 + 7] = m7
+    m_row[k0 + 8] = m8
+    m_row[k0 + 9] = m9
+    m_row[k0 + 10] = m10
+    m_row[k0 + 11] = m11
+    m_row[k0 + 12] = m12
+    m_row[k0 + 13] = m13
+    m_row[k0 + 14] = m14
+    m_row[k0 + 15] = m15
+    s_row[k0 + 0] = s0
+    s_row[k0 + 1] = s1
+    s_row[k0 + 2] = s2
+    s_row[k0 + 3] = s3
+    s_row[k0 + 4] = s4
+    s_row[k0 + 5] = s5
+    s_row[k0 + 6] = s6
+    s_row[k0 + 7] = s7
+    s_row[k0 + 8] = s8
+    s_row[k0 + 9] = s9
+    s_row[k0 + 10] = s10
+    s_row[k0 + 11] = s11
+    s_row[k0 + 12] = s12
+    s_row[k0 + 13] = s13
+    s_row[k0 + 14] = s14
+    s_row[k0 + 15] = s15
+
+
+@_kernel(inline="always")
+def _signal16(s_row, h_row, m_row, sl_row, iv, k0):
+    """``signal = (H - g(pot)) * g'(pot) / sigma^2`` on 16 consecutive columns (see ``_softplus16``)."""
+    h0, h1, h2, h3, h4, h5, h6, h7, h8, h9, h10, h11, h12, h13, h14, h15 = h_row[k0 + 0], h_row[k0 + 1], h_row[k0 + 2], h_row[k0 + 3], h_row[k0 + 4], h_row[k0 + 5], h_row[k0 + 6], h_row[k0 + 7], h_row[k0 + 8], h_row[k0 + 9], h_row[k0 + 10], h_row[k0 + 11], h_row[k0 + 12], h_row[k0 + 13], h_row[k0 + 14], h_row[k0 + 15]
+    m0, m1, m2, m3, m4, m5, m6, m7, m8, m9, m10, m11, m12, m13, m14, m15 = m_row[k0 + 0], m_row[k0 + 1], m_row[k0 + 2], m_row[k0 + 3], m_row[k0 + 4], m_row[k0 + 5], m_row[k0 + 6], m_row[k0 + 7], m_row[k0 + 8], m_row[k0 + 9], m_row[k0 + 10], m_row[k0 + 11], m_row[k0 + 12], m_row[k0 + 13], m_row[k0 + 14], m_row[k0 + 15]
+    d0, d1, d2, d3, d4, d5, d6, d7, d8, d9, d10, d11, d12, d13, d14, d15 = sl_row[k0 + 0], sl_row[k0 + 1], sl_row[k0 + 2], sl_row[k0 + 3], sl_row[k0 + 4], sl_row[k0 + 5], sl_row[k0 + 6], sl_row[k0 + 7], sl_row[k0 + 8], sl_row[k0 + 9], sl_row[k0 + 10], sl_row[k0 + 11], sl_row[k0 + 12], sl_row[k0 + 13], sl_row[k0 + 14], sl_row[k0 + 15]
+    s0 = (h0 - m0) * d0 * iv
+    s1 = (h1 - m1) * d1 * iv
+    s2 = (h2 - m2) * d2 * iv
+    s3 = (h3 - m3) * d3 * iv
+    s4 = (h4 - m4) * d4 * iv
+    s5 = (h5 - m5) * d5 * iv
+    s6 = (h6 - m6) * d6 * iv
+    s7 = (h7 - m7) * d7 * iv
+    s8 = (h8 - m8) * d8 * iv
+    s9 = (h9 - m9) * d9 * iv
+    s10 = (h10 - m10) * d10 * iv
+    s11 = (h11 - m11) * d11 * iv
+    s12 = (h12 - m12) * d12 * iv
+    s13 = (h13 - m13) * d13 * iv
+    s14 = (h14 - m14) * d14 * iv
+    s15 = (h15 - m15) * d15 * iv
+    s_row[k0 + 0] = s0
+    s_row[k0 + 1] = s1
+    s_row[k0 + 2] = s2
+    s_row[k0 + 3] = s3
+    s_row[k0 + 4] = s4
+    s_row[k0 + 5] = s5
+    s_row[k0 + 6] = s6
+    s_row[k0 + 7] = s7
+    s_row[k0 + 8] = s8
+    s_row[k0 + 9] = s9
+    s_row[k0 + 10] = s10
+    s_row[k0 + 11] = s11
+    s_row[k0 + 12] = s12
+    s_row[k0 + 13] = s13
+    s_row[k0 + 14] = s14
+    s_row[k0 + 15] = s15
+
+
+@_kernel(inline="always")
+def _prior16(g_row, h_row, m_row, iv, k0):
+    """``grad = (g(pot) - H) / sigma^2`` on 16 consecutive columns (see ``_softplus16``)."""
+    h0, h1, h2, h3, h4, h5, h6, h7, h8, h9, h10, h11, h12, h13, h14, h15 = h_row[k0 + 0], h_row[k0 + 1], h_row[k0 + 2], h_row[k0 + 3], h_row[k0 + 4], h_row[k0 + 5], h_row[k0 + 6], h_row[k0 + 7], h_row[k0 + 8], h_row[k0 + 9], h_row[k0 + 10], h_row[k0 + 11], h_row[k0 + 12], h_row[k0 + 13], h_row[k0 + 14], h_row[k0 + 15]
+    m0, m1, m2, m3, m4, m5, m6, m7, m8, m9, m10, m11, m12, m13, m14, m15 = m_row[k0 + 0], m_row[k0 + 1], m_row[k0 + 2], m_row[k0 + 3], m_row[k0 + 4], m_row[k0 + 5], m_row[k0 + 6], m_row[k0 + 7], m_row[k0 + 8], m_row[k0 + 9], m_row[k0 + 10], m_row[k0 + 11], m_row[k0 + 12], m_row[k0 + 13], m_row[k0 + 14], m_row[k0 + 15]
+    g0 = (m0 - h0) * iv
+    g1 = (m1 - h1) * iv
+    g2 = (m2 - h2) * iv
+    g3 = (m3 - h3) * iv
+    g4 = (m4 - h4) * iv
+    g5 = (m5 - h5) * iv
+    g6 = (m6 - h6) * iv
+    g7 = (m7 - h7) * iv
+    g8 = (m8 - h8) * iv
+    g9 = (m9 - h9) * iv
+    g10 = (m10 - h10) * iv
+    g11 = (m11 - h11) * iv
+    g12 = (m12 - h12) * iv
+    g13 = (m13 - h13) * iv
+    g14 = (m14 - h14) * iv
+    g15 = (m15 - h15) * iv
+    g_row[k0 + 0] = g0
+    g_row[k0 + 1] = g1
+    g_row[k0 + 2] = g2
+    g_row[k0 + 3] = g3
+    g_row[k0 + 4] = g4
+    g_row[k0 + 5] = g5
+    g_row[k0 + 6] = g6
+    g_row[k0 + 7] = g7
+    g_row[k0 + 8] = g8
+    g_row[k0 + 9] = g9
+    g_row[k0 + 10] = g10
+    g_row[k0 + 11] = g11
+    g_row[k0 + 12] = g12
+    g_row[k0 + 13] = g13
+    g_row[k0 + 14] = g14
+    g_row[k0 + 15] = g15
+
+
+@_kernel(inline="always")
+def _ascend16(h_row, g_row, alpha, k0):
+    """``H += alpha * grad`` on 16 consecutive columns (see ``_softplus16``)."""
+    h0, h1, h2, h3, h4, h5, h6, h7, h8, h9, h10, h11, h12, h13, h14, h15 = h_row[k0 + 0], h_row[k0 + 1], h_row[k0 + 2], h_row[k0 + 3], h_row[k0 + 4], h_row[k0 + 5], h_row[k0 + 6], h_row[k0 + 7], h_row[k0 + 8], h_row[k0 + 9], h_row[k0 + 10], h_row[k0 + 11], h_row[k0 + 12], h_row[k0 + 13], h_row[k0 + 14], h_row[k0 + 15]
+    g0, g1, g2, g3, g4, g5, g6, g7, g8, g9, g10, g11, g12, g13, g14, g15 = g_row[k0 + 0], g_row[k0 + 1], g_row[k0 + 2], g_row[k0 + 3], g_row[k0 + 4], g_row[k0 + 5], g_row[k0 + 6], g_row[k0 + 7], g_row[k0 + 8], g_row[k0 + 9], g_row[k0 + 10], g_row[k0 + 11], g_row[k0 + 12], g_row[k0 + 13], g_row[k0 + 14], g_row[k0 + 15]
+    h0 += alpha * g0
+    h1 += alpha * g1
+    h2 += alpha * g2
+    h3 += alpha * g3
+    h4 += alpha * g4
+    h5 += alpha * g5
+    h6 += alpha * g6
+    h7 += alpha * g7
+    h8 += alpha * g8
+    h9 += alpha * g9
+    h10 += alpha * g10
+    h11 += alpha * g11
+    h12 += alpha * g12
+    h13 += alpha * g13
+    h14 += alpha * g14
+    h15 += alpha * g15
+    h_row[k0 + 0] = h0
+    h_row[k0 + 1] = h1
+    h_row[k0 + 2] = h2
+    h_row[k0 + 3] = h3
+    h_row[k0 + 4] = h4
+    h_row[k0 + 5] = h5
+    h_row[k0 + 6] = h6
+    h_row[k0 + 7] = h7
+    h_row[k0 + 8] = h8
+    h_row[k0 + 9] = h9
+    h_row[k0 + 10] = h10
+    h_row[k0 + 11] = h11
+    h_row[k0 + 12] = h12
+    h_row[k0 + 13] = h13
+    h_row[k0 + 14] = h14
+    h_row[k0 + 15] = h15
+
+
+
+@_kernel(inline="always")
+def _activate(pot, mean, slope, start, stop, act):
+    """``mean = g(pot)`` and ``slope = g'(pot)`` on columns ``start:stop``, 16 columns at a time on row
+    views (see ``_softplus16``), the rest one by one."""
+    n_batch = pot.shape[0]
+    width = stop - start
+    w16 = width - width % 16
+    for n in range(n_batch):
+        p_row = pot[n, start:stop]
+        m_row = mean[n, start:stop]
+        s_row = slope[n, start:stop]
+        if act == ACT_SOFTPLUS:
+            for k0 in range(0, w16, 16):
+                _softplus16(p_row, m_row, s_row, k0)
+            for k in range(w16, width):
+                m_row[k], s_row[k] = _softplus(p_row[k])
+        else:
+            for k0 in range(0, w16, 16):
+                _relu16(p_row, m_row, s_row, k0)
+            for k in range(w16, width):
+                m_row[k], s_row[k] = _relu(p_row[k])
+
+
+@_kernel
+def _vm4(A, ac, k, M, out, oc, n0):
+    """Rows n0..n0+3: ``out[n, oc:oc+m] += A[n, ac:ac+k] @ M`` (M is (k, m)), blocks of 4 x 16 (then 8)
+    accumulators held in locals, so in registers, each row of M loaded once for four samples; the SLP
+    vectoriser turns each group of lines into vector operations; leftover columns by a plain loop."""
+    m = M.shape[1]
+    c0 = 0
+    while c0 + 16 <= m:
+        o0 = out[n0 + 0, oc + c0:oc + c0 + 16]
+        o1 = out[n0 + 1, oc + c0:oc + c0 + 16]
+        o2 = out[n0 + 2, oc + c0:oc + c0 + 16]
+        o3 = out[n0 + 3, oc + c0:oc + c0 + 16]
+        a0_0, a0_1, a0_2, a0_3, a0_4, a0_5, a0_6, a0_7, a0_8, a0_9, a0_10, a0_11, a0_12, a0_13, a0_14, a0_15 = o0[0], o0[1], o0[2], o0[3], o0[4], o0[5], o0[6], o0[7], o0[8], o0[9], o0[10], o0[11], o0[12], o0[13], o0[14], o0[15]
+        a1_0, a1_1, a1_2, a1_3, a1_4, a1_5, a1_6, a1_7, a1_8, a1_9, a1_10, a1_11, a1_12, a1_13, a1_14, a1_15 = o1[0], o1[1], o1[2], o1[3], o1[4], o1[5], o1[6], o1[7], o1[8], o1[9], o1[10], o1[11], o1[12], o1[13], o1[14], o1[15]
+        a2_0, a2_1, a2_2, a2_3, a2_4, a2_5, a2_6, a2_7, a2_8, a2_9, a2_10, a2_11, a2_12, a2_13, a2_14, a2_15 = o2[0], o2[1], o2[2], o2[3], o2[4], o2[5], o2[6], o2[7], o2[8], o2[9], o2[10], o2[11], o2[12], o2[13], o2[14], o2[15]
+        a3_0, a3_1, a3_2, a3_3, a3_4, a3_5, a3_6, a3_7, a3_8, a3_9, a3_10, a3_11, a3_12, a3_13, a3_14, a3_15 = o3[0], o3[1], o3[2], o3[3], o3[4], o3[5], o3[6], o3[7], o3[8], o3[9], o3[10], o3[11], o3[12], o3[13], o3[14], o3[15]
+        for i in range(k):
+            row = M[i, c0:c0 + 16]
+            x0 = A[n0 + 0, ac + i]
+            x1 = A[n0 + 1, ac + i]
+            x2 = A[n0 + 2, ac + i]
+            x3 = A[n0 + 3, ac + i]
+            a0_0 += x0 * row[0]
+            a0_1 += x0 * row[1]
+            a0_2 += x0 * row[2]
+            a0_3 += x0 * row[3]
+            a0_4 += x0 * row[4]
+            a0_5 += x0 * row[5]
+            a0_6 += x0 * row[6]
+            a0_7 += x0 * row[7]
+            a0_8 += x0 * row[8]
+            a0_9 += x0 * row[9]
+            a0_10 += x0 * row[10]
+            a0_11 += x0 * row[11]
+            a0_12 += x0 * row[12]
+            a0_13 += x0 * row[13]
+            a0_14 += x0 * row[14]
+            a0_15 += x0 * row[15]
+            a1_0 += x1 * row[0]
+            a1_1 += x1 * row[1]
+            a1_2 += x1 * row[2]
+            a1_3 += x1 * row[3]
+            a1_4 += x1 * row[4]
+            a1_5 += x1 * row[5]
+            a1_6 += x1 * row[6]
+            a1_7 += x1 * row[7]
+            a1_8 += x1 * row[8]
+            a1_9 += x1 * row[9]
+            a1_10 += x1 * row[10]
+            a1_11 += x1 * row[11]
+            a1_12 += x1 * row[12]
+            a1_13 += x1 * row[13]
+            a1_14 += x1 * row[14]
+            a1_15 += x1 * row[15]
+            a2_0 += x2 * row[0]
+            a2_1 += x2 * row[1]
+            a2_2 += x2 * row[2]
+            a2_3 += x2 * row[3]
+            a2_4 += x2 * row[4]
+            a2_5 += x2 * row[5]
+            a2_6 += x2 * row[6]
+            a2_7 += x2 * row[7]
+            a2_8 += x2 * row[8]
+            a2_9 += x2 * row[9]
+            a2_10 += x2 * row[10]
+            a2_11 += x2 * row[11]
+            a2_12 += x2 * row[12]
+            a2_13 += x2 * row[13]
+            a2_14 += x2 * row[14]
+            a2_15 += x2 * row[15]
+            a3_0 += x3 * row[0]
+            a3_1 += x3 * row[1]
+            a3_2 += x3 * row[2]
+            a3_3 += x3 * row[3]
+            a3_4 += x3 * row[4]
+            a3_5 += x3 * row[5]
+            a3_6 += x3 * row[6]
+            a3_7 += x3 * row[7]
+            a3_8 += x3 * row[8]
+            a3_9 += x3 * row[9]
+            a3_10 += x3 * row[10]
+            a3_11 += x3 * row[11]
+            a3_12 += x3 * row[12]
+            a3_13 += x3 * row[13]
+            a3_14 += x3 * row[14]
+            a3_15 += x3 * row[15]
+        o0[0] = a0_0
+        o0[1] = a0_1
+        o0[2] = a0_2
+        o0[3] = a0_3
+        o0[4] = a0_4
+        o0[5] = a0_5
+        o0[6] = a0_6
+        o0[7] = a0_7
+        o0[8] = a0_8
+        o0[9] = a0_9
+        o0[10] = a0_10
+        o0[11] = a0_11
+        o0[12] = a0_12
+        o0[13] = a0_13
+        o0[14] = a0_14
+        o0[15] = a0_15
+        o1[0] = a1_0
+        o1[1] = a1_1
+        o1[2] = a1_2
+        o1[3] = a1_3
+        o1[4] = a1_4
+        o1[5] = a1_5
+        o1[6] = a1_6
+        o1[7] = a1_7
+        o1[8] = a1_8
+        o1[9] = a1_9
+        o1[10] = a1_10
+        o1[11] = a1_11
+        o1[12] = a1_12
+        o1[13] = a1_13
+        o1[14] = a1_14
+        o1[15] = a1_15
+        o2[0] = a2_0
+        o2[1] = a2_1
+        o2[2] = a2_2
+        o2[3] = a2_3
+        o2[4] = a2_4
+        o2[5] = a2_5
+        o2[6] = a2_6
+        o2[7] = a2_7
+        o2[8] = a2_8
+        o2[9] = a2_9
+        o2[10] = a2_10
+        o2[11] = a2_11
+        o2[12] = a2_12
+        o2[13] = a2_13
+        o2[14] = a2_14
+        o2[15] = a2_15
+        o3[0] = a3_0
+        o3[1] = a3_1
+        o3[2] = a3_2
+        o3[3] = a3_3
+        o3[4] = a3_4
+        o3[5] = a3_5
+        o3[6] = a3_6
+        o3[7] = a3_7
+        o3[8] = a3_8
+        o3[9] = a3_9
+        o3[10] = a3_10
+        o3[11] = a3_11
+        o3[12] = a3_12
+        o3[13] = a3_13
+        o3[14] = a3_14
+        o3[15] = a3_15
+        c0 += 16
+    if c0 + 8 <= m:
+        o0 = out[n0 + 0, oc + c0:oc + c0 + 8]
+        o1 = out[n0 + 1, oc + c0:oc + c0 + 8]
+        o2 = out[n0 + 2, oc + c0:oc + c0 + 8]
+        o3 = out[n0 + 3, oc + c0:oc + c0 + 8]
+        a0_0, a0_1, a0_2, a0_3, a0_4, a0_5, a0_6, a0_7 = o0[0], o0[1], o0[2], o0[3], o0[4], o0[5], o0[6], o0[7]
+        a1_0, a1_1, a1_2, a1_3, a1_4, a1_5, a1_6, a1_7 = o1[0], o1[1], o1[2], o1[3], o1[4], o1[5], o1[6], o1[7]
+        a2_0, a2_1, a2_2, a2_3, a2_4, a2_5, a2_6, a2_7 = o2[0], o2[1], o2[2], o2[3], o2[4], o2[5], o2[6], o2[7]
+        a3_0, a3_1, a3_2, a3_3, a3_4, a3_5, a3_6, a3_7 = o3[0], o3[1], o3[2], o3[3], o3[4], o3[5], o3[6], o3[7]
+        for i in range(k):
+            row = M[i, c0:c0 + 8]
+            x0 = A[n0 + 0, ac + i]
+            x1 = A[n0 + 1, ac + i]
+            x2 = A[n0 + 2, ac + i]
+            x3 = A[n0 + 3, ac + i]
+            a0_0 += x0 * row[0]
+            a0_1 += x0 * row[1]
+            a0_2 += x0 * row[2]
+            a0_3 += x0 * row[3]
+            a0_4 += x0 * row[4]
+            a0_5 += x0 * row[5]
+            a0_6 += x0 * row[6]
+            a0_7 += x0 * row[7]
+            a1_0 += x1 * row[0]
+            a1_1 += x1 * row[1]
+            a1_2 += x1 * row[2]
+            a1_3 += x1 * row[3]
+            a1_4 += x1 * row[4]
+            a1_5 += x1 * row[5]
+            a1_6 += x1 * row[6]
+            a1_7 += x1 * row[7]
+            a2_0 += x2 * row[0]
+            a2_1 += x2 * row[1]
+            a2_2 += x2 * row[2]
+            a2_3 += x2 * row[3]
+            a2_4 += x2 * row[4]
+            a2_5 += x2 * row[5]
+            a2_6 += x2 * row[6]
+            a2_7 += x2 * row[7]
+            a3_0 += x3 * row[0]
+            a3_1 += x3 * row[1]
+            a3_2 += x3 * row[2]
+            a3_3 += x3 * row[3]
+            a3_4 += x3 * row[4]
+            a3_5 += x3 * row[5]
+            a3_6 += x3 * row[6]
+            a3_7 += x3 * row[7]
+        o0[0] = a0_0
+        o0[1] = a0_1
+        o0[2] = a0_2
+        o0[3] = a0_3
+        o0[4] = a0_4
+        o0[5] = a0_5
+        o0[6] = a0_6
+        o0[7] = a0_7
+        o1[0] = a1_0
+        o1[1] = a1_1
+        o1[2] = a1_2
+        o1[3] = a1_3
+        o1[4] = a1_4
+        o1[5] = a1_5
+        o1[6] = a1_6
+        o1[7] = a1_7
+        o2[0] = a2_0
+        o2[1] = a2_1
+        o2[2] = a2_2
+        o2[3] = a2_3
+        o2[4] = a2_4
+        o2[5] = a2_5
+        o2[6] = a2_6
+        o2[7] = a2_7
+        o3[0] = a3_0
+        o3[1] = a3_1
+        o3[2] = a3_2
+        o3[3] = a3_3
+        o3[4] = a3_4
+        o3[5] = a3_5
+        o3[6] = a3_6
+        o3[7] = a3_7
+        c0 += 8
+    for r in range(4):
+        for i in range(k):
+            x = A[n0 + r, ac + i]
+            for c in range(c0, m):
+                out[n0 + r, oc + c] += x * M[i, c]
+
+
+@_kernel
+def _vm1(A, ac, k, M, out, oc, n0):
+    """Row n0: ``out[n0, oc:oc+m] += A[n0, ac:ac+k] @ M``, blocks of 32, 16, 8 accumulators in locals."""
+    m = M.shape[1]
+    c0 = 0
+    while c0 + 32 <= m:
+        o0 = out[n0 + 0, oc + c0:oc + c0 + 32]
+        a0_0, a0_1, a0_2, a0_3, a0_4, a0_5, a0_6, a0_7, a0_8, a0_9, a0_10, a0_11, a0_12, a0_13, a0_14, a0_15, a0_16, a0_17, a0_18, a0_19, a0_20, a0_21, a0_22, a0_23, a0_24, a0_25, a0_26, a0_27, a0_28, a0_29, a0_30, a0_31 = o0[0], o0[1], o0[2], o0[3], o0[4], o0[5], o0[6], o0[7], o0[8], o0[9], o0[10], o0[11], o0[12], o0[13], o0[14], o0[15], o0[16], o0[17], o0[18], o0[19], o0[20], o0[21], o0[22], o0[23], o0[24], o0[25], o0[26], o0[27], o0[28], o0[29], o0[30], o0[31]
+        for i in range(k):
+            row = M[i, c0:c0 + 32]
+            x0 = A[n0 + 0, ac + i]
+            a0_0 += x0 * row[0]
+            a0_1 += x0 * row[1]
+            a0_2 += x0 * row[2]
+            a0_3 += x0 * row[3]
+            a0_4 += x0 * row[4]
+            a0_5 += x0 * row[5]
+            a0_6 += x0 * row[6]
+            a0_7 += x0 * row[7]
+            a0_8 += x0 * row[8]
+            a0_9 += x0 * row[9]
+            a0_10 += x0 * row[10]
+            a0_11 += x0 * row[11]
+            a0_12 += x0 * row[12]
+            a0_13 += x0 * row[13]
+            a0_14 += x0 * row[14]
+            a0_15 += x0 * row[15]
+            a0_16 += x0 * row[16]
+            a0_17 += x0 * row[17]
+            a0_18 += x0 * row[18]
+            a0_19 += x0 * row[19]
+            a0_20 += x0 * row[20]
+            a0_21 += x0 * row[21]
+            a0_22 += x0 * row[22]
+            a0_23 += x0 * row[23]
+            a0_24 += x0 * row[24]
+            a0_25 += x0 * row[25]
+            a0_26 += x0 * row[26]
+            a0_27 += x0 * row[27]
+            a0_28 += x0 * row[28]
+            a0_29 += x0 * row[29]
+            a0_30 += x0 * row[30]
+            a0_31 += x0 * row[31]
+        o0[0] = a0_0
+        o0[1] = a0_1
+        o0[2] = a0_2
+        o0[3] = a0_3
+        o0[4] = a0_4
+        o0[5] = a0_5
+        o0[6] = a0_6
+        o0[7] = a0_7
+        o0[8] = a0_8
+        o0[9] = a0_9
+        o0[10] = a0_10
+        o0[11] = a0_11
+        o0[12] = a0_12
+        o0[13] = a0_13
+        o0[14] = a0_14
+        o0[15] = a0_15
+        o0[16] = a0_16
+        o0[17] = a0_17
+        o0[18] = a0_18
+        o0[19] = a0_19
+        o0[20] = a0_20
+        o0[21] = a0_21
+        o0[22] = a0_22
+        o0[23] = a0_23
+        o0[24] = a0_24
+        o0[25] = a0_25
+        o0[26] = a0_26
+        o0[27] = a0_27
+        o0[28] = a0_28
+        o0[29] = a0_29
+        o0[30] = a0_30
+        o0[31] = a0_31
+        c0 += 32
+    if c0 + 16 <= m:
+        o0 = out[n0 + 0, oc + c0:oc + c0 + 16]
+        a0_0, a0_1, a0_2, a0_3, a0_4, a0_5, a0_6, a0_7, a0_8, a0_9, a0_10, a0_11, a0_12, a0_13, a0_14, a0_15 = o0[0], o0[1], o0[2], o0[3], o0[4], o0[5], o0[6], o0[7], o0[8], o0[9], o0[10], o0[11], o0[12], o0[13], o0[14], o0[15]
+        for i in range(k):
+            row = M[i, c0:c0 + 16]
+            x0 = A[n0 + 0, ac + i]
+            a0_0 += x0 * row[0]
+            a0_1 += x0 * row[1]
+            a0_2 += x0 * row[2]
+            a0_3 += x0 * row[3]
+            a0_4 += x0 * row[4]
+            a0_5 += x0 * row[5]
+            a0_6 += x0 * row[6]
+            a0_7 += x0 * row[7]
+            a0_8 += x0 * row[8]
+            a0_9 += x0 * row[9]
+            a0_10 += x0 * row[10]
+            a0_11 += x0 * row[11]
+            a0_12 += x0 * row[12]
+            a0_13 += x0 * row[13]
+            a0_14 += x0 * row[14]
+            a0_15 += x0 * row[15]
+        o0[0] = a0_0
+        o0[1] = a0_1
+        o0[2] = a0_2
+        o0[3] = a0_3
+        o0[4] = a0_4
+        o0[5] = a0_5
+        o0[6] = a0_6
+        o0[7] = a0_7
+        o0[8] = a0_8
+        o0[9] = a0_9
+        o0[10] = a0_10
+        o0[11] = a0_11
+        o0[12] = a0_12
+        o0[13] = a0_13
+        o0[14] = a0_14
+        o0[15] = a0_15
+        c0 += 16
+    if c0 + 8 <= m:
+        o0 = out[n0 + 0, oc + c0:oc + c0 + 8]
+        a0_0, a0_1, a0_2, a0_3, a0_4, a0_5, a0_6, a0_7 = o0[0], o0[1], o0[2], o0[3], o0[4], o0[5], o0[6], o0[7]
+        for i in range(k):
+            row = M[i, c0:c0 + 8]
+            x0 = A[n0 + 0, ac + i]
+            a0_0 += x0 * row[0]
+            a0_1 += x0 * row[1]
+            a0_2 += x0 * row[2]
+            a0_3 += x0 * row[3]
+            a0_4 += x0 * row[4]
+            a0_5 += x0 * row[5]
+            a0_6 += x0 * row[6]
+            a0_7 += x0 * row[7]
+        o0[0] = a0_0
+        o0[1] = a0_1
+        o0[2] = a0_2
+        o0[3] = a0_3
+        o0[4] = a0_4
+        o0[5] = a0_5
+        o0[6] = a0_6
+        o0[7] = a0_7
+        c0 += 8
+    for r in range(1):
+        for i in range(k):
+            x = A[n0 + r, ac + i]
+            for c in range(c0, m):
+                out[n0 + r, oc + c] += x * M[i, c]
+
+
+
+@_kernel(fastmath=_FM_SUM, inline="always")
+def _dots(A, ac, k, MT, out, oc, n_batch):
+    """``out[n, oc:oc+m] += A[n, ac:ac+k] @ MT.T`` as m dot products (for narrow outputs, m < 8)."""
+    m = MT.shape[0]
+    for n in range(n_batch):
+        for c in range(m):
+            acc = np.float32(0.0)
+            for i in range(k):
+                acc += A[n, ac + i] * MT[c, i]
+            out[n, oc + c] += acc
+
+
+@_kernel(inline="always")
+def _product(A, ac, k, M, MT, out, oc, n_batch):
+    """``out[:, oc:oc+m] += A[:, ac:ac+k] @ M`` for M (k, m), given also ``MT = M.T`` (C-contiguous):
+    register blocks of 4 samples x 16 columns (a matrix-matrix product for batch > 1), 1 x 32 for a
+    single sample; dot products for m < 8."""
+    m = M.shape[1]
+    if m < 8:
+        _dots(A, ac, k, MT, out, oc, n_batch)
+        return
+    n4 = n_batch - n_batch % 4
+    for n0 in range(0, n4, 4):
+        _vm4(A, ac, k, M, out, oc, n0)
+    for n0 in range(n4, n_batch):
+        _vm1(A, ac, k, M, out, oc, n0)
+
+
+@_kernel(inline="always")
+def _affine(src, src_col, W, WT, b, out, col):
+    """``out[:, col:col+fan_out] = src[:, src_col:src_col+fan_in] @ W + b``."""
     n_batch = src.shape[0]
     fan_in, fan_out = W.shape
     for n in range(n_batch):
         for j in range(fan_out):
             out[n, col + j] = b[j]
-        for i in range(fan_in):
-            xi = src[n, src_col + i]
-            for j in range(fan_out):
-                out[n, col + j] += xi * W[i, j]
+    _product(src, src_col, fan_in, W, WT, out, col, n_batch)
 
 
-@njit(cache=True)
-def _activate(pot, mean, slope, start, stop, act):
-    n_batch = pot.shape[0]
-    for n in range(n_batch):
-        for k in range(start, stop):
-            p = pot[n, k]
-            if act == ACT_SOFTPLUS:
-                # softplus and sigmoid, stable for large |p|
-                if p > 0:
-                    e = np.exp(-p)
-                    mean[n, k] = p + np.log1p(e)
-                    slope[n, k] = 1.0 / (1.0 + e)
-                else:
-                    e = np.exp(p)
-                    mean[n, k] = np.log1p(e)
-                    slope[n, k] = e / (1.0 + e)
-            else:
-                mean[n, k] = p if p > 0 else 0.0
-                slope[n, k] = 1.0 if p > 0 else 0.0
+@_kernel
+def _transposed(Ws):
+    """C-contiguous transposes of the weights: the feedback products and a narrow (< 8 units) layer's
+    potential read them (layer 1's is left empty unless it is narrow: it feeds nothing back)."""
+    out = []
+    for l in range(len(Ws)):
+        W = Ws[l]
+        if l == 0 and W.shape[1] >= 8:  # only a narrow first layer would read its transpose
+            out.append(np.empty((0, 0), dtype=np.float32))
+        else:
+            fan_in, fan_out = W.shape
+            WT = np.empty((fan_out, fan_in), dtype=np.float32)
+            for i in range(fan_in):
+                for j in range(fan_out):
+                    WT[j, i] = W[i, j]
+            out.append(WT)
+    return out
 
 
-@njit(cache=True)
-def _head_probs(pot, start, stop, temperature, probs):
+@_kernel(inline="always")
+def _head_probs(pot, start, stop, inv_t, probs):
+    """``probs[:, :stop-start] = softmax(pot[:, start:stop] / T)``."""
     n_batch = pot.shape[0]
     for n in range(n_batch):
         m = pot[n, start]
         for k in range(start, stop):
-            if pot[n, k] > m:
-                m = pot[n, k]
-        total = 0.0
+            m = max(m, pot[n, k])
+        total = _F0
         for k in range(start, stop):
-            probs[n, k - start] = np.exp((pot[n, k] - m) / temperature)
-            total += probs[n, k - start]
+            e = _exp_nonpos((pot[n, k] - m) * inv_t)
+            probs[n, k - start] = e
+            total += e
+        r = _F1 / total
         for k in range(start, stop):
-            probs[n, k - start] /= total
+            probs[n, k - start] *= r
 
 
-@njit(cache=True)
-def _signals(x, Ws, bs, h, offs, uoffs, variances, act, head, action_idx, action_val, temperature, out_var,
-             pot, mean, slope, sig, probs, skip_first):
-    """Unit signals of every layer (see coagent.CoagentNetwork.unit_signals); layer 1's potential is
-    skipped when ``skip_first`` because it depends only on the observation."""
+@_kernel
+def _signals(Ws, WTs, bs, h, offs, uoffs, inv_var, act, head, action_idx, action_val, inv_t, inv_out_var,
+             pot, mean, slope, sig, probs):
+    """Unit signals of every layer (see coagent.CoagentNetwork.unit_signals) at the current ``h``; layer
+    1's potential, mean and slope are taken as they are (they depend only on the observation)."""
     n_layers = len(Ws)
     n_hidden = n_layers - 1
-    n_batch = x.shape[0]
-    for l in range(n_layers):
-        if l == 0:
-            if not skip_first:
-                _potential(x, 0, Ws[0], bs[0], pot, uoffs[0])
-                _activate(pot, mean, slope, uoffs[0], uoffs[1], act)
-        else:
-            _potential(h, offs[l - 1], Ws[l], bs[l], pot, uoffs[l])
-            if l < n_hidden:
-                _activate(pot, mean, slope, uoffs[l], uoffs[l + 1], act)
+    n_batch = h.shape[0]
+    for l in range(1, n_layers):
+        _affine(h, offs[l - 1], Ws[l], WTs[l], bs[l], pot, uoffs[l])
         if l < n_hidden:
-            inv_var = 1.0 / variances[l]
-            for n in range(n_batch):
-                for k in range(uoffs[l], uoffs[l + 1]):
-                    sig[n, k] = (h[n, k] - mean[n, k]) * slope[n, k] * inv_var
+            _activate(pot, mean, slope, uoffs[l], uoffs[l + 1], act)
+    for l in range(n_hidden):
+        iv = inv_var[l]
+        a, b = offs[l], offs[l + 1]
+        w16 = (b - a) - (b - a) % 16
+        for n in range(n_batch):
+            sr, hr, mr, slr = sig[n, a:b], h[n, a:b], mean[n, a:b], slope[n, a:b]
+            for k0 in range(0, w16, 16):
+                _signal16(sr, hr, mr, slr, iv, k0)
+            for k in range(w16, b - a):
+                sr[k] = (hr[k] - mr[k]) * slr[k] * iv
     start = uoffs[n_hidden]
     stop = uoffs[n_hidden + 1]
     if head == HEAD_CATEGORICAL:
-        _head_probs(pot, start, stop, temperature, probs)
+        _head_probs(pot, start, stop, inv_t, probs)
         for n in range(n_batch):
             a = action_idx[n]
             for k in range(start, stop):
-                onehot = 1.0 if k - start == a else 0.0
-                sig[n, k] = (onehot - probs[n, k - start]) / temperature
+                onehot = _F1 if k - start == a else _F0
+                sig[n, k] = (onehot - probs[n, k - start]) * inv_t
     else:
         for n in range(n_batch):
             for k in range(start, stop):
-                sig[n, k] = (action_val[n, k - start] - pot[n, k]) / out_var
+                sig[n, k] = (action_val[n, k - start] - pot[n, k]) * inv_out_var
 
 
-@njit(cache=True, fastmath=True)
-def _hidden_gradient(h, Ws, offs, uoffs, variances, mean, sig, grad):
-    # eq. 9: (g(pot) - H^l) / sigma_l^2 + signal^{l+1} (W^{l+1})^T, for every hidden layer
-    n_hidden = len(Ws) - 1
+@_kernel(inline="always")
+def _hidden_gradient(h, Ws, WTs, offs, uoffs, inv_var, mean, sig, l, grad):
+    """eq. 9 for hidden layer ``l`` into ``grad[:, offs[l]:offs[l+1]]``:
+    ``(g(pot) - H^l) / sigma_l^2 + signal^{l+1} (W^{l+1})^T`` (the product on the transposed copy)."""
     n_batch = h.shape[0]
-    for l in range(n_hidden):
-        W_up = Ws[l + 1]
-        fan_up = W_up.shape[1]
-        inv_var = 1.0 / variances[l]
-        up = uoffs[l + 1]
-        for n in range(n_batch):
-            for i in range(offs[l + 1] - offs[l]):
-                k = offs[l] + i
-                acc = (mean[n, k] - h[n, k]) * inv_var
-                for j in range(fan_up):
-                    acc += sig[n, up + j] * W_up[i, j]
-                grad[n, k] = acc
+    iv = inv_var[l]
+    a, b = offs[l], offs[l + 1]
+    w16 = (b - a) - (b - a) % 16
+    for n in range(n_batch):
+        gr, hr, mr = grad[n, a:b], h[n, a:b], mean[n, a:b]
+        for k0 in range(0, w16, 16):
+            _prior16(gr, hr, mr, iv, k0)
+        for k in range(w16, b - a):
+            gr[k] = (mr[k] - hr[k]) * iv
+    up = uoffs[l + 1]
+    _product(sig, up, uoffs[l + 2] - up, WTs[l + 1], Ws[l + 1], grad, offs[l], n_batch)
 
 
-@njit(cache=True)
+@_kernel
 def settle(x, Ws, bs, h, offs, uoffs, variances, steps, act, head, action_idx, action_val, temperature,
            out_var, n_steps, noise):
     """
-    N synchronous steps of eq. 8/9 on ``h`` (modified in place), output clamped.
+    N synchronous steps of eq. 8/9 on ``h`` (modified in place), output clamped; float32 throughout.
+
+    Layer 1's potential, mean and slope are computed once (its input, the observation, is fixed); the
+    feedback products run on transposed copies of the weights (made once per call); every product
+    is register-blocked over samples and units (matrix-matrix for batch > 1).
 
     :param noise: ``(n_steps, batch, n_hidden_units)`` noise added after each step, or an empty array
     :return: ``(pot, sig, residual)``: potentials and unit signals of every layer at the settled
         values, and the per-sample norm of ``grad_H log Pr(H | S, A)`` there
     """
     n_batch = x.shape[0]
-    n_units = uoffs[len(uoffs) - 1]
-    n_h = offs[len(offs) - 1]
-    pot = np.empty((n_batch, n_units), dtype=np.float32)
-    mean = np.zeros((n_batch, n_units), dtype=np.float32)
-    slope = np.zeros((n_batch, n_units), dtype=np.float32)
-    sig = np.empty((n_batch, n_units), dtype=np.float32)
-    probs = np.empty((n_batch, n_units), dtype=np.float32)
+    n_layers = len(Ws)
+    n_hidden = n_layers - 1
+    n_units = uoffs[n_layers]
+    n_h = offs[n_hidden]
+    inv_t = _F1 / np.float32(temperature)
+    inv_out_var = _F1 / np.float32(out_var)
+    inv_var = np.empty(n_hidden, dtype=np.float32)
+    for l in range(n_hidden):
+        inv_var[l] = _F1 / np.float32(variances[l])
+    pot = np.zeros((n_batch, n_units), dtype=np.float32)
+    mean = np.zeros((n_batch, n_h), dtype=np.float32)
+    slope = np.zeros((n_batch, n_h), dtype=np.float32)
+    sig = np.zeros((n_batch, n_units), dtype=np.float32)
+    probs = np.empty((n_batch, n_units - n_h), dtype=np.float32)
     grad = np.empty((n_batch, n_h), dtype=np.float32)
-    n_hidden = len(Ws) - 1
-    _signals(x, Ws, bs, h, offs, uoffs, variances, act, head, action_idx, action_val, temperature, out_var,
-             pot, mean, slope, sig, probs, False)
+    WTs = _transposed(Ws)
+    _affine(x, 0, Ws[0], WTs[0], bs[0], pot, 0)
+    _activate(pot, mean, slope, 0, offs[1], act)
+    _signals(Ws, WTs, bs, h, offs, uoffs, inv_var, act, head, action_idx, action_val, inv_t, inv_out_var,
+             pot, mean, slope, sig, probs)
     for step in range(n_steps):
-        _hidden_gradient(h, Ws, offs, uoffs, variances, mean, sig, grad)
+        # synchronous: each layer's gradient reads only the signals and means of the last _signals call
         for l in range(n_hidden):
-            alpha = steps[l]
+            _hidden_gradient(h, Ws, WTs, offs, uoffs, inv_var, mean, sig, l, grad)
+            alpha = np.float32(steps[l])
+            a, b = offs[l], offs[l + 1]
+            w16 = (b - a) - (b - a) % 16
             for n in range(n_batch):
-                for k in range(offs[l], offs[l + 1]):
-                    h[n, k] += alpha * grad[n, k]
+                hr, gr = h[n, a:b], grad[n, a:b]
+                for k0 in range(0, w16, 16):
+                    _ascend16(hr, gr, alpha, k0)
+                for k in range(w16, b - a):
+                    hr[k] += alpha * gr[k]
         if noise.shape[0] > 0:
             for n in range(n_batch):
                 for k in range(n_h):
                     h[n, k] += noise[step, n, k]
-        _signals(x, Ws, bs, h, offs, uoffs, variances, act, head, action_idx, action_val, temperature,
-                 out_var, pot, mean, slope, sig, probs, True)
-    _hidden_gradient(h, Ws, offs, uoffs, variances, mean, sig, grad)
-    residual = np.zeros(n_batch, dtype=np.float32)
+        _signals(Ws, WTs, bs, h, offs, uoffs, inv_var, act, head, action_idx, action_val, inv_t, inv_out_var,
+                 pot, mean, slope, sig, probs)
+    for l in range(n_hidden):
+        _hidden_gradient(h, Ws, WTs, offs, uoffs, inv_var, mean, sig, l, grad)
+    residual = np.empty(n_batch, dtype=np.float32)
     for n in range(n_batch):
-        acc = 0.0
+        acc = _F0
         for k in range(n_h):
             acc += grad[n, k] * grad[n, k]
         residual[n] = np.sqrt(acc)
     return pot, sig, residual
 
 
-@njit(cache=True)
+@_kernel
 def sample(x, Ws, bs, offs, uoffs, stds, act, head, temperature, out_std, normal, uniform, deterministic):
     """
-    Feed-forward sampling (Algorithm 2, line 10) with externally drawn noise.
+    Feed-forward sampling (Algorithm 2, line 10) with externally drawn noise; float32 throughout.
 
     :param normal: ``(batch, n_hidden_units + n_outputs)`` standard normal draws
     :param uniform: ``(batch,)`` uniform draws for a categorical head
@@ -191,19 +968,25 @@ def sample(x, Ws, bs, offs, uoffs, stds, act, head, temperature, out_std, normal
     n_hidden = len(Ws) - 1
     n_h = offs[len(offs) - 1]
     pot = np.empty((n_batch, n_units), dtype=np.float32)
-    mean = np.zeros((n_batch, n_units), dtype=np.float32)
-    slope = np.zeros((n_batch, n_units), dtype=np.float32)
+    mean = np.zeros((n_batch, n_h), dtype=np.float32)
+    slope = np.zeros((n_batch, n_h), dtype=np.float32)
     h = np.empty((n_batch, n_h), dtype=np.float32)
+    WTs = _transposed(Ws)
     for l in range(n_hidden):
         if l == 0:
-            _potential(x, 0, Ws[0], bs[0], pot, uoffs[0])
+            _affine(x, 0, Ws[0], WTs[0], bs[0], pot, uoffs[0])
         else:
-            _potential(h, offs[l - 1], Ws[l], bs[l], pot, uoffs[l])
+            _affine(h, offs[l - 1], Ws[l], WTs[l], bs[l], pot, uoffs[l])
         _activate(pot, mean, slope, uoffs[l], uoffs[l + 1], act)
+        sd = np.float32(stds[l])
         for n in range(n_batch):
-            for k in range(offs[l], offs[l + 1]):
-                h[n, k] = mean[n, k] if deterministic else mean[n, k] + stds[l] * normal[n, k]
-    _potential(h, offs[n_hidden - 1], Ws[n_hidden], bs[n_hidden], pot, uoffs[n_hidden])
+            if deterministic:
+                for k in range(offs[l], offs[l + 1]):
+                    h[n, k] = mean[n, k]
+            else:
+                for k in range(offs[l], offs[l + 1]):
+                    h[n, k] = mean[n, k] + sd * normal[n, k]
+    _affine(h, offs[n_hidden - 1], Ws[n_hidden], WTs[n_hidden], bs[n_hidden], pot, uoffs[n_hidden])
     start = uoffs[n_hidden]
     n_out = n_units - start
     out_pot = pot[:, start:].copy()
@@ -211,7 +994,7 @@ def sample(x, Ws, bs, offs, uoffs, stds, act, head, temperature, out_std, normal
     action_val = np.empty((n_batch, n_out), dtype=np.float32)
     if head == HEAD_CATEGORICAL:
         probs = np.empty((n_batch, n_out), dtype=np.float32)
-        _head_probs(pot, start, n_units, temperature, probs)
+        _head_probs(pot, start, n_units, _F1 / np.float32(temperature), probs)
         for n in range(n_batch):
             if deterministic:
                 best = 0
@@ -220,7 +1003,7 @@ def sample(x, Ws, bs, offs, uoffs, stds, act, head, temperature, out_std, normal
                         best = k
                 action_idx[n] = best
             else:
-                cum = 0.0
+                cum = _F0
                 chosen = n_out - 1
                 for k in range(n_out):
                     cum += probs[n, k]
@@ -231,16 +1014,17 @@ def sample(x, Ws, bs, offs, uoffs, stds, act, head, temperature, out_std, normal
             for k in range(n_out):
                 action_val[n, k] = probs[n, k]
     else:
+        osd = np.float32(out_std)
         for n in range(n_batch):
             for k in range(n_out):
-                action_val[n, k] = out_pot[n, k] if deterministic else out_pot[n, k] + out_std * normal[n, n_h + k]
+                action_val[n, k] = out_pot[n, k] if deterministic else out_pot[n, k] + osd * normal[n, n_h + k]
     return h, out_pot, action_idx, action_val
 
 
-@njit(cache=True, fastmath=True)
+@_kernel
 def trace_step(x, h, offs, uoffs, sig, coef, decay, delta, Zw, Zb, Gw, Gb):
     """
-    One step of Algorithm 2's trace phase and the update it implies, for every layer.
+    One step of Algorithm 2's trace phase and the update it implies, for every layer (float32).
 
     ``z <- decay * z + H^{l-1} (outer) (coef * signal^l)`` per env, then the ascent direction
     ``mean_env(delta * z)`` is written into ``Gw``/``Gb`` negated (a torch optimizer descends).
@@ -251,6 +1035,11 @@ def trace_step(x, h, offs, uoffs, sig, coef, decay, delta, Zw, Zb, Gw, Gb):
     """
     n_layers = len(Zw)
     n_env = x.shape[0]
+    inv_env = _F1 / np.float32(n_env)
+    width = 1
+    for l in range(n_layers):
+        width = max(width, Zb[l].shape[1])
+    s = np.empty(width, dtype=np.float32)
     for l in range(n_layers):
         zw = Zw[l]
         zb = Zb[l]
@@ -258,23 +1047,35 @@ def trace_step(x, h, offs, uoffs, sig, coef, decay, delta, Zw, Zb, Gw, Gb):
         gb = Gb[l]
         fan_in = zw.shape[1]
         fan_out = zw.shape[2]
-        gw[:, :] = 0.0
-        gb[:] = 0.0
         u0 = uoffs[l]
         for e in range(n_env):
-            d = decay[e]
-            c = coef[e]
-            w = delta[e] / n_env
+            d = np.float32(decay[e])
+            c = np.float32(coef[e])
+            w = -np.float32(delta[e]) * inv_env
             for j in range(fan_out):
-                s = c * sig[e, u0 + j]
-                zb[e, j] = d * zb[e, j] + s
-                gb[j] -= w * zb[e, j]
+                s[j] = c * sig[e, u0 + j]
+            if e == 0:  # the first env writes the gradient, the others add to it
+                for j in range(fan_out):
+                    z = d * zb[e, j] + s[j]
+                    zb[e, j] = z
+                    gb[j] = w * z
+            else:
+                for j in range(fan_out):
+                    z = d * zb[e, j] + s[j]
+                    zb[e, j] = z
+                    gb[j] += w * z
             for i in range(fan_in):
                 xi = x[e, i] if l == 0 else h[e, offs[l - 1] + i]
-                for j in range(fan_out):
-                    z = d * zw[e, i, j] + xi * c * sig[e, u0 + j]
-                    zw[e, i, j] = z
-                    gw[i, j] -= w * z
+                if e == 0:
+                    for j in range(fan_out):
+                        z = d * zw[e, i, j] + xi * s[j]
+                        zw[e, i, j] = z
+                        gw[i, j] = w * z
+                else:
+                    for j in range(fan_out):
+                        z = d * zw[e, i, j] + xi * s[j]
+                        zw[e, i, j] = z
+                        gw[i, j] += w * z
 
 
 class KernelNetwork:

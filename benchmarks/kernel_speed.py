@@ -1,0 +1,199 @@
+"""The compiled kernels alone (no environment, no SB3): time per call and per sample, and the settle's
+arithmetic rate against a same-process single-thread sgemm.
+
+    python -m benchmarks.kernel_speed            # CartPole shapes: obs 4, hidden [64, 32], N = 20
+
+Networks: the CartPole actor (softmax head, 2 actions, T = 2) and critic (one Gaussian unit), both
+hidden [64, 32], softplus, variances (0.03, 0.1), settle steps 0.5 * variance.
+
+FLOPs of a settle, counted from the matrix products only (2 per multiply-add; activations,
+transcendentals, the softmax and the element-wise updates are not counted), per sample::
+
+    2 |W^1|                                   layer 1's potential (its input, the observation, is fixed)
+  + (N + 1) * 2 * sum_{l >= 2} |W^l|          the other potentials, at the start and after each step
+  + (N + 1) * 2 * sum_{l >= 2} |W^l|          the feedback products signal^l (W^l)^T, each step and the residual
+
+The sgemm reference is ``numpy`` float32 ``A @ B`` with A (32 x 64) and B (64 x 32) (and a larger
+(256 x 256)^2 one), under ``threadpoolctl`` limited to one thread (if threadpoolctl is installed;
+otherwise OPENBLAS_NUM_THREADS decides). OPENBLAS_CORETYPE / OPENBLAS_L2_SIZE, where set, pick
+OpenBLAS's kernel and blocking and so move the sgemm figure; they are printed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import time
+
+import numpy as np
+import torch as th
+
+from sb3_mapprop import kernel
+from sb3_mapprop.coagent import CategoricalHead, CoagentNetwork, GaussianHead
+from sb3_mapprop.optim import KernelAdam
+
+N_SETTLE = 20
+
+
+def networks(obs_dim: int = 4, hidden=(64, 32)):
+    th.manual_seed(0)
+    actor = CoagentNetwork(obs_dim, list(hidden), CategoricalHead(2, 2.0), [0.03, 0.1], "softplus")
+    critic = CoagentNetwork(obs_dim, list(hidden), GaussianHead(1, 0.1), [0.03, 0.1], "softplus")
+    for net in (actor, critic):
+        for b in net.biases:
+            b.data.normal_(0, 0.2)
+    return actor, critic
+
+
+def settle_flops(k: kernel.KernelNetwork, n_steps: int) -> int:
+    first = k.Ws[0].size
+    rest = sum(w.size for w in k.Ws[1:])
+    return 2 * first + 2 * (n_steps + 1) * 2 * rest
+
+
+def timeit(fn, min_time: float = 0.3, repeats: int = 5) -> float:
+    """Best-of-``repeats`` seconds per call."""
+    fn()
+    n = 1
+    while True:
+        start = time.perf_counter()
+        for _ in range(n):
+            fn()
+        elapsed = time.perf_counter() - start
+        if elapsed > min_time / repeats:
+            break
+        n *= 2
+    best = elapsed / n
+    for _ in range(repeats - 1):
+        start = time.perf_counter()
+        for _ in range(n):
+            fn()
+        best = min(best, (time.perf_counter() - start) / n)
+    return best
+
+
+def one_thread():
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1)
+
+
+def sgemm_gflops(m: int, k: int, n: int) -> float:
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((m, k), dtype=np.float32)
+    b = rng.standard_normal((k, n), dtype=np.float32)
+    out = np.empty((m, n), dtype=np.float32)
+    with one_thread():
+        t = timeit(lambda: np.matmul(a, b, out=out))
+    return 2 * m * k * n / t / 1e9
+
+
+class Step:
+    """The kernel calls of one online env step at a given batch: sample actor and critic, settle both,
+    the trace step of both, squared norms of the 12 gradients, one Adam step over the 12 parameters."""
+
+    def __init__(self, batch: int, seed: int = 0) -> None:
+        self.actor, self.critic = networks()
+        self.ka, self.kc = kernel.KernelNetwork(self.actor), kernel.KernelNetwork(self.critic)
+        self.rng = np.random.default_rng(seed)
+        self.obs = self.rng.standard_normal((batch, 4)).astype(np.float32)
+        # the algorithm's order: W^1, b^1, W^2, b^2, ... of the actor, then of the critic
+        params = [p for net in (self.actor, self.critic) for w, b in zip(net.weights, net.biases) for p in (w, b)]
+        for p in params:
+            p.grad = th.zeros_like(p)
+        self.opt = KernelAdam([{"params": [p], "lr": 1e-3} for p in params], eps=1e-9)
+        self.grads = tuple(p.grad.numpy() for p in params)
+        self.flat_grads = tuple(g.reshape(-1) for g in self.grads)  # as the algorithm passes them
+        self.traces = {
+            id(k): (tuple(np.zeros((batch, *w.shape), np.float32) for w in k.Ws), tuple(np.zeros((batch, *b.shape), np.float32) for b in k.bs))
+            for k in (self.ka, self.kc)
+        }
+        self.steps = [0.5 * v for v in self.actor.hidden_variances]
+        self.decay = np.full(batch, 0.93, np.float32)
+        self.delta = self.rng.standard_normal(batch).astype(np.float32) * 0.1
+        self.ones = np.ones(batch, np.float32)
+        self.n_actor = 2 * len(self.ka.Ws)
+
+    def sample(self):
+        return self.ka.sample(self.obs, self.rng), self.kc.sample(self.obs, self.rng)
+
+    def settle(self, k, h, out):
+        return k.settle(self.obs, h, out, N_SETTLE, self.steps)
+
+    def trace(self, k, h, sig, coef, offset):
+        zw, zb = self.traces[id(k)]
+        n = len(k.Ws)
+        kernel.trace_step(self.obs, h, k.offs, k.uoffs, sig, coef, self.decay, self.delta, zw, zb,
+                          tuple(self.grads[offset + 2 * l] for l in range(n)),
+                          tuple(self.grads[offset + 2 * l + 1] for l in range(n)))  # fmt: skip
+
+    def full(self):
+        (ha, _, ia, _), (hc, potc, _, vc) = self.sample()
+        _, sig_a, _ = self.settle(self.ka, ha, ia)
+        _, sig_c, _ = self.settle(self.kc, hc, vc)
+        self.trace(self.ka, ha, sig_a, self.ones, 0)
+        self.trace(self.kc, hc, sig_c, self.ones, self.n_actor)
+        kernel.squared_norms(self.flat_grads)
+        self.opt.step()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--batches", type=int, nargs="+", default=[1, 8, 32])
+    parser.add_argument("--min-time", type=float, default=0.3, help="rough seconds per measurement")
+    args = parser.parse_args()
+    th.set_num_threads(1)
+    env = {k: os.environ[k] for k in ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE", "OPENBLAS_NUM_THREADS") if k in os.environ}
+    print(f"numpy {np.__version__}, torch {th.__version__}, env {env or '{}'}; best of 5, us = microseconds")
+    g_small, g_large = sgemm_gflops(32, 64, 32), sgemm_gflops(256, 256, 256)
+    print(f"sgemm, 1 thread: (32x64)@(64x32) {g_small:.1f} GFLOP/s, (256x256)@(256x256) {g_large:.1f} GFLOP/s")
+    print()
+    print("| batch | call | us per call | us per sample | GFLOP/s |")
+    print("|---|---|---|---|---|")
+    for batch in args.batches:
+        s = Step(batch)
+        (ha, _, ia, _), (hc, _, _, vc) = s.sample()
+        rows = []
+        t = timeit(s.sample, args.min_time)
+        rows.append(("sample actor + critic", t, None))
+        for name, k, h, out in (("settle actor", s.ka, ha, ia), ("settle critic", s.kc, hc, vc)):
+            work = h.copy()
+
+            def run(k=k, h=h, out=out, work=work):
+                work[:] = h
+                s.settle(k, work, out)
+
+            t = timeit(run, args.min_time)
+            rows.append((f"{name} N={N_SETTLE}", t, settle_flops(k, N_SETTLE) * batch / t / 1e9))
+        _, sig_a, _ = s.settle(s.ka, ha.copy(), ia)
+        _, sig_c, _ = s.settle(s.kc, hc.copy(), vc)
+        t = timeit(lambda: (s.trace(s.ka, ha, sig_a, s.ones, 0), s.trace(s.kc, hc, sig_c, s.ones, s.n_actor)), args.min_time)
+        rows.append(("trace step actor + critic", t, None))
+        t = timeit(lambda: kernel.squared_norms(s.flat_grads), args.min_time)
+        rows.append(("squared norms (12 arrays)", t, None))
+        saved = [w.copy() for w in (*s.ka.Ws, *s.ka.bs, *s.kc.Ws, *s.kc.bs)]
+        for g in s.grads:
+            g[...] = 0.0  # zero gradients: the moments decay towards denormals
+        t = timeit(s.opt.step, args.min_time)
+        rows.append(("Adam step (12 params, zero grads)", t, None))
+        rng = np.random.default_rng(1)
+        for g in s.grads:
+            g[...] = rng.standard_normal(g.shape) * 1e-3
+        t = timeit(s.opt.step, args.min_time)
+        rows.append(("Adam step (12 params, random grads)", t, None))
+        for w, v in zip((*s.ka.Ws, *s.ka.bs, *s.kc.Ws, *s.kc.bs), saved):
+            w[...] = v  # undo the random walk of the timed Adam steps (in place: the views stay)
+        t = timeit(s.full, args.min_time)
+        rows.append(("whole kernel step (all of the above once)", t, None))
+        for label, t, gf in rows:
+            per = "" if "Adam" in label or "norms" in label else f"{t / batch * 1e6:.1f}"
+            print(f"| {batch} | {label} | {t * 1e6:.1f} | {per} | {'' if gf is None else f'{gf:.1f}'} |", flush=True)
+    print()
+    print(f"settle FLOPs per sample (CartPole actor, N={N_SETTLE}): {settle_flops(kernel.KernelNetwork(networks()[0]), N_SETTLE)}")
+
+
+if __name__ == "__main__":
+    main()
