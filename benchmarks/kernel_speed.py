@@ -31,7 +31,7 @@ import torch as th
 
 from sb3_mapprop import kernel
 from sb3_mapprop.coagent import CategoricalHead, CoagentNetwork, GaussianHead
-from sb3_mapprop.optim import KernelAdam
+from sb3_mapprop.optim import KernelAdam, adam_step
 
 N_SETTLE = 20
 
@@ -130,14 +130,27 @@ class Step:
                           tuple(self.grads[offset + 2 * l] for l in range(n)),
                           tuple(self.grads[offset + 2 * l + 1] for l in range(n)))  # fmt: skip
 
-    def full(self):
+    def adam(self):
+        """The compiled Adam step on KernelAdam's views (what KernelAdam.step calls after its Python checks)."""
+        if self.opt._views is None:
+            self.opt.step()  # builds the views (and takes one step)
+        params, grads, exp_avgs, exp_avg_sqs, steps, masters, _, _ = self.opt._views
+        g = self.opt.param_groups[0]
+        lrs = self._lrs if hasattr(self, "_lrs") else np.array([g["lr"] for g in self.opt.param_groups for _ in g["params"]])
+        self._lrs = lrs
+        adam_step(params, grads, exp_avgs, exp_avg_sqs, steps, lrs, g["betas"][0], g["betas"][1], g["eps"], masters)
+
+    def full(self, wrapper: bool = False):
         (ha, _, ia, _), (hc, potc, _, vc) = self.sample()
         _, sig_a, _ = self.settle(self.ka, ha, ia)
         _, sig_c, _ = self.settle(self.kc, hc, vc)
         self.trace(self.ka, ha, sig_a, self.ones, 0)
         self.trace(self.kc, hc, sig_c, self.ones, self.n_actor)
         kernel.squared_norms(self.flat_grads)
-        self.opt.step()
+        if wrapper:
+            self.opt.step()
+        else:
+            self.adam()
 
 
 def main() -> None:
@@ -177,17 +190,23 @@ def main() -> None:
         saved = [w.copy() for w in (*s.ka.Ws, *s.ka.bs, *s.kc.Ws, *s.kc.bs)]
         for g in s.grads:
             g[...] = 0.0  # zero gradients: the moments decay towards denormals
-        t = timeit(s.opt.step, args.min_time)
-        rows.append(("Adam step (12 params, zero grads)", t, None))
+        for _ in range(3000):  # let the moments decay towards denormals first
+            s.adam()
+        t = timeit(s.adam, args.min_time)
+        rows.append(("Adam step kernel (12 params, zero grads)", t, None))
         rng = np.random.default_rng(1)
         for g in s.grads:
             g[...] = rng.standard_normal(g.shape) * 1e-3
+        t = timeit(s.adam, args.min_time)
+        rows.append(("Adam step kernel (12 params, random grads)", t, None))
         t = timeit(s.opt.step, args.min_time)
-        rows.append(("Adam step (12 params, random grads)", t, None))
+        rows.append(("KernelAdam.step (the kernel + its Python checks)", t, None))
         for w, v in zip((*s.ka.Ws, *s.ka.bs, *s.kc.Ws, *s.kc.bs), saved):
             w[...] = v  # undo the random walk of the timed Adam steps (in place: the views stay)
         t = timeit(s.full, args.min_time)
-        rows.append(("whole kernel step (all of the above once)", t, None))
+        rows.append(("whole kernel step (sample, settle, trace, norms, Adam kernel)", t, None))
+        t = timeit(lambda: s.full(wrapper=True), args.min_time)
+        rows.append(("the same with KernelAdam.step", t, None))
         for label, t, gf in rows:
             per = "" if "Adam" in label or "norms" in label else f"{t / batch * 1e6:.1f}"
             print(f"| {batch} | {label} | {t * 1e6:.1f} | {per} | {'' if gf is None else f'{gf:.1f}'} |", flush=True)

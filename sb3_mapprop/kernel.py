@@ -1159,14 +1159,32 @@ class KernelNetwork:
                       self.temperature, self.out_var, n_steps, noise)
 
 
+@njit(cache=True, fastmath={"reassoc", "contract"}, error_model="numpy")
+def _sum_squares_f32(flat):
+    acc = np.float32(0.0)
+    for i in range(flat.size):
+        acc += flat[i] * flat[i]
+    return acc
+
+
+@njit(cache=True)
+def _sum_squares_f64(flat):
+    acc = 0.0
+    for i in range(flat.size):
+        acc += np.float64(flat[i]) * np.float64(flat[i])
+    return acc
+
+
 @njit(cache=True)
 def squared_norms(arrays):
-    """Sum of squares of each array (non-finite when any entry is)."""
+    """Sum of squares of each array (non-finite when any entry is).
+
+    Summed in float32 (reassociated, so the loop vectorises; NaN and inf still propagate); a sum that
+    is not finite is redone in float64, so a float32 overflow of finite entries (|x| > 1.8e19) is not
+    mistaken for a non-finite gradient."""
     out = np.empty(len(arrays), dtype=np.float64)
     for a in range(len(arrays)):
         flat = arrays[a].ravel()
-        acc = 0.0
-        for i in range(flat.size):
-            acc += flat[i] * flat[i]
-        out[a] = acc
+        acc = _sum_squares_f32(flat)
+        out[a] = acc if np.isfinite(acc) else _sum_squares_f64(flat)
     return out

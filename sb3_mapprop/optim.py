@@ -11,6 +11,58 @@ import torch as th
 from numba import njit
 
 
+# moments below this are flushed to zero: with zero gradients exp_avg decays by beta1 per step into
+# denormals within a few hundred steps (and exp_avg_sq more slowly), where every multiply takes a
+# microcode assist (6x slower steps measured); what they would add to a step is below lr * 1e-21
+_TINY = np.float32(1e-30)
+_TINY_GRAD = np.float32(1e-15)  # below this g * g (< 1e-30) would itself be denormal-bound: taken as 0
+
+
+@njit(cache=True, fastmath={"nsz", "contract"}, error_model="numpy")
+def _adam_f32(p, g, m, v, beta1, beta2, step_size, bias2_sqrt, eps):
+    """torch's float32 update, in place: every operand float32 as in torch's CPU kernels."""
+    one_m_b1 = np.float32(1.0 - beta1)
+    b2 = np.float32(beta2)
+    one_m_b2 = np.float32(1.0 - beta2)
+    neg_step = np.float32(-step_size)
+    b2s = np.float32(bias2_sqrt)
+    e = np.float32(eps)
+    zero = np.float32(0.0)
+    for i in range(p.size):
+        gi = g[i]
+        mi = m[i] + (gi - m[i]) * one_m_b1  # lerp_(grad, 1 - beta1)
+        g2 = gi * gi if abs(gi) > _TINY_GRAD else zero
+        vi = v[i] * b2 + one_m_b2 * g2  # mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+        mi = mi if abs(mi) > _TINY else zero
+        vi = vi if vi > _TINY else zero
+        m[i] = mi
+        v[i] = vi
+        p[i] += neg_step * mi / (np.sqrt(vi) / b2s + e)  # addcdiv_(exp_avg, denom, value=-step_size)
+
+
+@njit(cache=True, fastmath={"nsz", "contract"}, error_model="numpy")
+def _adam_master(p, w, g, m, v, beta1, beta2, step_size, bias2_sqrt, eps):
+    """The float64 master-weight update (KernelAdam._master_step_torch's math): moments in float32 as
+    torch keeps them, the step taken in float64 on ``w`` and rounded into ``p``."""
+    one_m_b1 = np.float32(1.0 - beta1)
+    b2 = np.float32(beta2)
+    one_m_b2 = np.float32(1.0 - beta2)
+    zero = np.float32(0.0)
+    for i in range(p.size):
+        if np.float32(w[i]) != p[i]:  # changed from outside (a loaded state dict): take it over
+            w[i] = p[i]
+        gi = g[i]
+        mi = m[i] + (gi - m[i]) * one_m_b1
+        g2 = gi * gi if abs(gi) > _TINY_GRAD else zero
+        vi = v[i] * b2 + one_m_b2 * g2
+        mi = mi if abs(mi) > _TINY else zero
+        vi = vi if vi > _TINY else zero
+        m[i] = mi
+        v[i] = vi
+        w[i] -= step_size * np.float64(mi) / (np.sqrt(np.float64(vi)) / bias2_sqrt + eps)
+        p[i] = w[i]
+
+
 @njit(cache=True)
 def adam_step(params, grads, exp_avgs, exp_avg_sqs, steps, lrs, beta1, beta2, eps, masters):
     """torch.optim.Adam's update (no weight decay, amsgrad or maximize) over many arrays in one call;
@@ -21,25 +73,23 @@ def adam_step(params, grads, exp_avgs, exp_avg_sqs, steps, lrs, beta1, beta2, ep
     float32 ulp, so in place most of those steps would round to nothing), or ``params`` themselves
     for torch's in-place float32 update. A master whose parameter was changed from outside (a
     loaded state dict) takes the parameter's value first.
+
+    The in-place update is float32 throughout like torch's (the bias corrections and the step size are
+    Python floats there too, computed here in float64 from the float32 step count); moments below
+    1e-30 are flushed to zero so that zero gradients do not run into denormal arithmetic.
     """
     for a in range(len(params)):
         steps[a][0] += 1.0
-        step = steps[a][0]
+        step = np.float64(steps[a][0])
         bias1 = 1.0 - beta1**step
         bias2_sqrt = np.sqrt(1.0 - beta2**step)
         p = params[a].ravel()
         w = masters[a].ravel()
-        g = grads[a].ravel()
-        m = exp_avgs[a].ravel()
-        v = exp_avg_sqs[a].ravel()
         step_size = lrs[a] / bias1
-        for i in range(p.size):
-            if np.float32(w[i]) != p[i]:
-                w[i] = p[i]
-            m[i] += (g[i] - m[i]) * (1.0 - beta1)
-            v[i] = v[i] * beta2 + (1.0 - beta2) * g[i] * g[i]
-            w[i] -= step_size * m[i] / (np.sqrt(v[i]) / bias2_sqrt + eps)
-            p[i] = w[i]
+        if masters[a].itemsize == 8:
+            _adam_master(p, w, grads[a].ravel(), exp_avgs[a].ravel(), exp_avg_sqs[a].ravel(), beta1, beta2, step_size, bias2_sqrt, eps)
+        else:
+            _adam_f32(p, grads[a].ravel(), exp_avgs[a].ravel(), exp_avg_sqs[a].ravel(), beta1, beta2, step_size, bias2_sqrt, eps)
 
 
 class KernelAdam(th.optim.Adam):
