@@ -31,7 +31,6 @@ import torch as th
 
 from sb3_mapprop import kernel
 from sb3_mapprop.coagent import CategoricalHead, CoagentNetwork, GaussianHead
-from sb3_mapprop.optim import KernelAdam, adam_step
 
 N_SETTLE = 20
 
@@ -95,16 +94,20 @@ class Step:
     """The kernel calls of one online env step at a given batch: sample actor and critic, settle both,
     the trace step of both, squared norms of the 12 gradients, one Adam step over the 12 parameters."""
 
-    def __init__(self, batch: int, seed: int = 0) -> None:
+    def __init__(self, batch: int, seed: int = 0, kmod=kernel, omod=None) -> None:
+        import sb3_mapprop.optim as optim
+
+        omod = omod or optim
+        self.K, self.O = kmod, omod
         self.actor, self.critic = networks()
-        self.ka, self.kc = kernel.KernelNetwork(self.actor), kernel.KernelNetwork(self.critic)
+        self.ka, self.kc = kmod.KernelNetwork(self.actor), kmod.KernelNetwork(self.critic)
         self.rng = np.random.default_rng(seed)
         self.obs = self.rng.standard_normal((batch, 4)).astype(np.float32)
         # the algorithm's order: W^1, b^1, W^2, b^2, ... of the actor, then of the critic
         params = [p for net in (self.actor, self.critic) for w, b in zip(net.weights, net.biases) for p in (w, b)]
         for p in params:
             p.grad = th.zeros_like(p)
-        self.opt = KernelAdam([{"params": [p], "lr": 1e-3} for p in params], eps=1e-9)
+        self.opt = omod.KernelAdam([{"params": [p], "lr": 1e-3} for p in params], eps=1e-9)
         self.grads = tuple(p.grad.numpy() for p in params)
         self.flat_grads = tuple(g.reshape(-1) for g in self.grads)  # as the algorithm passes them
         self.traces = {
@@ -126,7 +129,7 @@ class Step:
     def trace(self, k, h, sig, coef, offset):
         zw, zb = self.traces[id(k)]
         n = len(k.Ws)
-        kernel.trace_step(self.obs, h, k.offs, k.uoffs, sig, coef, self.decay, self.delta, zw, zb,
+        self.K.trace_step(self.obs, h, k.offs, k.uoffs, sig, coef, self.decay, self.delta, zw, zb,
                           tuple(self.grads[offset + 2 * l] for l in range(n)),
                           tuple(self.grads[offset + 2 * l + 1] for l in range(n)))  # fmt: skip
 
@@ -138,7 +141,7 @@ class Step:
         g = self.opt.param_groups[0]
         lrs = self._lrs if hasattr(self, "_lrs") else np.array([g["lr"] for g in self.opt.param_groups for _ in g["params"]])
         self._lrs = lrs
-        adam_step(params, grads, exp_avgs, exp_avg_sqs, steps, lrs, g["betas"][0], g["betas"][1], g["eps"], masters)
+        self.O.adam_step(params, grads, exp_avgs, exp_avg_sqs, steps, lrs, g["betas"][0], g["betas"][1], g["eps"], masters)
 
     def full(self, wrapper: bool = False):
         (ha, _, ia, _), (hc, potc, _, vc) = self.sample()
@@ -146,70 +149,103 @@ class Step:
         _, sig_c, _ = self.settle(self.kc, hc, vc)
         self.trace(self.ka, ha, sig_a, self.ones, 0)
         self.trace(self.kc, hc, sig_c, self.ones, self.n_actor)
-        kernel.squared_norms(self.flat_grads)
+        self.K.squared_norms(self.flat_grads)
         if wrapper:
             self.opt.step()
         else:
             self.adam()
 
 
+def load_baseline(root: str):
+    """``sb3_mapprop/kernel.py`` and ``optim.py`` of another checkout, imported under other names."""
+    import importlib.util
+
+    mods = []
+    for name in ("kernel", "optim"):
+        spec = importlib.util.spec_from_file_location(f"baseline_{name}", os.path.join(root, "sb3_mapprop", f"{name}.py"))
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)  # type: ignore[union-attr]
+        mods.append(mod)
+    return mods[0], mods[1]
+
+
+def measure(batch: int, kmod, omod, min_time: float) -> list[tuple[str, float, float | None]]:
+    """Every row of the table for one kernel implementation: (label, seconds per call, GFLOP/s or None)."""
+    s = Step(batch, kmod=kmod, omod=omod)
+    (ha, _, ia, _), (hc, _, _, vc) = s.sample()
+    rows = []
+    t = timeit(s.sample, min_time)
+    rows.append(("sample actor + critic", t, None))
+    for name, k, h, out in (("settle actor", s.ka, ha, ia), ("settle critic", s.kc, hc, vc)):
+        work = h.copy()
+
+        def run(k=k, h=h, out=out, work=work):
+            work[:] = h
+            s.settle(k, work, out)
+
+        t = timeit(run, min_time)
+        rows.append((f"{name} N={N_SETTLE}", t, settle_flops(k, N_SETTLE) * batch / t / 1e9))
+    _, sig_a, _ = s.settle(s.ka, ha.copy(), ia)
+    _, sig_c, _ = s.settle(s.kc, hc.copy(), vc)
+    t = timeit(lambda: (s.trace(s.ka, ha, sig_a, s.ones, 0), s.trace(s.kc, hc, sig_c, s.ones, s.n_actor)), min_time)
+    rows.append(("trace step actor + critic", t, None))
+    t = timeit(lambda: kmod.squared_norms(s.flat_grads), min_time)
+    rows.append(("squared norms (12 arrays)", t, None))
+    saved = [w.copy() for w in (*s.ka.Ws, *s.ka.bs, *s.kc.Ws, *s.kc.bs)]
+    for g in s.grads:
+        g[...] = 0.0  # zero gradients: the moments decay towards denormals
+    for _ in range(3000):  # let the moments decay towards denormals first
+        s.adam()
+    t = timeit(s.adam, min_time)
+    rows.append(("Adam step kernel (12 params, zero grads)", t, None))
+    rng = np.random.default_rng(1)
+    for g in s.grads:
+        g[...] = rng.standard_normal(g.shape) * 1e-3
+    t = timeit(s.adam, min_time)
+    rows.append(("Adam step kernel (12 params, random grads)", t, None))
+    t = timeit(s.opt.step, min_time)
+    rows.append(("KernelAdam.step (the kernel + its Python checks)", t, None))
+    for w, v in zip((*s.ka.Ws, *s.ka.bs, *s.kc.Ws, *s.kc.bs), saved):
+        w[...] = v  # undo the random walk of the timed Adam steps (in place: the views stay)
+    t = timeit(s.full, min_time)
+    rows.append(("whole kernel step (sample, settle, trace, norms, Adam kernel)", t, None))
+    t = timeit(lambda: s.full(wrapper=True), min_time)
+    rows.append(("the same with KernelAdam.step", t, None))
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 8, 32])
     parser.add_argument("--min-time", type=float, default=0.3, help="rough seconds per measurement")
+    parser.add_argument("--baseline", help="another checkout's root (e.g. a `git worktree` of an older commit): time its kernels too, in this process")
     args = parser.parse_args()
     th.set_num_threads(1)
     env = {k: os.environ[k] for k in ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE", "OPENBLAS_NUM_THREADS") if k in os.environ}
     print(f"numpy {np.__version__}, torch {th.__version__}, env {env or '{}'}; best of 5, us = microseconds")
     g_small, g_large = sgemm_gflops(32, 64, 32), sgemm_gflops(256, 256, 256)
     print(f"sgemm, 1 thread: (32x64)@(64x32) {g_small:.1f} GFLOP/s, (256x256)@(256x256) {g_large:.1f} GFLOP/s")
+    steppers = {"new": (kernel, None)}
+    if args.baseline:
+        steppers = {"baseline": load_baseline(args.baseline), "new": (kernel, None)}
+        print(f"baseline: sb3_mapprop/kernel.py and optim.py of {args.baseline}, timed in this process (batch by batch, baseline first)")
     print()
-    print("| batch | call | us per call | us per sample | GFLOP/s |")
-    print("|---|---|---|---|---|")
+    if args.baseline:
+        print("| batch | call | baseline us per call | new us per call | new us per sample | new GFLOP/s | speed-up |")
+        print("|---|---|---|---|---|---|---|")
+    else:
+        print("| batch | call | us per call | us per sample | GFLOP/s |")
+        print("|---|---|---|---|---|")
     for batch in args.batches:
-        s = Step(batch)
-        (ha, _, ia, _), (hc, _, _, vc) = s.sample()
-        rows = []
-        t = timeit(s.sample, args.min_time)
-        rows.append(("sample actor + critic", t, None))
-        for name, k, h, out in (("settle actor", s.ka, ha, ia), ("settle critic", s.kc, hc, vc)):
-            work = h.copy()
-
-            def run(k=k, h=h, out=out, work=work):
-                work[:] = h
-                s.settle(k, work, out)
-
-            t = timeit(run, args.min_time)
-            rows.append((f"{name} N={N_SETTLE}", t, settle_flops(k, N_SETTLE) * batch / t / 1e9))
-        _, sig_a, _ = s.settle(s.ka, ha.copy(), ia)
-        _, sig_c, _ = s.settle(s.kc, hc.copy(), vc)
-        t = timeit(lambda: (s.trace(s.ka, ha, sig_a, s.ones, 0), s.trace(s.kc, hc, sig_c, s.ones, s.n_actor)), args.min_time)
-        rows.append(("trace step actor + critic", t, None))
-        t = timeit(lambda: kernel.squared_norms(s.flat_grads), args.min_time)
-        rows.append(("squared norms (12 arrays)", t, None))
-        saved = [w.copy() for w in (*s.ka.Ws, *s.ka.bs, *s.kc.Ws, *s.kc.bs)]
-        for g in s.grads:
-            g[...] = 0.0  # zero gradients: the moments decay towards denormals
-        for _ in range(3000):  # let the moments decay towards denormals first
-            s.adam()
-        t = timeit(s.adam, args.min_time)
-        rows.append(("Adam step kernel (12 params, zero grads)", t, None))
-        rng = np.random.default_rng(1)
-        for g in s.grads:
-            g[...] = rng.standard_normal(g.shape) * 1e-3
-        t = timeit(s.adam, args.min_time)
-        rows.append(("Adam step kernel (12 params, random grads)", t, None))
-        t = timeit(s.opt.step, args.min_time)
-        rows.append(("KernelAdam.step (the kernel + its Python checks)", t, None))
-        for w, v in zip((*s.ka.Ws, *s.ka.bs, *s.kc.Ws, *s.kc.bs), saved):
-            w[...] = v  # undo the random walk of the timed Adam steps (in place: the views stay)
-        t = timeit(s.full, args.min_time)
-        rows.append(("whole kernel step (sample, settle, trace, norms, Adam kernel)", t, None))
-        t = timeit(lambda: s.full(wrapper=True), args.min_time)
-        rows.append(("the same with KernelAdam.step", t, None))
-        for label, t, gf in rows:
+        results = {name: measure(batch, kmod, omod, args.min_time) for name, (kmod, omod) in steppers.items()}
+        for i, (label, t, gf) in enumerate(results["new"]):
             per = "" if "Adam" in label or "norms" in label else f"{t / batch * 1e6:.1f}"
-            print(f"| {batch} | {label} | {t * 1e6:.1f} | {per} | {'' if gf is None else f'{gf:.1f}'} |", flush=True)
+            gfs = "" if gf is None else f"{gf:.1f}"
+            if args.baseline:
+                tb = results["baseline"][i][1]
+                print(f"| {batch} | {label} | {tb * 1e6:.1f} | {t * 1e6:.1f} | {per} | {gfs} | {tb / t:.1f}x |", flush=True)
+            else:
+                print(f"| {batch} | {label} | {t * 1e6:.1f} | {per} | {gfs} |", flush=True)
     print()
     print(f"settle FLOPs per sample (CartPole actor, N={N_SETTLE}): {settle_flops(kernel.KernelNetwork(networks()[0]), N_SETTLE)}")
 
