@@ -1106,6 +1106,13 @@ class KernelNetwork:
             self.head, self.temperature, self.out_var = HEAD_GAUSSIAN, 1.0, float(net.head.variance)
         self._first = net.weights[0]  # ParameterList indexing is slow; this is checked every step
         self._ptr = self._first.data_ptr()
+        # per-call constants, made once (each numpy call is about a microsecond at batch 1)
+        self._out_std = float(np.sqrt(self.out_var))
+        self._no_noise = np.zeros((0, 1, 1), dtype=np.float32)
+        self._dummy_val = np.zeros((1, 1), dtype=np.float32)
+        self._dummy_idx: dict[int, np.ndarray] = {}
+        self._steps_key: tuple | None = None
+        self._steps = np.zeros(0, dtype=np.float32)
 
     @staticmethod
     def supports(net) -> bool:
@@ -1137,7 +1144,7 @@ class KernelNetwork:
         normal = rng.standard_normal((n, int(self.uoffs[-1])), dtype=np.float32)
         uniform = rng.random(n, dtype=np.float32)
         return sample(obs, self.Ws, self.bs, self.offs, self.uoffs, self.stds, self.act, self.head,
-                      self.temperature, np.sqrt(self.out_var), normal, uniform, deterministic)
+                      self.temperature, self._out_std, normal, uniform, deterministic)
 
     def settle(self, obs, h, output, n_steps: int, step_sizes, noise_std: float = 0.0, rng=None):
         """
@@ -1147,16 +1154,21 @@ class KernelNetwork:
         """
         n = obs.shape[0]
         if self.head == HEAD_CATEGORICAL:
-            idx, val = np.asarray(output, dtype=np.int64).reshape(n), np.zeros((n, 1), dtype=np.float32)
+            idx, val = np.asarray(output, dtype=np.int64).reshape(n), self._dummy_val  # val unread
         else:
-            idx, val = np.zeros(n, dtype=np.int64), np.asarray(output, dtype=np.float32).reshape(n, -1)
+            idx = self._dummy_idx.get(n)
+            if idx is None:
+                idx = self._dummy_idx[n] = np.zeros(n, dtype=np.int64)  # unread
+            val = np.asarray(output, dtype=np.float32).reshape(n, -1)
         if noise_std > 0:
             noise = (noise_std * rng.standard_normal((n_steps, n, int(self.offs[-1])))).astype(np.float32)
         else:
-            noise = np.zeros((0, 1, 1), dtype=np.float32)
-        return settle(obs, self.Ws, self.bs, h, self.offs, self.uoffs, self.variances,
-                      np.asarray(step_sizes, dtype=np.float32), self.act, self.head, idx, val,
-                      self.temperature, self.out_var, n_steps, noise)
+            noise = self._no_noise
+        key = tuple(step_sizes)
+        if key != self._steps_key:
+            self._steps_key, self._steps = key, np.asarray(step_sizes, dtype=np.float32)
+        return settle(obs, self.Ws, self.bs, h, self.offs, self.uoffs, self.variances, self._steps, self.act,
+                      self.head, idx, val, self.temperature, self.out_var, n_steps, noise)
 
 
 @njit(cache=True, fastmath={"reassoc", "contract"}, error_model="numpy")
