@@ -104,14 +104,17 @@ class Step:
         self.rng = np.random.default_rng(seed)
         self.obs = self.rng.standard_normal((batch, 4)).astype(np.float32)
         # the algorithm's order: W^1, b^1, W^2, b^2, ... of the actor, then of the critic
-        params = [p for net in (self.actor, self.critic) for w, b in zip(net.weights, net.biases) for p in (w, b)]
+        params = [p for net in (self.actor, self.critic) for w, b in zip(net.weights, net.biases, strict=True) for p in (w, b)]
         for p in params:
             p.grad = th.zeros_like(p)
         self.opt = omod.KernelAdam([{"params": [p], "lr": 1e-3} for p in params], eps=1e-9)
         self.grads = tuple(p.grad.numpy() for p in params)
         self.flat_grads = tuple(g.reshape(-1) for g in self.grads)  # as the algorithm passes them
         self.traces = {
-            id(k): (tuple(np.zeros((batch, *w.shape), np.float32) for w in k.Ws), tuple(np.zeros((batch, *b.shape), np.float32) for b in k.bs))
+            id(k): (
+                tuple(np.zeros((batch, *w.shape), np.float32) for w in k.Ws),
+                tuple(np.zeros((batch, *b.shape), np.float32) for b in k.bs),
+            )
             for k in (self.ka, self.kc)
         }
         self.steps = [0.5 * v for v in self.actor.hidden_variances]
@@ -130,8 +133,8 @@ class Step:
         zw, zb = self.traces[id(k)]
         n = len(k.Ws)
         self.K.trace_step(self.obs, h, k.offs, k.uoffs, sig, coef, self.decay, self.delta, zw, zb,
-                          tuple(self.grads[offset + 2 * l] for l in range(n)),
-                          tuple(self.grads[offset + 2 * l + 1] for l in range(n)))  # fmt: skip
+                          tuple(self.grads[offset + 2 * layer] for layer in range(n)),
+                          tuple(self.grads[offset + 2 * layer + 1] for layer in range(n)))  # fmt: skip
 
     def adam(self):
         """The compiled Adam step on KernelAdam's views (what KernelAdam.step calls after its Python checks)."""
@@ -144,7 +147,7 @@ class Step:
         self.O.adam_step(params, grads, exp_avgs, exp_avg_sqs, steps, lrs, g["betas"][0], g["betas"][1], g["eps"], masters)
 
     def full(self, wrapper: bool = False):
-        (ha, _, ia, _), (hc, potc, _, vc) = self.sample()
+        (ha, _, ia, _), (hc, _potc, _, vc) = self.sample()
         _, sig_a, _ = self.settle(self.ka, ha, ia)
         _, sig_c, _ = self.settle(self.kc, hc, vc)
         self.trace(self.ka, ha, sig_a, self.ones, 0)
@@ -205,7 +208,7 @@ def measure(batch: int, kmod, omod, min_time: float) -> list[tuple[str, float, f
     rows.append(("Adam step kernel (12 params, random grads)", t, None))
     t = timeit(s.opt.step, min_time)
     rows.append(("KernelAdam.step (the kernel + its Python checks)", t, None))
-    for w, v in zip((*s.ka.Ws, *s.ka.bs, *s.kc.Ws, *s.kc.bs), saved):
+    for w, v in zip((*s.ka.Ws, *s.ka.bs, *s.kc.Ws, *s.kc.bs), saved, strict=True):
         w[...] = v  # undo the random walk of the timed Adam steps (in place: the views stay)
     t = timeit(s.full, min_time)
     rows.append(("whole kernel step (sample, settle, trace, norms, Adam kernel)", t, None))
@@ -218,7 +221,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 8, 32])
     parser.add_argument("--min-time", type=float, default=0.3, help="rough seconds per measurement")
-    parser.add_argument("--baseline", help="another checkout's root (e.g. a `git worktree` of an older commit): time its kernels too, in this process")
+    parser.add_argument(
+        "--baseline",
+        help="another checkout's root (e.g. a `git worktree` of an older commit): time its kernels too, in this process",
+    )
     args = parser.parse_args()
     th.set_num_threads(1)
     env = {k: os.environ[k] for k in ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE", "OPENBLAS_NUM_THREADS") if k in os.environ}
@@ -228,7 +234,10 @@ def main() -> None:
     steppers = {"new": (kernel, None)}
     if args.baseline:
         steppers = {"baseline": load_baseline(args.baseline), "new": (kernel, None)}
-        print(f"baseline: sb3_mapprop/kernel.py and optim.py of {args.baseline}, timed in this process (batch by batch, baseline first)")
+        print(
+            f"baseline: sb3_mapprop/kernel.py and optim.py of {args.baseline}, "
+            "timed in this process (batch by batch, baseline first)"
+        )
     print()
     if args.baseline:
         print("| batch | call | baseline us per call | new us per call | new us per sample | new GFLOP/s | speed-up |")
@@ -247,7 +256,10 @@ def main() -> None:
             else:
                 print(f"| {batch} | {label} | {t * 1e6:.1f} | {per} | {gfs} |", flush=True)
     print()
-    print(f"settle FLOPs per sample (CartPole actor, N={N_SETTLE}): {settle_flops(kernel.KernelNetwork(networks()[0]), N_SETTLE)}")
+    print(
+        f"settle FLOPs per sample (CartPole actor, N={N_SETTLE}): "
+        f"{settle_flops(kernel.KernelNetwork(networks()[0]), N_SETTLE)}"
+    )
 
 
 if __name__ == "__main__":

@@ -44,7 +44,12 @@ MUTANTS = [
         "np.sqrt(self.out_var), normal, uniform",
         "self.out_var, normal, uniform",
     ),
-    Mutant("kernel trace step drops the mean over envs", "sb3_mapprop/kernel.py", "w = delta[e] / n_env", "w = delta[e]"),
+    Mutant(
+        "kernel trace step drops the mean over envs",
+        "sb3_mapprop/kernel.py",
+        "inv_env = _F1 / np.float32(n_env)",
+        "inv_env = _F1",
+    ),
     Mutant(
         "traces reset at every rollout, not only at episode starts",
         "sb3_mapprop/mapprop.py",
@@ -153,6 +158,10 @@ def scratch_copy(dest: Path) -> None:
         if src.is_file():
             (dest / name).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(src, dest / name)
+    # numba's compiled kernels (valid for the copies: copy2 keeps the time stamps they are keyed on)
+    cache = ROOT / "sb3_mapprop" / "__pycache__"
+    if cache.is_dir():
+        shutil.copytree(cache, dest / "sb3_mapprop" / "__pycache__", dirs_exist_ok=True)
 
 
 def run_tests(workdir: Path, tests: list[str], timeout: float) -> tuple[bool, float]:
@@ -188,8 +197,7 @@ def main() -> None:
                 print(f"{number:2d} STALE   {mutant.description} ({mutant.path}: text not found)", flush=True)
                 continue
             target.write_text(original.replace(mutant.old, mutant.new, 1))
-            for cache in work.rglob("__pycache__"):
-                shutil.rmtree(cache, ignore_errors=True)  # numba's and Python's caches of the unmutated code
+            # Python's and numba's caches are keyed on the source file's time stamp: a mutated file recompiles
             failed, seconds = run_tests(work, args.tests, args.timeout)
             target.write_text(original)
             caught += failed

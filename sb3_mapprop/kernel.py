@@ -127,7 +127,24 @@ def _relu(p):
 def _softplus16(p_row, m_row, s_row, k0):
     """``_softplus_at`` on 16 consecutive columns: all loads, then the arithmetic, then all stores (the
     views may alias for all LLVM knows, so only this order lets the SLP vectoriser combine them)."""
-    p0, p1, p2, p3, p4, p5, p6, p7, p8, p9, p10, p11, p12, p13, p14, p15 = p_row[k0 + 0], p_row[k0 + 1], p_row[k0 + 2], p_row[k0 + 3], p_row[k0 + 4], p_row[k0 + 5], p_row[k0 + 6], p_row[k0 + 7], p_row[k0 + 8], p_row[k0 + 9], p_row[k0 + 10], p_row[k0 + 11], p_row[k0 + 12], p_row[k0 + 13], p_row[k0 + 14], p_row[k0 + 15]
+    p0, p1, p2, p3, p4, p5, p6, p7, p8, p9, p10, p11, p12, p13, p14, p15 = (
+        p_row[k0 + 0],
+        p_row[k0 + 1],
+        p_row[k0 + 2],
+        p_row[k0 + 3],
+        p_row[k0 + 4],
+        p_row[k0 + 5],
+        p_row[k0 + 6],
+        p_row[k0 + 7],
+        p_row[k0 + 8],
+        p_row[k0 + 9],
+        p_row[k0 + 10],
+        p_row[k0 + 11],
+        p_row[k0 + 12],
+        p_row[k0 + 13],
+        p_row[k0 + 14],
+        p_row[k0 + 15],
+    )
     m0, s0 = _softplus(p0)
     m1, s1 = _softplus(p1)
     m2, s2 = _softplus(p2)
@@ -181,7 +198,24 @@ def _softplus16(p_row, m_row, s_row, k0):
 @_kernel(inline="always")
 def _relu16(p_row, m_row, s_row, k0):
     """``_relu_at`` on 16 consecutive columns (see ``_softplus16``)."""
-    p0, p1, p2, p3, p4, p5, p6, p7, p8, p9, p10, p11, p12, p13, p14, p15 = p_row[k0 + 0], p_row[k0 + 1], p_row[k0 + 2], p_row[k0 + 3], p_row[k0 + 4], p_row[k0 + 5], p_row[k0 + 6], p_row[k0 + 7], p_row[k0 + 8], p_row[k0 + 9], p_row[k0 + 10], p_row[k0 + 11], p_row[k0 + 12], p_row[k0 + 13], p_row[k0 + 14], p_row[k0 + 15]
+    p0, p1, p2, p3, p4, p5, p6, p7, p8, p9, p10, p11, p12, p13, p14, p15 = (
+        p_row[k0 + 0],
+        p_row[k0 + 1],
+        p_row[k0 + 2],
+        p_row[k0 + 3],
+        p_row[k0 + 4],
+        p_row[k0 + 5],
+        p_row[k0 + 6],
+        p_row[k0 + 7],
+        p_row[k0 + 8],
+        p_row[k0 + 9],
+        p_row[k0 + 10],
+        p_row[k0 + 11],
+        p_row[k0 + 12],
+        p_row[k0 + 13],
+        p_row[k0 + 14],
+        p_row[k0 + 15],
+    )
     m0, s0 = _relu(p0)
     m1, s1 = _relu(p1)
     m2, s2 = _relu(p2)
@@ -235,9 +269,60 @@ def _relu16(p_row, m_row, s_row, k0):
 @_kernel(inline="always")
 def _signal16(s_row, h_row, m_row, sl_row, iv, k0):
     """``signal = (H - g(pot)) * g'(pot) / sigma^2`` on 16 consecutive columns (see ``_softplus16``)."""
-    h0, h1, h2, h3, h4, h5, h6, h7, h8, h9, h10, h11, h12, h13, h14, h15 = h_row[k0 + 0], h_row[k0 + 1], h_row[k0 + 2], h_row[k0 + 3], h_row[k0 + 4], h_row[k0 + 5], h_row[k0 + 6], h_row[k0 + 7], h_row[k0 + 8], h_row[k0 + 9], h_row[k0 + 10], h_row[k0 + 11], h_row[k0 + 12], h_row[k0 + 13], h_row[k0 + 14], h_row[k0 + 15]
-    m0, m1, m2, m3, m4, m5, m6, m7, m8, m9, m10, m11, m12, m13, m14, m15 = m_row[k0 + 0], m_row[k0 + 1], m_row[k0 + 2], m_row[k0 + 3], m_row[k0 + 4], m_row[k0 + 5], m_row[k0 + 6], m_row[k0 + 7], m_row[k0 + 8], m_row[k0 + 9], m_row[k0 + 10], m_row[k0 + 11], m_row[k0 + 12], m_row[k0 + 13], m_row[k0 + 14], m_row[k0 + 15]
-    d0, d1, d2, d3, d4, d5, d6, d7, d8, d9, d10, d11, d12, d13, d14, d15 = sl_row[k0 + 0], sl_row[k0 + 1], sl_row[k0 + 2], sl_row[k0 + 3], sl_row[k0 + 4], sl_row[k0 + 5], sl_row[k0 + 6], sl_row[k0 + 7], sl_row[k0 + 8], sl_row[k0 + 9], sl_row[k0 + 10], sl_row[k0 + 11], sl_row[k0 + 12], sl_row[k0 + 13], sl_row[k0 + 14], sl_row[k0 + 15]
+    h0, h1, h2, h3, h4, h5, h6, h7, h8, h9, h10, h11, h12, h13, h14, h15 = (
+        h_row[k0 + 0],
+        h_row[k0 + 1],
+        h_row[k0 + 2],
+        h_row[k0 + 3],
+        h_row[k0 + 4],
+        h_row[k0 + 5],
+        h_row[k0 + 6],
+        h_row[k0 + 7],
+        h_row[k0 + 8],
+        h_row[k0 + 9],
+        h_row[k0 + 10],
+        h_row[k0 + 11],
+        h_row[k0 + 12],
+        h_row[k0 + 13],
+        h_row[k0 + 14],
+        h_row[k0 + 15],
+    )
+    m0, m1, m2, m3, m4, m5, m6, m7, m8, m9, m10, m11, m12, m13, m14, m15 = (
+        m_row[k0 + 0],
+        m_row[k0 + 1],
+        m_row[k0 + 2],
+        m_row[k0 + 3],
+        m_row[k0 + 4],
+        m_row[k0 + 5],
+        m_row[k0 + 6],
+        m_row[k0 + 7],
+        m_row[k0 + 8],
+        m_row[k0 + 9],
+        m_row[k0 + 10],
+        m_row[k0 + 11],
+        m_row[k0 + 12],
+        m_row[k0 + 13],
+        m_row[k0 + 14],
+        m_row[k0 + 15],
+    )
+    d0, d1, d2, d3, d4, d5, d6, d7, d8, d9, d10, d11, d12, d13, d14, d15 = (
+        sl_row[k0 + 0],
+        sl_row[k0 + 1],
+        sl_row[k0 + 2],
+        sl_row[k0 + 3],
+        sl_row[k0 + 4],
+        sl_row[k0 + 5],
+        sl_row[k0 + 6],
+        sl_row[k0 + 7],
+        sl_row[k0 + 8],
+        sl_row[k0 + 9],
+        sl_row[k0 + 10],
+        sl_row[k0 + 11],
+        sl_row[k0 + 12],
+        sl_row[k0 + 13],
+        sl_row[k0 + 14],
+        sl_row[k0 + 15],
+    )
     s0 = (h0 - m0) * d0 * iv
     s1 = (h1 - m1) * d1 * iv
     s2 = (h2 - m2) * d2 * iv
@@ -275,8 +360,42 @@ def _signal16(s_row, h_row, m_row, sl_row, iv, k0):
 @_kernel(inline="always")
 def _prior16(g_row, h_row, m_row, iv, k0):
     """``grad = (g(pot) - H) / sigma^2`` on 16 consecutive columns (see ``_softplus16``)."""
-    h0, h1, h2, h3, h4, h5, h6, h7, h8, h9, h10, h11, h12, h13, h14, h15 = h_row[k0 + 0], h_row[k0 + 1], h_row[k0 + 2], h_row[k0 + 3], h_row[k0 + 4], h_row[k0 + 5], h_row[k0 + 6], h_row[k0 + 7], h_row[k0 + 8], h_row[k0 + 9], h_row[k0 + 10], h_row[k0 + 11], h_row[k0 + 12], h_row[k0 + 13], h_row[k0 + 14], h_row[k0 + 15]
-    m0, m1, m2, m3, m4, m5, m6, m7, m8, m9, m10, m11, m12, m13, m14, m15 = m_row[k0 + 0], m_row[k0 + 1], m_row[k0 + 2], m_row[k0 + 3], m_row[k0 + 4], m_row[k0 + 5], m_row[k0 + 6], m_row[k0 + 7], m_row[k0 + 8], m_row[k0 + 9], m_row[k0 + 10], m_row[k0 + 11], m_row[k0 + 12], m_row[k0 + 13], m_row[k0 + 14], m_row[k0 + 15]
+    h0, h1, h2, h3, h4, h5, h6, h7, h8, h9, h10, h11, h12, h13, h14, h15 = (
+        h_row[k0 + 0],
+        h_row[k0 + 1],
+        h_row[k0 + 2],
+        h_row[k0 + 3],
+        h_row[k0 + 4],
+        h_row[k0 + 5],
+        h_row[k0 + 6],
+        h_row[k0 + 7],
+        h_row[k0 + 8],
+        h_row[k0 + 9],
+        h_row[k0 + 10],
+        h_row[k0 + 11],
+        h_row[k0 + 12],
+        h_row[k0 + 13],
+        h_row[k0 + 14],
+        h_row[k0 + 15],
+    )
+    m0, m1, m2, m3, m4, m5, m6, m7, m8, m9, m10, m11, m12, m13, m14, m15 = (
+        m_row[k0 + 0],
+        m_row[k0 + 1],
+        m_row[k0 + 2],
+        m_row[k0 + 3],
+        m_row[k0 + 4],
+        m_row[k0 + 5],
+        m_row[k0 + 6],
+        m_row[k0 + 7],
+        m_row[k0 + 8],
+        m_row[k0 + 9],
+        m_row[k0 + 10],
+        m_row[k0 + 11],
+        m_row[k0 + 12],
+        m_row[k0 + 13],
+        m_row[k0 + 14],
+        m_row[k0 + 15],
+    )
     g0 = (m0 - h0) * iv
     g1 = (m1 - h1) * iv
     g2 = (m2 - h2) * iv
@@ -314,8 +433,42 @@ def _prior16(g_row, h_row, m_row, iv, k0):
 @_kernel(inline="always")
 def _ascend16(h_row, g_row, alpha, k0):
     """``H += alpha * grad`` on 16 consecutive columns (see ``_softplus16``)."""
-    h0, h1, h2, h3, h4, h5, h6, h7, h8, h9, h10, h11, h12, h13, h14, h15 = h_row[k0 + 0], h_row[k0 + 1], h_row[k0 + 2], h_row[k0 + 3], h_row[k0 + 4], h_row[k0 + 5], h_row[k0 + 6], h_row[k0 + 7], h_row[k0 + 8], h_row[k0 + 9], h_row[k0 + 10], h_row[k0 + 11], h_row[k0 + 12], h_row[k0 + 13], h_row[k0 + 14], h_row[k0 + 15]
-    g0, g1, g2, g3, g4, g5, g6, g7, g8, g9, g10, g11, g12, g13, g14, g15 = g_row[k0 + 0], g_row[k0 + 1], g_row[k0 + 2], g_row[k0 + 3], g_row[k0 + 4], g_row[k0 + 5], g_row[k0 + 6], g_row[k0 + 7], g_row[k0 + 8], g_row[k0 + 9], g_row[k0 + 10], g_row[k0 + 11], g_row[k0 + 12], g_row[k0 + 13], g_row[k0 + 14], g_row[k0 + 15]
+    h0, h1, h2, h3, h4, h5, h6, h7, h8, h9, h10, h11, h12, h13, h14, h15 = (
+        h_row[k0 + 0],
+        h_row[k0 + 1],
+        h_row[k0 + 2],
+        h_row[k0 + 3],
+        h_row[k0 + 4],
+        h_row[k0 + 5],
+        h_row[k0 + 6],
+        h_row[k0 + 7],
+        h_row[k0 + 8],
+        h_row[k0 + 9],
+        h_row[k0 + 10],
+        h_row[k0 + 11],
+        h_row[k0 + 12],
+        h_row[k0 + 13],
+        h_row[k0 + 14],
+        h_row[k0 + 15],
+    )
+    g0, g1, g2, g3, g4, g5, g6, g7, g8, g9, g10, g11, g12, g13, g14, g15 = (
+        g_row[k0 + 0],
+        g_row[k0 + 1],
+        g_row[k0 + 2],
+        g_row[k0 + 3],
+        g_row[k0 + 4],
+        g_row[k0 + 5],
+        g_row[k0 + 6],
+        g_row[k0 + 7],
+        g_row[k0 + 8],
+        g_row[k0 + 9],
+        g_row[k0 + 10],
+        g_row[k0 + 11],
+        g_row[k0 + 12],
+        g_row[k0 + 13],
+        g_row[k0 + 14],
+        g_row[k0 + 15],
+    )
     h0 += alpha * g0
     h1 += alpha * g1
     h2 += alpha * g2
@@ -350,7 +503,6 @@ def _ascend16(h_row, g_row, alpha, k0):
     h_row[k0 + 15] = h15
 
 
-
 @_kernel(inline="always")
 def _activate(pot, mean, slope, start, stop, act):
     """``mean = g(pot)`` and ``slope = g'(pot)`` on columns ``start:stop``, 16 columns at a time on row
@@ -382,16 +534,84 @@ def _vm4(A, ac, k, M, out, oc, n0):
     m = M.shape[1]
     c0 = 0
     while c0 + 16 <= m:
-        o0 = out[n0 + 0, oc + c0:oc + c0 + 16]
-        o1 = out[n0 + 1, oc + c0:oc + c0 + 16]
-        o2 = out[n0 + 2, oc + c0:oc + c0 + 16]
-        o3 = out[n0 + 3, oc + c0:oc + c0 + 16]
-        a0_0, a0_1, a0_2, a0_3, a0_4, a0_5, a0_6, a0_7, a0_8, a0_9, a0_10, a0_11, a0_12, a0_13, a0_14, a0_15 = o0[0], o0[1], o0[2], o0[3], o0[4], o0[5], o0[6], o0[7], o0[8], o0[9], o0[10], o0[11], o0[12], o0[13], o0[14], o0[15]
-        a1_0, a1_1, a1_2, a1_3, a1_4, a1_5, a1_6, a1_7, a1_8, a1_9, a1_10, a1_11, a1_12, a1_13, a1_14, a1_15 = o1[0], o1[1], o1[2], o1[3], o1[4], o1[5], o1[6], o1[7], o1[8], o1[9], o1[10], o1[11], o1[12], o1[13], o1[14], o1[15]
-        a2_0, a2_1, a2_2, a2_3, a2_4, a2_5, a2_6, a2_7, a2_8, a2_9, a2_10, a2_11, a2_12, a2_13, a2_14, a2_15 = o2[0], o2[1], o2[2], o2[3], o2[4], o2[5], o2[6], o2[7], o2[8], o2[9], o2[10], o2[11], o2[12], o2[13], o2[14], o2[15]
-        a3_0, a3_1, a3_2, a3_3, a3_4, a3_5, a3_6, a3_7, a3_8, a3_9, a3_10, a3_11, a3_12, a3_13, a3_14, a3_15 = o3[0], o3[1], o3[2], o3[3], o3[4], o3[5], o3[6], o3[7], o3[8], o3[9], o3[10], o3[11], o3[12], o3[13], o3[14], o3[15]
+        o0 = out[n0 + 0, oc + c0 : oc + c0 + 16]
+        o1 = out[n0 + 1, oc + c0 : oc + c0 + 16]
+        o2 = out[n0 + 2, oc + c0 : oc + c0 + 16]
+        o3 = out[n0 + 3, oc + c0 : oc + c0 + 16]
+        a0_0, a0_1, a0_2, a0_3, a0_4, a0_5, a0_6, a0_7, a0_8, a0_9, a0_10, a0_11, a0_12, a0_13, a0_14, a0_15 = (
+            o0[0],
+            o0[1],
+            o0[2],
+            o0[3],
+            o0[4],
+            o0[5],
+            o0[6],
+            o0[7],
+            o0[8],
+            o0[9],
+            o0[10],
+            o0[11],
+            o0[12],
+            o0[13],
+            o0[14],
+            o0[15],
+        )
+        a1_0, a1_1, a1_2, a1_3, a1_4, a1_5, a1_6, a1_7, a1_8, a1_9, a1_10, a1_11, a1_12, a1_13, a1_14, a1_15 = (
+            o1[0],
+            o1[1],
+            o1[2],
+            o1[3],
+            o1[4],
+            o1[5],
+            o1[6],
+            o1[7],
+            o1[8],
+            o1[9],
+            o1[10],
+            o1[11],
+            o1[12],
+            o1[13],
+            o1[14],
+            o1[15],
+        )
+        a2_0, a2_1, a2_2, a2_3, a2_4, a2_5, a2_6, a2_7, a2_8, a2_9, a2_10, a2_11, a2_12, a2_13, a2_14, a2_15 = (
+            o2[0],
+            o2[1],
+            o2[2],
+            o2[3],
+            o2[4],
+            o2[5],
+            o2[6],
+            o2[7],
+            o2[8],
+            o2[9],
+            o2[10],
+            o2[11],
+            o2[12],
+            o2[13],
+            o2[14],
+            o2[15],
+        )
+        a3_0, a3_1, a3_2, a3_3, a3_4, a3_5, a3_6, a3_7, a3_8, a3_9, a3_10, a3_11, a3_12, a3_13, a3_14, a3_15 = (
+            o3[0],
+            o3[1],
+            o3[2],
+            o3[3],
+            o3[4],
+            o3[5],
+            o3[6],
+            o3[7],
+            o3[8],
+            o3[9],
+            o3[10],
+            o3[11],
+            o3[12],
+            o3[13],
+            o3[14],
+            o3[15],
+        )
         for i in range(k):
-            row = M[i, c0:c0 + 16]
+            row = M[i, c0 : c0 + 16]
             x0 = A[n0 + 0, ac + i]
             x1 = A[n0 + 1, ac + i]
             x2 = A[n0 + 2, ac + i]
@@ -526,16 +746,16 @@ def _vm4(A, ac, k, M, out, oc, n0):
         o3[15] = a3_15
         c0 += 16
     if c0 + 8 <= m:
-        o0 = out[n0 + 0, oc + c0:oc + c0 + 8]
-        o1 = out[n0 + 1, oc + c0:oc + c0 + 8]
-        o2 = out[n0 + 2, oc + c0:oc + c0 + 8]
-        o3 = out[n0 + 3, oc + c0:oc + c0 + 8]
+        o0 = out[n0 + 0, oc + c0 : oc + c0 + 8]
+        o1 = out[n0 + 1, oc + c0 : oc + c0 + 8]
+        o2 = out[n0 + 2, oc + c0 : oc + c0 + 8]
+        o3 = out[n0 + 3, oc + c0 : oc + c0 + 8]
         a0_0, a0_1, a0_2, a0_3, a0_4, a0_5, a0_6, a0_7 = o0[0], o0[1], o0[2], o0[3], o0[4], o0[5], o0[6], o0[7]
         a1_0, a1_1, a1_2, a1_3, a1_4, a1_5, a1_6, a1_7 = o1[0], o1[1], o1[2], o1[3], o1[4], o1[5], o1[6], o1[7]
         a2_0, a2_1, a2_2, a2_3, a2_4, a2_5, a2_6, a2_7 = o2[0], o2[1], o2[2], o2[3], o2[4], o2[5], o2[6], o2[7]
         a3_0, a3_1, a3_2, a3_3, a3_4, a3_5, a3_6, a3_7 = o3[0], o3[1], o3[2], o3[3], o3[4], o3[5], o3[6], o3[7]
         for i in range(k):
-            row = M[i, c0:c0 + 8]
+            row = M[i, c0 : c0 + 8]
             x0 = A[n0 + 0, ac + i]
             x1 = A[n0 + 1, ac + i]
             x2 = A[n0 + 2, ac + i]
@@ -618,10 +838,76 @@ def _vm1(A, ac, k, M, out, oc, n0):
     m = M.shape[1]
     c0 = 0
     while c0 + 32 <= m:
-        o0 = out[n0 + 0, oc + c0:oc + c0 + 32]
-        a0_0, a0_1, a0_2, a0_3, a0_4, a0_5, a0_6, a0_7, a0_8, a0_9, a0_10, a0_11, a0_12, a0_13, a0_14, a0_15, a0_16, a0_17, a0_18, a0_19, a0_20, a0_21, a0_22, a0_23, a0_24, a0_25, a0_26, a0_27, a0_28, a0_29, a0_30, a0_31 = o0[0], o0[1], o0[2], o0[3], o0[4], o0[5], o0[6], o0[7], o0[8], o0[9], o0[10], o0[11], o0[12], o0[13], o0[14], o0[15], o0[16], o0[17], o0[18], o0[19], o0[20], o0[21], o0[22], o0[23], o0[24], o0[25], o0[26], o0[27], o0[28], o0[29], o0[30], o0[31]
+        o0 = out[n0 + 0, oc + c0 : oc + c0 + 32]
+        (
+            a0_0,
+            a0_1,
+            a0_2,
+            a0_3,
+            a0_4,
+            a0_5,
+            a0_6,
+            a0_7,
+            a0_8,
+            a0_9,
+            a0_10,
+            a0_11,
+            a0_12,
+            a0_13,
+            a0_14,
+            a0_15,
+            a0_16,
+            a0_17,
+            a0_18,
+            a0_19,
+            a0_20,
+            a0_21,
+            a0_22,
+            a0_23,
+            a0_24,
+            a0_25,
+            a0_26,
+            a0_27,
+            a0_28,
+            a0_29,
+            a0_30,
+            a0_31,
+        ) = (
+            o0[0],
+            o0[1],
+            o0[2],
+            o0[3],
+            o0[4],
+            o0[5],
+            o0[6],
+            o0[7],
+            o0[8],
+            o0[9],
+            o0[10],
+            o0[11],
+            o0[12],
+            o0[13],
+            o0[14],
+            o0[15],
+            o0[16],
+            o0[17],
+            o0[18],
+            o0[19],
+            o0[20],
+            o0[21],
+            o0[22],
+            o0[23],
+            o0[24],
+            o0[25],
+            o0[26],
+            o0[27],
+            o0[28],
+            o0[29],
+            o0[30],
+            o0[31],
+        )
         for i in range(k):
-            row = M[i, c0:c0 + 32]
+            row = M[i, c0 : c0 + 32]
             x0 = A[n0 + 0, ac + i]
             a0_0 += x0 * row[0]
             a0_1 += x0 * row[1]
@@ -689,10 +975,27 @@ def _vm1(A, ac, k, M, out, oc, n0):
         o0[31] = a0_31
         c0 += 32
     if c0 + 16 <= m:
-        o0 = out[n0 + 0, oc + c0:oc + c0 + 16]
-        a0_0, a0_1, a0_2, a0_3, a0_4, a0_5, a0_6, a0_7, a0_8, a0_9, a0_10, a0_11, a0_12, a0_13, a0_14, a0_15 = o0[0], o0[1], o0[2], o0[3], o0[4], o0[5], o0[6], o0[7], o0[8], o0[9], o0[10], o0[11], o0[12], o0[13], o0[14], o0[15]
+        o0 = out[n0 + 0, oc + c0 : oc + c0 + 16]
+        a0_0, a0_1, a0_2, a0_3, a0_4, a0_5, a0_6, a0_7, a0_8, a0_9, a0_10, a0_11, a0_12, a0_13, a0_14, a0_15 = (
+            o0[0],
+            o0[1],
+            o0[2],
+            o0[3],
+            o0[4],
+            o0[5],
+            o0[6],
+            o0[7],
+            o0[8],
+            o0[9],
+            o0[10],
+            o0[11],
+            o0[12],
+            o0[13],
+            o0[14],
+            o0[15],
+        )
         for i in range(k):
-            row = M[i, c0:c0 + 16]
+            row = M[i, c0 : c0 + 16]
             x0 = A[n0 + 0, ac + i]
             a0_0 += x0 * row[0]
             a0_1 += x0 * row[1]
@@ -728,10 +1031,10 @@ def _vm1(A, ac, k, M, out, oc, n0):
         o0[15] = a0_15
         c0 += 16
     if c0 + 8 <= m:
-        o0 = out[n0 + 0, oc + c0:oc + c0 + 8]
+        o0 = out[n0 + 0, oc + c0 : oc + c0 + 8]
         a0_0, a0_1, a0_2, a0_3, a0_4, a0_5, a0_6, a0_7 = o0[0], o0[1], o0[2], o0[3], o0[4], o0[5], o0[6], o0[7]
         for i in range(k):
-            row = M[i, c0:c0 + 8]
+            row = M[i, c0 : c0 + 8]
             x0 = A[n0 + 0, ac + i]
             a0_0 += x0 * row[0]
             a0_1 += x0 * row[1]
@@ -755,7 +1058,6 @@ def _vm1(A, ac, k, M, out, oc, n0):
             x = A[n0 + r, ac + i]
             for c in range(c0, m):
                 out[n0 + r, oc + c] += x * M[i, c]
-
 
 
 @_kernel(fastmath=_FM_SUM, inline="always")
@@ -802,9 +1104,9 @@ def _transposed(Ws):
     """C-contiguous transposes of the weights: the feedback products and a narrow (< 8 units) layer's
     potential read them (layer 1's is left empty unless it is narrow: it feeds nothing back)."""
     out = []
-    for l in range(len(Ws)):
-        W = Ws[l]
-        if l == 0 and W.shape[1] >= 8:  # only a narrow first layer would read its transpose
+    for layer in range(len(Ws)):
+        W = Ws[layer]
+        if layer == 0 and W.shape[1] >= 8:  # only a narrow first layer would read its transpose
             out.append(np.empty((0, 0), dtype=np.float32))
         else:
             fan_in, fan_out = W.shape
@@ -835,20 +1137,21 @@ def _head_probs(pot, start, stop, inv_t, probs):
 
 
 @_kernel
-def _signals(Ws, WTs, bs, h, offs, uoffs, inv_var, act, head, action_idx, action_val, inv_t, inv_out_var,
-             pot, mean, slope, sig, probs):
+def _signals(
+    Ws, WTs, bs, h, offs, uoffs, inv_var, act, head, action_idx, action_val, inv_t, inv_out_var, pot, mean, slope, sig, probs
+):
     """Unit signals of every layer (see coagent.CoagentNetwork.unit_signals) at the current ``h``; layer
     1's potential, mean and slope are taken as they are (they depend only on the observation)."""
     n_layers = len(Ws)
     n_hidden = n_layers - 1
     n_batch = h.shape[0]
-    for l in range(1, n_layers):
-        _affine(h, offs[l - 1], Ws[l], WTs[l], bs[l], pot, uoffs[l])
-        if l < n_hidden:
-            _activate(pot, mean, slope, uoffs[l], uoffs[l + 1], act)
-    for l in range(n_hidden):
-        iv = inv_var[l]
-        a, b = offs[l], offs[l + 1]
+    for layer in range(1, n_layers):
+        _affine(h, offs[layer - 1], Ws[layer], WTs[layer], bs[layer], pot, uoffs[layer])
+        if layer < n_hidden:
+            _activate(pot, mean, slope, uoffs[layer], uoffs[layer + 1], act)
+    for layer in range(n_hidden):
+        iv = inv_var[layer]
+        a, b = offs[layer], offs[layer + 1]
         w16 = (b - a) - (b - a) % 16
         for n in range(n_batch):
             sr, hr, mr, slr = sig[n, a:b], h[n, a:b], mean[n, a:b], slope[n, a:b]
@@ -872,12 +1175,12 @@ def _signals(Ws, WTs, bs, h, offs, uoffs, inv_var, act, head, action_idx, action
 
 
 @_kernel(inline="always")
-def _hidden_gradient(h, Ws, WTs, offs, uoffs, inv_var, mean, sig, l, grad):
+def _hidden_gradient(h, Ws, WTs, offs, uoffs, inv_var, mean, sig, layer, grad):
     """eq. 9 for hidden layer ``l`` into ``grad[:, offs[l]:offs[l+1]]``:
     ``(g(pot) - H^l) / sigma_l^2 + signal^{l+1} (W^{l+1})^T`` (the product on the transposed copy)."""
     n_batch = h.shape[0]
-    iv = inv_var[l]
-    a, b = offs[l], offs[l + 1]
+    iv = inv_var[layer]
+    a, b = offs[layer], offs[layer + 1]
     w16 = (b - a) - (b - a) % 16
     for n in range(n_batch):
         gr, hr, mr = grad[n, a:b], h[n, a:b], mean[n, a:b]
@@ -885,13 +1188,14 @@ def _hidden_gradient(h, Ws, WTs, offs, uoffs, inv_var, mean, sig, l, grad):
             _prior16(gr, hr, mr, iv, k0)
         for k in range(w16, b - a):
             gr[k] = (mr[k] - hr[k]) * iv
-    up = uoffs[l + 1]
-    _product(sig, up, uoffs[l + 2] - up, WTs[l + 1], Ws[l + 1], grad, offs[l], n_batch)
+    up = uoffs[layer + 1]
+    _product(sig, up, uoffs[layer + 2] - up, WTs[layer + 1], Ws[layer + 1], grad, offs[layer], n_batch)
 
 
 @_kernel
-def settle(x, Ws, bs, h, offs, uoffs, variances, steps, act, head, action_idx, action_val, temperature,
-           out_var, n_steps, noise):
+def settle(
+    x, Ws, bs, h, offs, uoffs, variances, steps, act, head, action_idx, action_val, temperature, out_var, n_steps, noise
+):
     """
     N synchronous steps of eq. 8/9 on ``h`` (modified in place), output clamped; float32 throughout.
 
@@ -911,8 +1215,8 @@ def settle(x, Ws, bs, h, offs, uoffs, variances, steps, act, head, action_idx, a
     inv_t = _F1 / np.float32(temperature)
     inv_out_var = _F1 / np.float32(out_var)
     inv_var = np.empty(n_hidden, dtype=np.float32)
-    for l in range(n_hidden):
-        inv_var[l] = _F1 / np.float32(variances[l])
+    for layer in range(n_hidden):
+        inv_var[layer] = _F1 / np.float32(variances[layer])
     pot = np.zeros((n_batch, n_units), dtype=np.float32)
     mean = np.zeros((n_batch, n_h), dtype=np.float32)
     slope = np.zeros((n_batch, n_h), dtype=np.float32)
@@ -922,14 +1226,32 @@ def settle(x, Ws, bs, h, offs, uoffs, variances, steps, act, head, action_idx, a
     WTs = _transposed(Ws)
     _affine(x, 0, Ws[0], WTs[0], bs[0], pot, 0)
     _activate(pot, mean, slope, 0, offs[1], act)
-    _signals(Ws, WTs, bs, h, offs, uoffs, inv_var, act, head, action_idx, action_val, inv_t, inv_out_var,
-             pot, mean, slope, sig, probs)
+    _signals(
+        Ws,
+        WTs,
+        bs,
+        h,
+        offs,
+        uoffs,
+        inv_var,
+        act,
+        head,
+        action_idx,
+        action_val,
+        inv_t,
+        inv_out_var,
+        pot,
+        mean,
+        slope,
+        sig,
+        probs,
+    )
     for step in range(n_steps):
         # synchronous: each layer's gradient reads only the signals and means of the last _signals call
-        for l in range(n_hidden):
-            _hidden_gradient(h, Ws, WTs, offs, uoffs, inv_var, mean, sig, l, grad)
-            alpha = np.float32(steps[l])
-            a, b = offs[l], offs[l + 1]
+        for layer in range(n_hidden):
+            _hidden_gradient(h, Ws, WTs, offs, uoffs, inv_var, mean, sig, layer, grad)
+            alpha = np.float32(steps[layer])
+            a, b = offs[layer], offs[layer + 1]
             w16 = (b - a) - (b - a) % 16
             for n in range(n_batch):
                 hr, gr = h[n, a:b], grad[n, a:b]
@@ -941,10 +1263,28 @@ def settle(x, Ws, bs, h, offs, uoffs, variances, steps, act, head, action_idx, a
             for n in range(n_batch):
                 for k in range(n_h):
                     h[n, k] += noise[step, n, k]
-        _signals(Ws, WTs, bs, h, offs, uoffs, inv_var, act, head, action_idx, action_val, inv_t, inv_out_var,
-                 pot, mean, slope, sig, probs)
-    for l in range(n_hidden):
-        _hidden_gradient(h, Ws, WTs, offs, uoffs, inv_var, mean, sig, l, grad)
+        _signals(
+            Ws,
+            WTs,
+            bs,
+            h,
+            offs,
+            uoffs,
+            inv_var,
+            act,
+            head,
+            action_idx,
+            action_val,
+            inv_t,
+            inv_out_var,
+            pot,
+            mean,
+            slope,
+            sig,
+            probs,
+        )
+    for layer in range(n_hidden):
+        _hidden_gradient(h, Ws, WTs, offs, uoffs, inv_var, mean, sig, layer, grad)
     residual = np.empty(n_batch, dtype=np.float32)
     for n in range(n_batch):
         acc = _F0
@@ -952,6 +1292,30 @@ def settle(x, Ws, bs, h, offs, uoffs, variances, steps, act, head, action_idx, a
             acc += grad[n, k] * grad[n, k]
         residual[n] = np.sqrt(acc)
     return pot, sig, residual
+
+
+@_kernel
+def _choose(probs, out_pot, uniform, deterministic, action_idx, action_val):
+    """A softmax head's action per sample: the mode, or the inverse CDF at the uniform draw."""
+    n_batch, n_out = probs.shape
+    for n in range(n_batch):
+        if deterministic:
+            best = 0
+            for k in range(n_out):
+                if out_pot[n, k] > out_pot[n, best]:
+                    best = k
+            action_idx[n] = best
+        else:
+            cum = _F0
+            chosen = n_out - 1
+            for k in range(n_out):
+                cum += probs[n, k]
+                if uniform[n] < cum:
+                    chosen = k
+                    break
+            action_idx[n] = chosen
+        for k in range(n_out):
+            action_val[n, k] = probs[n, k]
 
 
 @_kernel
@@ -972,19 +1336,19 @@ def sample(x, Ws, bs, offs, uoffs, stds, act, head, temperature, out_std, normal
     slope = np.zeros((n_batch, n_h), dtype=np.float32)
     h = np.empty((n_batch, n_h), dtype=np.float32)
     WTs = _transposed(Ws)
-    for l in range(n_hidden):
-        if l == 0:
+    for layer in range(n_hidden):
+        if layer == 0:
             _affine(x, 0, Ws[0], WTs[0], bs[0], pot, uoffs[0])
         else:
-            _affine(h, offs[l - 1], Ws[l], WTs[l], bs[l], pot, uoffs[l])
-        _activate(pot, mean, slope, uoffs[l], uoffs[l + 1], act)
-        sd = np.float32(stds[l])
+            _affine(h, offs[layer - 1], Ws[layer], WTs[layer], bs[layer], pot, uoffs[layer])
+        _activate(pot, mean, slope, uoffs[layer], uoffs[layer + 1], act)
+        sd = np.float32(stds[layer])
         for n in range(n_batch):
             if deterministic:
-                for k in range(offs[l], offs[l + 1]):
+                for k in range(offs[layer], offs[layer + 1]):
                     h[n, k] = mean[n, k]
             else:
-                for k in range(offs[l], offs[l + 1]):
+                for k in range(offs[layer], offs[layer + 1]):
                     h[n, k] = mean[n, k] + sd * normal[n, k]
     _affine(h, offs[n_hidden - 1], Ws[n_hidden], WTs[n_hidden], bs[n_hidden], pot, uoffs[n_hidden])
     start = uoffs[n_hidden]
@@ -995,24 +1359,7 @@ def sample(x, Ws, bs, offs, uoffs, stds, act, head, temperature, out_std, normal
     if head == HEAD_CATEGORICAL:
         probs = np.empty((n_batch, n_out), dtype=np.float32)
         _head_probs(pot, start, n_units, _F1 / np.float32(temperature), probs)
-        for n in range(n_batch):
-            if deterministic:
-                best = 0
-                for k in range(n_out):
-                    if out_pot[n, k] > out_pot[n, best]:
-                        best = k
-                action_idx[n] = best
-            else:
-                cum = _F0
-                chosen = n_out - 1
-                for k in range(n_out):
-                    cum += probs[n, k]
-                    if uniform[n] < cum:
-                        chosen = k
-                        break
-                action_idx[n] = chosen
-            for k in range(n_out):
-                action_val[n, k] = probs[n, k]
+        _choose(probs, out_pot, uniform, deterministic, action_idx, action_val)
     else:
         osd = np.float32(out_std)
         for n in range(n_batch):
@@ -1037,17 +1384,17 @@ def trace_step(x, h, offs, uoffs, sig, coef, decay, delta, Zw, Zb, Gw, Gb):
     n_env = x.shape[0]
     inv_env = _F1 / np.float32(n_env)
     width = 1
-    for l in range(n_layers):
-        width = max(width, Zb[l].shape[1])
+    for layer in range(n_layers):
+        width = max(width, Zb[layer].shape[1])
     s = np.empty(width, dtype=np.float32)
-    for l in range(n_layers):
-        zw = Zw[l]
-        zb = Zb[l]
-        gw = Gw[l]
-        gb = Gb[l]
+    for layer in range(n_layers):
+        zw = Zw[layer]
+        zb = Zb[layer]
+        gw = Gw[layer]
+        gb = Gb[layer]
         fan_in = zw.shape[1]
         fan_out = zw.shape[2]
-        u0 = uoffs[l]
+        u0 = uoffs[layer]
         for e in range(n_env):
             d = np.float32(decay[e])
             c = np.float32(coef[e])
@@ -1065,7 +1412,7 @@ def trace_step(x, h, offs, uoffs, sig, coef, decay, delta, Zw, Zb, Gw, Gb):
                     zb[e, j] = z
                     gb[j] += w * z
             for i in range(fan_in):
-                xi = x[e, i] if l == 0 else h[e, offs[l - 1] + i]
+                xi = x[e, i] if layer == 0 else h[e, offs[layer - 1] + i]
                 if e == 0:
                     for j in range(fan_out):
                         z = d * zw[e, i, j] + xi * s[j]
@@ -1133,7 +1480,7 @@ class KernelNetwork:
 
     def split(self, h: np.ndarray) -> list[np.ndarray]:
         """The concatenated hidden values as a list of layers."""
-        return [h[:, a:b] for a, b in zip(self.offs[:-1], self.offs[1:])]
+        return [h[:, a:b] for a, b in zip(self.offs[:-1], self.offs[1:], strict=True)]
 
     def concat(self, hiddens) -> np.ndarray:
         return np.ascontiguousarray(np.concatenate(hiddens, axis=1), dtype=np.float32)
@@ -1143,8 +1490,21 @@ class KernelNetwork:
         n = obs.shape[0]
         normal = rng.standard_normal((n, int(self.uoffs[-1])), dtype=np.float32)
         uniform = rng.random(n, dtype=np.float32)
-        return sample(obs, self.Ws, self.bs, self.offs, self.uoffs, self.stds, self.act, self.head,
-                      self.temperature, self._out_std, normal, uniform, deterministic)
+        return sample(
+            obs,
+            self.Ws,
+            self.bs,
+            self.offs,
+            self.uoffs,
+            self.stds,
+            self.act,
+            self.head,
+            self.temperature,
+            self._out_std,
+            normal,
+            uniform,
+            deterministic,
+        )
 
     def settle(self, obs, h, output, n_steps: int, step_sizes, noise_std: float = 0.0, rng=None):
         """
@@ -1156,9 +1516,9 @@ class KernelNetwork:
         if self.head == HEAD_CATEGORICAL:
             idx, val = np.asarray(output, dtype=np.int64).reshape(n), self._dummy_val  # val unread
         else:
-            idx = self._dummy_idx.get(n)
-            if idx is None:
-                idx = self._dummy_idx[n] = np.zeros(n, dtype=np.int64)  # unread
+            if n not in self._dummy_idx:
+                self._dummy_idx[n] = np.zeros(n, dtype=np.int64)  # unread
+            idx = self._dummy_idx[n]
             val = np.asarray(output, dtype=np.float32).reshape(n, -1)
         if noise_std > 0:
             noise = (noise_std * rng.standard_normal((n_steps, n, int(self.offs[-1])))).astype(np.float32)
@@ -1167,8 +1527,24 @@ class KernelNetwork:
         key = tuple(step_sizes)
         if key != self._steps_key:
             self._steps_key, self._steps = key, np.asarray(step_sizes, dtype=np.float32)
-        return settle(obs, self.Ws, self.bs, h, self.offs, self.uoffs, self.variances, self._steps, self.act,
-                      self.head, idx, val, self.temperature, self.out_var, n_steps, noise)
+        return settle(
+            obs,
+            self.Ws,
+            self.bs,
+            h,
+            self.offs,
+            self.uoffs,
+            self.variances,
+            self._steps,
+            self.act,
+            self.head,
+            idx,
+            val,
+            self.temperature,
+            self.out_var,
+            n_steps,
+            noise,
+        )
 
 
 @njit(cache=True, fastmath={"reassoc", "contract"}, error_model="numpy")

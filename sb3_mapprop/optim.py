@@ -89,9 +89,13 @@ def adam_step(params, grads, exp_avgs, exp_avg_sqs, steps, lrs, beta1, beta2, ep
         w = masters[a].ravel()
         step_size = lrs[a] / bias1
         if masters[a].itemsize == 8:
-            _adam_master(p, w, grads[a].ravel(), exp_avgs[a].ravel(), exp_avg_sqs[a].ravel(), beta1, beta2, step_size, bias2_sqrt, eps)
+            _adam_master(
+                p, w, grads[a].ravel(), exp_avgs[a].ravel(), exp_avg_sqs[a].ravel(), beta1, beta2, step_size, bias2_sqrt, eps
+            )
         else:
-            _adam_f32(p, grads[a].ravel(), exp_avgs[a].ravel(), exp_avg_sqs[a].ravel(), beta1, beta2, step_size, bias2_sqrt, eps)
+            _adam_f32(
+                p, grads[a].ravel(), exp_avgs[a].ravel(), exp_avg_sqs[a].ravel(), beta1, beta2, step_size, bias2_sqrt, eps
+            )
 
 
 class KernelAdam(th.optim.Adam):

@@ -33,7 +33,9 @@ def test_settle_matches_torch(head, hidden, act):
     out = idx if head == "categorical" else val
     steps = [0.5 * v for v in net.hidden_variances]
     with torch.no_grad():
-        ref = net.settle(torch.from_numpy(obs), [torch.from_numpy(x.copy()) for x in k.split(h)], torch.from_numpy(out), 20, steps)
+        ref = net.settle(
+            torch.from_numpy(obs), [torch.from_numpy(x.copy()) for x in k.split(h)], torch.from_numpy(out), 20, steps
+        )
     pot, sig, residual = k.settle(obs, h, out, 20, steps)
     np.testing.assert_allclose(h, torch.cat(ref.hiddens, 1).numpy(), atol=1e-5)
     np.testing.assert_allclose(sig, torch.cat(ref.signals, 1).numpy(), atol=1e-4, rtol=1e-4)
@@ -62,7 +64,7 @@ def test_sampling_statistics():
     net, k = make("categorical", (8,), "softplus")
     obs = np.zeros((20000, 5), dtype=np.float32)
     rng = np.random.default_rng(2)
-    h, pot, idx, probs = k.sample(obs, rng)
+    h, _pot, idx, probs = k.sample(obs, rng)
     # hidden noise has the layer's variance; actions follow the softmax of the sampled potential
     mean = np.log1p(np.exp(net.biases[0].detach().numpy()))
     assert np.allclose((h - mean).var(0), net.hidden_variances[0], rtol=0.1)
@@ -126,8 +128,8 @@ def test_settle_with_noise_matches_torch_given_the_same_noise(head, hidden, act,
         signals, means, out_pot = net.unit_signals(x, hiddens, out_t)
         for step in range(n_steps):
             grads = net.hidden_gradient(hiddens, signals, means)
-            hiddens = [hh + a * g for hh, a, g in zip(hiddens, steps, grads)]
-            hiddens = [hh + torch.from_numpy(n) for hh, n in zip(hiddens, k.split(noise[step]))]
+            hiddens = [hh + a * g for hh, a, g in zip(hiddens, steps, grads, strict=True)]
+            hiddens = [hh + torch.from_numpy(n) for hh, n in zip(hiddens, k.split(noise[step]), strict=True)]
             signals, means, out_pot = net.unit_signals(x, hiddens, out_t)
         grads = net.hidden_gradient(hiddens, signals, means)
         ref_residual = torch.sqrt(sum((g**2).sum(-1) for g in grads))
@@ -148,7 +150,7 @@ def test_stochastic_sample_matches_torch_given_the_same_draws(head, hidden, act,
     uniform = rng.random(batch, dtype=np.float32)
     with torch.no_grad():
         x, hs = torch.from_numpy(obs), []
-        for layer, (a, b) in enumerate(zip(k.offs[:-1], k.offs[1:])):
+        for layer, (a, b) in enumerate(zip(k.offs[:-1], k.offs[1:], strict=True)):
             mean, _ = activation(act, net.potential(layer, x))
             x = mean + float(np.sqrt(net.hidden_variances[layer])) * torch.from_numpy(normal[:, a:b])
             hs.append(x)
@@ -183,7 +185,9 @@ def test_settle_is_float32_at_large_potentials():
     obs = np.random.default_rng(8).standard_normal((3, 5)).astype(np.float32)
     h, _, _, val = k.sample(obs, np.random.default_rng(9))
     with torch.no_grad():
-        ref = net.settle(torch.from_numpy(obs), [torch.from_numpy(x.copy()) for x in k.split(h)], torch.from_numpy(val), 3, [0.01, 0.05])
+        ref = net.settle(
+            torch.from_numpy(obs), [torch.from_numpy(x.copy()) for x in k.split(h)], torch.from_numpy(val), 3, [0.01, 0.05]
+        )
     pot, sig, residual = k.settle(obs, h, val, 3, [0.01, 0.05])
     assert pot.dtype == sig.dtype == residual.dtype == h.dtype == np.float32
     np.testing.assert_allclose(h, torch.cat(ref.hiddens, 1).numpy(), rtol=1e-5, atol=1e-4)
@@ -191,7 +195,12 @@ def test_settle_is_float32_at_large_potentials():
 
 
 def test_squared_norms_overflow_and_non_finite():
-    arrays = (np.full(7, 3.0, np.float32), np.array([3e19, 1.0], np.float32), np.array([np.nan, 1.0], np.float32), np.array([1.0, np.inf], np.float32))
+    arrays = (
+        np.full(7, 3.0, np.float32),
+        np.array([3e19, 1.0], np.float32),
+        np.array([np.nan, 1.0], np.float32),
+        np.array([1.0, np.inf], np.float32),
+    )
     got = kernel.squared_norms(arrays)
     np.testing.assert_allclose(got[:2], [63.0, 9e38 + 1.0], rtol=1e-6)  # float32 overflows: redone in float64
     assert np.isnan(got[2]) and np.isinf(got[3])
@@ -205,14 +214,14 @@ def test_adam_step_flushes_tiny_moments_and_still_equals_torch_adam():
     params_b = [torch.nn.Parameter(p.detach().clone()) for p in params_a]
     opt_a, opt_b = KernelAdam(params_a, lr=1e-3, eps=1e-9), torch.optim.Adam(params_b, lr=1e-3, eps=1e-9)
     for step in range(1200):
-        for pa, pb in zip(params_a, params_b):
+        for pa, pb in zip(params_a, params_b, strict=True):
             # a burst of gradients, then (for most entries) zeros: exp_avg decays into denormals in torch
             g = torch.randn_like(pa) * (1.0 if step < 5 else 0.0)
             g[..., 0] = 1e-3 * torch.randn(g[..., 0].shape)
             pa.grad, pb.grad = g.clone(), g.clone()
         opt_a.step()
         opt_b.step()
-    for pa, pb in zip(params_a, params_b):
+    for pa, pb in zip(params_a, params_b, strict=True):
         assert torch.allclose(pa, pb, atol=1e-6)
         m_a, m_b = opt_a.state[pa]["exp_avg"], opt_b.state[pb]["exp_avg"]
         tiny = torch.finfo(torch.float32).tiny
