@@ -30,7 +30,7 @@ def make_model(env_id: str, seed: int) -> MAPProp:
 
 def plain_loop(model: MAPProp, env: gym.Env, steps: int, seed: int) -> None:
     """Algorithm 2 on ``model``'s networks, ``steps`` env steps (``model`` must be freshly built)."""
-    backend, optimizer, traces = model.policy.backend, model.policy.optimizer, model.traces
+    backend, optimizer, traces, guard = model.policy.backend, model.policy.optimizer, model.traces, model.policy.step_guard
     box = isinstance(env.action_space, gym.spaces.Box)
     gamma, decay_rate = model.gamma, np.float32(model.gamma * model.gae_lambda)
     step_sizes = {name: model.settle_step_sizes(name) for name in ("actor", "critic")}
@@ -66,7 +66,8 @@ def plain_loop(model: MAPProp, env: gym.Env, steps: int, seed: int) -> None:
             backend.write_gradients("critic", x, critic, coef.astype(np.float32), delta, traces, decay)
             if not np.isfinite(backend.squared_norms()).all():
                 raise FloatingPointError("non-finite update")
-            optimizer.step_unhooked()
+            if guard.step(optimizer.step_unhooked) >= 0:
+                raise FloatingPointError("an update would make weights non-finite")
             obs, sample, start = next_obs[None], next_sample, dones
 
 

@@ -52,6 +52,8 @@ UNSUPPORTED = {
     "clip_range": "MAPProp is not PPO: no clipped surrogate objective",
     "clip_range_vf": "MAPProp is not PPO: no clipped value objective",
     "target_kl": "MAPProp is not PPO: no KL early stopping",
+    "rollout_buffer_class": "MAPProp's rollout buffer also stores the sampled hidden values, the settling's start",
+    "rollout_buffer_kwargs": "MAPProp's rollout buffer also stores the sampled hidden values, the settling's start",
 }
 
 

@@ -65,6 +65,76 @@ def _adam_master(p, w, g, m, v, beta1, beta2, step_size, bias2_sqrt, eps):
         p[i] = w[i]
 
 
+@njit(cache=True, fastmath={"nsz", "contract"}, error_model="numpy")
+def _adam_f32_finite(p, g, m, v, beta1, beta2, step_size, bias2_sqrt, eps):
+    """Whether :func:`_adam_f32` would leave every entry of ``p`` finite (same arithmetic, nothing written)."""
+    one_m_b1 = np.float32(1.0 - beta1)
+    b2 = np.float32(beta2)
+    one_m_b2 = np.float32(1.0 - beta2)
+    neg_step = np.float32(-step_size)
+    b2s = np.float32(bias2_sqrt)
+    e = np.float32(eps)
+    zero = np.float32(0.0)
+    for i in range(p.size):
+        gi = g[i]
+        mi = m[i] + (gi - m[i]) * one_m_b1
+        g2 = gi * gi if abs(gi) > _TINY_GRAD else zero
+        vi = v[i] * b2 + one_m_b2 * g2
+        mi = mi if abs(mi) > _TINY else zero
+        vi = vi if vi > _TINY else zero
+        if not np.isfinite(p[i] + neg_step * mi / (np.sqrt(vi) / b2s + e)):
+            return False
+    return True
+
+
+@njit(cache=True, fastmath={"nsz", "contract"}, error_model="numpy")
+def _adam_master_finite(w, g, m, v, beta1, beta2, step_size, bias2_sqrt, eps):
+    """Whether :func:`_adam_master` would leave every weight finite in float32 (nothing written)."""
+    one_m_b1 = np.float32(1.0 - beta1)
+    b2 = np.float32(beta2)
+    one_m_b2 = np.float32(1.0 - beta2)
+    zero = np.float32(0.0)
+    for i in range(w.size):
+        gi = g[i]
+        mi = m[i] + (gi - m[i]) * one_m_b1
+        g2 = gi * gi if abs(gi) > _TINY_GRAD else zero
+        vi = v[i] * b2 + one_m_b2 * g2
+        mi = mi if abs(mi) > _TINY else zero
+        vi = vi if vi > _TINY else zero
+        if not np.isfinite(np.float32(w[i] - step_size * np.float64(mi) / (np.sqrt(np.float64(vi)) / bias2_sqrt + eps))):
+            return False
+    return True
+
+
+@njit(cache=True)
+def adam_step_finite(params, grads, exp_avgs, exp_avg_sqs, steps, lrs, beta1, beta2, eps, masters):
+    """Index of the first parameter that :func:`adam_step` with the same arguments would make non-finite,
+    or -1; nothing is written (a step is checked before it is taken, at the cost of its arithmetic)."""
+    for a in range(len(params)):
+        step = np.float64(steps[a][0]) + 1.0
+        bias1 = 1.0 - beta1**step
+        bias2_sqrt = np.sqrt(1.0 - beta2**step)
+        step_size = lrs[a] / bias1
+        p = params[a].ravel()
+        w = masters[a].ravel()
+        if masters[a].itemsize == 8:
+            # a master changed from outside is taken over from its parameter first (as adam_step does)
+            source = w.copy()
+            for i in range(p.size):
+                if np.float32(source[i]) != p[i]:
+                    source[i] = p[i]
+            ok = _adam_master_finite(
+                source, grads[a].ravel(), exp_avgs[a].ravel(), exp_avg_sqs[a].ravel(), beta1, beta2, step_size, bias2_sqrt, eps
+            )
+        else:
+            ok = _adam_f32_finite(
+                p, grads[a].ravel(), exp_avgs[a].ravel(), exp_avg_sqs[a].ravel(), beta1, beta2, step_size, bias2_sqrt, eps
+            )
+        if not ok:
+            return a
+    return -1
+
+
 @njit(cache=True)
 def adam_step(params, grads, exp_avgs, exp_avg_sqs, steps, lrs, beta1, beta2, eps, masters):
     """torch.optim.Adam's update (no weight decay, amsgrad or maximize) over many arrays in one call;
@@ -255,6 +325,26 @@ class KernelAdam(th.optim.Adam):
         beta1, beta2 = group["betas"]
         adam_step(params, grads, exp_avgs, exp_avg_sqs, steps, self._learning_rates(), beta1, beta2, group["eps"], masters)
 
+    def checked_step(self) -> int:
+        """
+        :meth:`step_unhooked`, taken only if every resulting parameter is finite (checked first, with the
+        same arithmetic, so nothing needs undoing).
+
+        :return: -1 when the step was taken, else the index (optimizer order) of the first parameter it
+            would have made non-finite; None-like fallbacks (no compiled path) raise ``LookupError``
+        """
+        views = self._prepare()
+        group = self.param_groups[0]
+        if views is None or any(g["betas"] != group["betas"] or g["eps"] != group["eps"] for g in self.param_groups):
+            raise LookupError("no compiled step for these parameters")
+        params, grads, exp_avgs, exp_avg_sqs, steps, masters = views[:6]
+        beta1, beta2 = group["betas"]
+        rates = self._learning_rates()
+        bad = adam_step_finite(params, grads, exp_avgs, exp_avg_sqs, steps, rates, beta1, beta2, group["eps"], masters)
+        if bad < 0:
+            adam_step(params, grads, exp_avgs, exp_avg_sqs, steps, rates, beta1, beta2, group["eps"], masters)
+        return int(bad)
+
     @th.no_grad()
     def _master_step_torch(self) -> None:
         """The master-weight update with torch ops, for any device and dtype (the kernel's math)."""
@@ -330,6 +420,11 @@ class StepGuard:
     def step(self, step: Callable[[], Any]) -> int:
         """Run ``step``; :return: -1 if it was kept, else the index (optimizer order) of the first parameter
         it would have made non-finite (the step was undone)."""
+        if isinstance(self.optimizer, KernelAdam) and step == self.optimizer.step_unhooked:
+            try:
+                return self.optimizer.checked_step()
+            except LookupError:
+                pass
         kernel_state = self._kernel_state()
         if kernel_state is not None:
             views, live, backup, live64, backup64 = kernel_state

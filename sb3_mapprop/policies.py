@@ -75,6 +75,27 @@ def parse_net_arch(
     return [int(h) for h in pi_arch], [int(h) for h in vf_arch]
 
 
+# ActorCriticPolicy arguments without a meaning here, and why (or what to use instead)
+UNSUPPORTED_POLICY_ARGUMENTS = {
+    "log_std_init": "the Gaussian output's spread is fixed by its variance: the last entry of actor_variances "
+    "(exp(2 * log_std_init))",
+    "full_std": "gSDE is not supported (exploration comes from the stochastic units)",
+    "use_expln": "gSDE is not supported (exploration comes from the stochastic units)",
+    "squash_output": "Box actions are clipped to the action space, as A2C does without squashing",
+    "ortho_init": "the weights start Glorot-uniform with zero biases, the reference's initialisation",
+    "share_features_extractor": "actor and critic share the features extractor, which has no trainable parameters",
+}
+
+
+def refuse_policy_arguments(kwargs: dict[str, Any]) -> None:
+    """A clear error for an ActorCriticPolicy argument MAPPropPolicy does not take."""
+    for key in kwargs:
+        if key in UNSUPPORTED_POLICY_ARGUMENTS:
+            raise ValueError(f"MAPPropPolicy does not take {key}: {UNSUPPORTED_POLICY_ARGUMENTS[key]}")
+    if kwargs:
+        raise TypeError(f"MAPPropPolicy got unexpected keyword arguments {sorted(kwargs)}")
+
+
 def make_head(action_space: spaces.Space, temperature: float, output_variance: float) -> OutputHead:
     """The actor's output distribution for an action space."""
     if isinstance(action_space, spaces.Discrete):
@@ -140,7 +161,9 @@ class MAPPropPolicy(BasePolicy):
         optimizer_kwargs: dict[str, Any] | None = None,
         use_fast_kernel: bool = True,
         use_sde: bool = False,
+        **unsupported: Any,
     ) -> None:
+        refuse_policy_arguments(unsupported)
         if use_sde:
             raise ValueError("use_sde is not supported by MAPPropPolicy (exploration comes from its stochastic units)")
         if optimizer_kwargs is None:
@@ -177,7 +200,7 @@ class MAPPropPolicy(BasePolicy):
         self.activation_fn = activation_fn
         self.use_fast_kernel = use_fast_kernel
 
-        self.features_extractor = self.make_features_extractor()
+        self.features_extractor = self.make_features_extractor().eval()
         self.features_dim = self.features_extractor.features_dim
         head = make_head(action_space, self.temperature, self.actor_variances[-1])
         self.actor = CoagentNetwork(self.features_dim, pi_arch, head, self.actor_variances[:-1], activation_fn)
@@ -226,13 +249,11 @@ class MAPPropPolicy(BasePolicy):
         return data
 
     def set_training_mode(self, mode: bool) -> None:
-        # The networks have no dropout or batch norm, and nn.Module.train's recursion costs more than a
-        # settle: only a features extractor that could care is told, and only on a change.
-        if mode == self.training:
-            return
+        # Nothing here is trained by gradients, so a features extractor stays in eval mode for good (set at
+        # construction): an update then sees the same features the action was sampled from, a BatchNorm
+        # extractor works at batch 1, Dropout stays off. The networks have no mode-dependent layers, and
+        # nn.Module.train's recursion costs more than a settle: only the flag is set.
         self.training = mode
-        if not isinstance(self.features_extractor, FlattenExtractor):
-            self.features_extractor.train(mode)
 
     @property
     def backend(self) -> Backend:
@@ -304,6 +325,20 @@ class MAPPropPolicy(BasePolicy):
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
         _, action, _ = self.actor.sample(self.features(observation), deterministic=deterministic)  # type: ignore[arg-type]
         return action
+
+    def evaluate_actions(self, obs: PyTorchObs, actions: th.Tensor) -> Any:
+        """Not available: ``Pr(A | S)`` marginalises over the stochastic hidden units and has no closed form."""
+        raise NotImplementedError(
+            "MAPPropPolicy has no evaluate_actions: the action's probability given the state integrates over the "
+            "stochastic hidden units (no closed form); forward() returns log pi_L(A | H^{L-1}) at the sampled hidden values"
+        )
+
+    def get_distribution(self, obs: PyTorchObs) -> Any:
+        """Not available, as :meth:`evaluate_actions`: the policy is a network of stochastic units."""
+        raise NotImplementedError(
+            "MAPPropPolicy has no action distribution object: actions are sampled through its stochastic hidden "
+            "units (use predict, or sample for the hidden values too)"
+        )
 
     def predict_values(self, obs: PyTorchObs) -> th.Tensor:
         """The critic's output mean after a sampled forward pass, shape ``(batch, 1)``."""

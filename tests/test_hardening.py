@@ -170,3 +170,41 @@ def test_a_step_that_would_make_weights_non_finite_is_refused_before_any_weight_
     state = model.policy.optimizer.state_dict()["state"]
     assert all(float(s["step"]) == 0 and not s["exp_avg"].any() for s in state.values())
     assert all(th.isfinite(p).all() for p in model.policy.parameters())
+
+
+def test_a_fixed_features_extractor_stays_in_eval_mode():
+    """A BatchNorm extractor (fixed: nothing is trained by gradients) works at batch 1 and keeps its statistics."""
+    from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+
+    class BatchNormExtractor(BaseFeaturesExtractor):
+        def __init__(self, observation_space):
+            super().__init__(observation_space, features_dim=observation_space.shape[0])
+            self.bn = th.nn.BatchNorm1d(observation_space.shape[0]).requires_grad_(False)
+
+        def forward(self, obs):
+            return self.bn(obs)
+
+    model = MAPProp(
+        "MlpPolicy", "CartPole-v1", n_steps=1, seed=0, policy_kwargs={"features_extractor_class": BatchNormExtractor}
+    )
+    stats = model.policy.features_extractor.bn.running_mean.clone()
+    model.learn(20)
+    assert not model.policy.features_extractor.training
+    assert th.equal(stats, model.policy.features_extractor.bn.running_mean)
+
+
+@pytest.mark.parametrize("key, match", [("log_std_init", "last entry of actor_variances"), ("ortho_init", "Glorot")])
+def test_actor_critic_policy_arguments_are_refused_with_the_counterpart(key, match):
+    with pytest.raises(ValueError, match=f"does not take {key}: .*{match}"):
+        MAPProp("MlpPolicy", "Pendulum-v1", policy_kwargs={key: 0.0})
+
+
+def test_a_custom_rollout_buffer_is_refused_with_the_reason():
+    with pytest.raises(ValueError, match=r"rollout_buffer_class: .*hidden values"):
+        MAPProp("MlpPolicy", "CartPole-v1", rollout_buffer_class=None)
+
+
+def test_evaluate_actions_explains_why_it_does_not_exist():
+    model = MAPProp("MlpPolicy", "CartPole-v1")
+    with pytest.raises(NotImplementedError, match="no closed form"):
+        model.policy.evaluate_actions(th.zeros(1, 4), th.zeros(1))
