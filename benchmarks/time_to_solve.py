@@ -27,6 +27,8 @@ ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results" / "time_to_solve"
 TASKS = {"CartPole-v1": (475.0, 300_000), "Acrobot-v1": (-100.0, 300_000)}  # threshold, step cap
 ALGOS = ("mapprop", "ppo", "a2c")
+# variants: name -> (zoo algo, hyperparameter overrides); not run by default
+VARIANTS = {"mapprop_8envs": ("mapprop", {"n_envs": 8})}
 WINDOW = 20
 
 
@@ -61,6 +63,7 @@ def build(task: str, algo: str, seed: int, log_folder: str):
     from sb3_mapprop.zoo import register
 
     register()
+    algo, overrides = VARIANTS.get(algo, (algo, {}))
     args = argparse.Namespace(algo=algo, env=task, seed=seed)
     config = str(ROOT / "hyperparams" / "mapprop.yml") if algo == "mapprop" else None
     manager = rl_zoo3.train.ExperimentManager(
@@ -75,6 +78,7 @@ def build(task: str, algo: str, seed: int, log_folder: str):
         device="cpu",
         config=config,
         log_interval=-2,
+        hyperparams=dict(overrides),
     )
     model, _ = manager.setup_experiment()
     return model, manager
@@ -120,7 +124,7 @@ def report(results: Path) -> None:
     print("|---|---|---|---|---|---|---|")
     for task in TASKS:
         medians = {}
-        for algo in ALGOS:
+        for algo in (*ALGOS, *VARIANTS):
             runs = [r for r in rows if r["task"] == task and r["algo"] == algo]
             if not runs:
                 continue
@@ -130,15 +134,16 @@ def report(results: Path) -> None:
                 f"| {task} | {algo} | {len(runs)} | {sum(r['solved'] for r in runs)} | {secs:.1f} | "
                 f"{np.median([r['steps'] for r in runs]):.0f} | {np.median([r['episodes'] for r in runs]):.0f} |"
             )
-        if "mapprop" in medians and len(medians) > 1:
-            best = min(v for k, v in medians.items() if k != "mapprop")
-            print(f"| {task} | MAPProp / fastest peer | | | {medians['mapprop'] / best:.2f} | | |")
+        peers = [v for k, v in medians.items() if not k.startswith("mapprop")]
+        for name in [k for k in medians if k.startswith("mapprop")]:
+            if peers:
+                print(f"| {task} | {name} / fastest peer | | | {medians[name] / min(peers):.2f} | | |")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
-    parser.add_argument("--algos", nargs="+", default=list(ALGOS), choices=list(ALGOS))
+    parser.add_argument("--algos", nargs="+", default=list(ALGOS), choices=[*ALGOS, *VARIANTS])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
     parser.add_argument("--results", type=Path, default=RESULTS)
     parser.add_argument("--report", action="store_true")
