@@ -57,6 +57,11 @@ class SettledBatch:
     residual: float
 
 
+def concat(hiddens: list[th.Tensor], n: int) -> np.ndarray:
+    """Hidden layers side by side as one numpy array (empty for a network without hidden layers)."""
+    return th.cat(hiddens, dim=1).cpu().numpy() if hiddens else np.zeros((n, 0), dtype=np.float32)
+
+
 def batch_mean(values: np.ndarray) -> float:
     """The mean of a small array; for one sample (the per-step algorithm) without numpy's reduction machinery."""
     return float(values[0]) if values.size == 1 else float(values.mean())
@@ -254,8 +259,8 @@ class TorchBackend(Backend):
             actions,
             c_pot[:, 0].cpu().numpy(),
             log_probs.cpu().numpy().astype(np.float32),
-            th.cat(a_hs, dim=1).cpu().numpy(),
-            th.cat(c_hs, dim=1).cpu().numpy(),
+            concat(a_hs, n),
+            concat(c_hs, n),
             c_out[:, 0].cpu().numpy(),
         )
 
@@ -271,7 +276,7 @@ class TorchBackend(Backend):
         noise_std: float,
     ) -> SettledBatch:
         net = self.networks[name]
-        hiddens = list(th.split(self._tensor(hidden), net.hidden_sizes, dim=1))
+        hiddens = list(th.split(self._tensor(hidden), net.hidden_sizes, dim=1)) if net.hidden_sizes else []
         noise = self.settle_noise(n_steps, len(hidden), name, noise_std)
         settled = net.settle(
             x, hiddens, self._tensor(output), n_steps, step_sizes, noise=None if noise is None else self._tensor(noise)

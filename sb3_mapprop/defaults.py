@@ -23,6 +23,8 @@ EXPLAINED_VARIANCE_WINDOW = 1000
 def variances(n_hidden: int) -> list[float]:
     """sigma^2 per layer, output last, for ``n_hidden`` hidden layers: the reference's first-layer value,
     then its upper-layer value for every further layer (``VARIANCES`` for two hidden layers)."""
+    if n_hidden == 0:  # a single (output) layer
+        return [VARIANCES[-1]]
     return [VARIANCES[0], *[VARIANCES[1]] * (n_hidden - 1), VARIANCES[-1]]
 
 
@@ -30,6 +32,8 @@ def lr_scales(n_hidden: int, critic: bool = False) -> list[float]:
     """Per-layer multiples of ``learning_rate`` for ``n_hidden`` hidden layers: 1 for the first layer,
     1e-3 for further hidden layers, 1e-4 for the output (the reference's pattern; twice that for the critic)."""
     base = CRITIC_LR_SCALES if critic else ACTOR_LR_SCALES
+    if n_hidden == 0:  # the output layer is the first layer
+        return [base[0]]
     return [base[0], *[base[1]] * (n_hidden - 1), base[-1]]
 
 

@@ -56,22 +56,15 @@ def parse_net_arch(
         )
         arch = arch[0]
     if isinstance(arch, dict):
-        missing = {"pi", "vf"} - set(arch)
-        if missing:
-            raise ValueError(
-                f"net_arch as a dict needs both 'pi' and 'vf' (missing {sorted(missing)}): MAP propagation needs at "
-                f"least one hidden layer in the actor and in the critic, got {arch}"
-            )
-        pi_arch, vf_arch = arch["pi"], arch["vf"]
+        # as SB3: a missing key is a network without hidden layers
+        pi_arch, vf_arch = arch.get("pi", []), arch.get("vf", [])
     else:
         pi_arch = vf_arch = arch
     for name, sizes in (("net_arch pi", pi_arch), ("net_arch vf", vf_arch)):
-        if (
-            not isinstance(sizes, (list, tuple))
-            or len(sizes) == 0
-            or not all(isinstance(h, (int, np.integer)) and not isinstance(h, bool) and h > 0 for h in sizes)
+        if not isinstance(sizes, (list, tuple)) or not all(
+            isinstance(h, (int, np.integer)) and not isinstance(h, bool) and h > 0 for h in sizes
         ):
-            raise ValueError(f"{name} must list at least one hidden layer, each a positive integer width, got {sizes}")
+            raise ValueError(f"{name} must list hidden layer widths, each a positive integer, got {sizes}")
     return [int(h) for h in pi_arch], [int(h) for h in vf_arch]
 
 

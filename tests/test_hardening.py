@@ -47,8 +47,8 @@ def test_gae_only_arguments_warn_in_online_mode(kwargs):
         ({"n_settle_steps": 2.5}, "n_settle_steps must be an integer"),
         ({"gamma": "0.9"}, "gamma must be a finite number"),
         ({"actor_variances": (1e-50, 0.1, 0.1)}, "actor_variances must be finite and > 1e-30"),
-        ({"policy_kwargs": {"net_arch": [64.5, 32]}}, "positive integer width"),
-        ({"policy_kwargs": {"net_arch": {"pi": [8]}}}, "needs both 'pi' and 'vf'"),
+        ({"policy_kwargs": {"net_arch": [64.5, 32]}}, "each a positive integer"),
+        ({"policy_kwargs": {"net_arch": {"pi": [8, -1]}}}, "net_arch pi must list hidden layer widths"),
         ({"policy_kwargs": {"optimizer_kwargs": {"eps": 0.0}}}, "eps must be a finite number > 0"),
     ],
 )
@@ -208,3 +208,15 @@ def test_evaluate_actions_explains_why_it_does_not_exist():
     model = MAPProp("MlpPolicy", "CartPole-v1")
     with pytest.raises(NotImplementedError, match="no closed form"):
         model.policy.evaluate_actions(th.zeros(1, 4), th.zeros(1))
+
+
+@pytest.mark.parametrize("net_arch", [[], {"pi": [8]}, {"vf": [6]}])
+@pytest.mark.parametrize("mode", ["online", "gae"])
+def test_networks_without_hidden_layers_as_in_sb3(net_arch, mode):
+    """SB3's net_arch=[] (linear actor and critic) and a missing dict key (that network without hidden layers)."""
+    model = MAPProp("MlpPolicy", "CartPole-v1", policy_kwargs={"net_arch": net_arch}, mode=mode, n_steps=4, seed=0)
+    pi = net_arch.get("pi", []) if isinstance(net_arch, dict) else net_arch
+    assert model.policy.actor.hidden_sizes == pi
+    start = [p.detach().clone() for p in model.policy.parameters()]
+    model.learn(40)
+    assert all(not th.equal(a, b) for a, b in zip(start, model.policy.parameters(), strict=True))

@@ -101,7 +101,7 @@ def test_subproc_vec_env():
         ({"critic_rule": "mine"}, "critic_rule"),
         ({"n_steps": 0}, "n_steps"),
         ({"gae_lambda": 1.5}, "gae_lambda"),
-        ({"policy_kwargs": {"net_arch": []}}, "net_arch"),
+        ({"policy_kwargs": {"net_arch": [8, 0]}}, "net_arch"),
         ({"policy_kwargs": {"activation_fn": "tanh"}}, "activation_fn"),
         ({"policy_kwargs": {"actor_variances": (1, 1, 1)}}, "pass actor_variances to MAPProp"),
     ],
