@@ -35,14 +35,14 @@ MUTANTS = [
     Mutant(
         "kernel forward sample uses layer 1's noise std for every hidden layer",
         "sb3_mapprop/kernel.py",
-        "mean[n, k] + stds[l] * normal[n, k]",
-        "mean[n, k] + stds[0] * normal[n, k]",
+        "sd = np.float32(stds[layer])",
+        "sd = np.float32(stds[0])",
     ),
     Mutant(
         "kernel Gaussian output noise std set to the variance",
         "sb3_mapprop/kernel.py",
-        "np.sqrt(self.out_var), normal, uniform",
-        "self.out_var, normal, uniform",
+        "self._out_std = float(np.sqrt(self.out_var))",
+        "self._out_std = float(self.out_var)",
     ),
     Mutant(
         "kernel trace step drops the mean over envs",
