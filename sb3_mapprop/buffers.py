@@ -3,24 +3,24 @@
 from __future__ import annotations
 
 from collections.abc import Generator
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.buffers import RolloutBuffer
+from stable_baselines3.common.buffers import DictRolloutBuffer, RolloutBuffer
 from stable_baselines3.common.vec_env import VecNormalize
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs
 
 # what SB3's RolloutBuffer.get flattens, and the hidden values added here
-_ARRAYS = ("observations", "actions", "values", "log_probs", "advantages", "returns")
+_ARRAYS = ("actions", "values", "log_probs", "advantages", "returns")
 _EXTRA = ("actor_hidden", "critic_hidden", "critic_output")
 
 
 class MAPPropRolloutBufferSamples(NamedTuple):
     """A minibatch as numpy arrays (the update runs on them; nothing is backpropagated)."""
 
-    observations: np.ndarray
+    observations: Any  # an array, or a dict of arrays for Dict observations
     actions: np.ndarray
     old_values: np.ndarray
     old_log_prob: np.ndarray
@@ -96,11 +96,7 @@ class MAPPropRolloutBuffer(RolloutBuffer):
         self.actor_hidden[self.pos] = actor_hidden
         self.critic_hidden[self.pos] = critic_hidden
         self.critic_output[self.pos] = critic_output
-        if not isinstance(obs, np.ndarray):
-            raise TypeError(f"{type(self).__name__} stores array observations, got {type(obs).__name__}")
-        if isinstance(self.observation_space, spaces.Discrete):
-            obs = obs.reshape((self.n_envs, *self.obs_shape))
-        self.observations[self.pos] = obs
+        self._store_observation(obs)
         self.actions[self.pos] = action.reshape((self.n_envs, self.action_dim))
         self.rewards[self.pos] = reward
         self.episode_starts[self.pos] = episode_start
@@ -109,6 +105,20 @@ class MAPPropRolloutBuffer(RolloutBuffer):
         self.pos += 1
         if self.pos == self.buffer_size:
             self.full = True
+
+    def _store_observation(self, obs: VecEnvObs) -> None:
+        if not isinstance(obs, np.ndarray):
+            raise TypeError(f"{type(self).__name__} stores array observations, got {type(obs).__name__}")
+        if isinstance(self.observation_space, spaces.Discrete):
+            obs = obs.reshape((self.n_envs, *self.obs_shape))
+        self.observations[self.pos] = obs
+
+    def _flatten_observations(self) -> None:
+        self.observations = self.swap_and_flatten(self.observations)
+
+    def observations_at(self, index: int | np.ndarray) -> Any:
+        """The observations at a step (or flattened indices, once :meth:`get` has run)."""
+        return self.observations[index]
 
     def compute_returns_and_advantage(self, last_values: th.Tensor | np.ndarray, dones: np.ndarray) -> None:
         """SB3's GAE (same arithmetic, same order), from numpy ``last_values`` without a torch round trip.
@@ -137,6 +147,7 @@ class MAPPropRolloutBuffer(RolloutBuffer):
         assert self.full, "the rollout is not complete"
         indices = np.random.permutation(self.buffer_size * self.n_envs)
         if not self.generator_ready:
+            self._flatten_observations()
             for name in (*_ARRAYS, *_EXTRA):
                 self.__dict__[name] = self.swap_and_flatten(self.__dict__[name])
             self.generator_ready = True
@@ -147,7 +158,7 @@ class MAPPropRolloutBuffer(RolloutBuffer):
 
     def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> MAPPropRolloutBufferSamples:  # type: ignore[override]
         return MAPPropRolloutBufferSamples(
-            self.observations[batch_inds],
+            self.observations_at(batch_inds),
             self.actions[batch_inds],
             self.values[batch_inds].flatten(),
             self.log_probs[batch_inds].flatten(),
@@ -157,3 +168,24 @@ class MAPPropRolloutBuffer(RolloutBuffer):
             self.critic_hidden[batch_inds],
             self.critic_output[batch_inds].flatten(),
         )
+
+
+class MAPPropDictRolloutBuffer(MAPPropRolloutBuffer, DictRolloutBuffer):  # type: ignore[misc]  # numpy samples, not SB3's tensors
+    """:class:`MAPPropRolloutBuffer` for Dict observations (one array per key, as SB3's DictRolloutBuffer)."""
+
+    observations: dict[str, np.ndarray]  # type: ignore[assignment]
+
+    def _store_observation(self, obs: VecEnvObs) -> None:
+        if not isinstance(obs, dict):
+            raise TypeError(f"{type(self).__name__} stores Dict observations, got {type(obs).__name__}")
+        for key, value in obs.items():
+            if isinstance(self.observation_space.spaces[key], spaces.Discrete):  # type: ignore[attr-defined]
+                value = value.reshape((self.n_envs, *self.obs_shape[key]))  # type: ignore[index]
+            self.observations[key][self.pos] = value
+
+    def _flatten_observations(self) -> None:
+        for key, value in self.observations.items():
+            self.observations[key] = self.swap_and_flatten(value)
+
+    def observations_at(self, index: int | np.ndarray) -> Any:
+        return {key: value[index] for key, value in self.observations.items()}

@@ -20,7 +20,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs
 
 from sb3_mapprop import defaults
 from sb3_mapprop.backends import NETWORKS, PolicySample
-from sb3_mapprop.buffers import MAPPropRolloutBuffer
+from sb3_mapprop.buffers import MAPPropDictRolloutBuffer, MAPPropRolloutBuffer
 from sb3_mapprop.coagent import critic_coefficients
 from sb3_mapprop.optim import KernelAdam
 from sb3_mapprop.policies import SUPPORTED_ACTION_SPACES, CnnPolicy, MAPPropPolicy, MultiInputPolicy
@@ -275,7 +275,8 @@ class MAPProp(OnPolicyAlgorithm):
         self.policy = policy.to(self.device)
         self._fill_layer_defaults()
         self._validate_layer_lists()
-        self.rollout_buffer = MAPPropRolloutBuffer(
+        buffer_class = MAPPropDictRolloutBuffer if isinstance(self.observation_space, spaces.Dict) else MAPPropRolloutBuffer
+        self.rollout_buffer = buffer_class(
             self.n_steps,
             self.observation_space,
             self.action_space,
@@ -480,7 +481,11 @@ class MAPProp(OnPolicyAlgorithm):
                     and infos[idx].get("terminal_observation") is not None
                     and infos[idx].get("TimeLimit.truncated", False)
                 ):
-                    terminal_obs = np.expand_dims(infos[idx]["terminal_observation"], 0)
+                    terminal = infos[idx]["terminal_observation"]
+                    if isinstance(terminal, dict):
+                        terminal_obs: VecEnvObs = {key: np.expand_dims(value, 0) for key, value in terminal.items()}
+                    else:
+                        terminal_obs = np.expand_dims(terminal, 0)
                     rewards[idx] += self.gamma * self.policy.sample(terminal_obs).values[0]
             rollout_buffer.add_sample(
                 obs,
@@ -518,7 +523,7 @@ class MAPProp(OnPolicyAlgorithm):
                 delta = buf.advantages[t]  # one-step TD errors (the buffer's lambda is 0)
                 decay = (decay_rate * (1.0 - buf.episode_starts[t])).astype(np.float32)
                 yield UpdateBatch(
-                    buf.observations[t],
+                    buf.observations_at(t),
                     buf.actions[t],
                     buf.actor_hidden[t],
                     buf.critic_hidden[t],

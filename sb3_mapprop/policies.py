@@ -11,7 +11,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.preprocessing import is_image_space
-from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, CombinedExtractor, FlattenExtractor
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs
 
@@ -354,10 +354,22 @@ class CnnPolicy(MAPPropPolicy):
 
 
 class MultiInputPolicy(MAPPropPolicy):
-    """Refused with the alternative: Dict observations are not supported yet."""
+    """
+    :class:`MAPPropPolicy` for Dict observations: every key flattened (discrete ones one-hot) and
+    concatenated by SB3's ``CombinedExtractor``, which has no trainable parameters for vector keys.
+    Image keys are refused (SB3 would give them a CNN, which only backprop could train).
+    """
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        raise ValueError(
-            "MAPProp does not support Dict observations yet: wrap the env in gymnasium.wrappers.FlattenObservation "
-            "(one Box of every key, flattened and concatenated) and use 'MlpPolicy'"
-        )
+    def __init__(
+        self, observation_space: spaces.Space, action_space: spaces.Space, lr_schedule: Schedule, **kwargs: Any
+    ) -> None:
+        if not isinstance(observation_space, spaces.Dict):
+            raise ValueError(f"MultiInputPolicy is for Dict observation spaces, got {observation_space}; use 'MlpPolicy'")
+        images = [key for key, space in observation_space.spaces.items() if is_image_space(space)]
+        if images:
+            raise ValueError(
+                f"MultiInputPolicy cannot take the image keys {images}: SB3 feeds them through a CNN, which only "
+                "backpropagation could train. Flatten or downsample them into vectors, or drop them"
+            )
+        kwargs.setdefault("features_extractor_class", CombinedExtractor)
+        super().__init__(observation_space, action_space, lr_schedule, **kwargs)

@@ -61,23 +61,44 @@ def test_frozen_lake_discrete_observations():
     assert 0 <= int(action) < 4
 
 
-@pytest.mark.parametrize("policy, match", [("CnnPolicy", "backpropagation"), ("MultiInputPolicy", "FlattenObservation")])
-def test_refused_policies_say_why_and_what_to_use(policy, match):
-    env = SpaceEnv(
-        spaces.Dict({"a": spaces.Box(-1, 1, (2,), np.float32)})
-        if policy == "MultiInputPolicy"
-        else spaces.Box(0, 255, (36, 36, 1), np.uint8)
-    )
-    with pytest.raises(ValueError, match=match):
-        MAPProp(policy, env)
+def test_cnn_policy_is_refused_with_the_reason():
+    with pytest.raises(ValueError, match="backpropagation"):
+        MAPProp("CnnPolicy", SpaceEnv(spaces.Box(0, 255, (36, 36, 1), np.uint8)))
 
 
-def test_dict_observations_point_to_the_flattening_wrapper():
-    env = SpaceEnv(spaces.Dict({"a": spaces.Box(-1, 1, (2,), np.float32), "b": spaces.Discrete(3)}))
+DICT_SPACE = spaces.Dict({"a": spaces.Box(-1, 1, (2,), np.float32), "b": spaces.Discrete(3), "c": spaces.MultiBinary(2)})
+
+
+@pytest.mark.parametrize("mode", ["online", "gae"])
+def test_dict_observations_with_multi_input_policy(mode, tmp_path):
+    """Each key flattened (discrete ones one-hot) and concatenated, no trainable extractor; save/load too."""
     with pytest.raises(ValueError, match="MultiInputPolicy"):
-        MAPProp("MlpPolicy", env)
-    model = MAPProp("MlpPolicy", gym.wrappers.FlattenObservation(env), seed=0).learn(20)
-    assert model.policy.actor.weights[0].shape[0] == 5
+        MAPProp("MlpPolicy", SpaceEnv(DICT_SPACE))
+    env = make_vec_env(lambda: SpaceEnv(DICT_SPACE), n_envs=2, seed=0)
+    model = MAPProp("MultiInputPolicy", env, mode=mode, n_steps=4, seed=0)
+    assert model.policy.actor.weights[0].shape[0] == 2 + 3 + 2
+    start = [p.detach().clone() for p in model.policy.parameters()]
+    model.learn(40)
+    assert any(not np.array_equal(a, b.detach()) for a, b in zip(start, model.policy.parameters(), strict=True))
+    obs = {key: np.stack([space.sample() for _ in range(3)]) for key, space in DICT_SPACE.spaces.items()}
+    model.save(tmp_path / "m.zip")
+    loaded = MAPProp.load(tmp_path / "m.zip")
+    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
+
+
+def test_goal_env_learns_with_multi_input_policy():
+    from stable_baselines3.common.envs import BitFlippingEnv
+
+    model = MAPProp("MultiInputPolicy", BitFlippingEnv(n_bits=4), n_steps=8, seed=0).learn(300)
+    assert model.policy.actor.weights[0].shape[0] == 12
+
+
+def test_image_keys_in_dict_observations_are_refused_with_the_reason():
+    space = spaces.Dict({"img": spaces.Box(0, 255, (36, 36, 1), np.uint8), "v": spaces.Box(-1, 1, (2,), np.float32)})
+    with pytest.raises(ValueError, match="image keys \\['img'\\]"):
+        MAPProp("MultiInputPolicy", SpaceEnv(space))
+    model = MAPProp("MlpPolicy", gym.wrappers.FlattenObservation(SpaceEnv(DICT_SPACE)), seed=0).learn(20)
+    assert model.policy.actor.weights[0].shape[0] == 7
 
 
 def test_multidiscrete_action_space_with_a_2d_nvec_is_refused():
