@@ -96,8 +96,8 @@ MUTANTS = [
     Mutant(
         "critic_rule left out of the save",
         "sb3_mapprop/mapprop.py",
-        'return [*super()._excluded_save_params(), "_explained_variance"]',
-        'return [*super()._excluded_save_params(), "_explained_variance", "critic_rule"]',
+        '            "_residual_sums",\n        ]',
+        '            "_residual_sums",\n            "critic_rule",\n        ]',
     ),
     Mutant(
         "the sampler's state is not saved",
