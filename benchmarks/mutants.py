@@ -114,8 +114,8 @@ MUTANTS = [
     Mutant(
         "learning-rate annealing never progresses",
         "sb3_mapprop/mapprop.py",
-        "frac = min(1.0, self.num_timesteps / self.lr_anneal_steps)",
-        "frac = min(0.0, self.num_timesteps / self.lr_anneal_steps)",
+        "return min(1.0, self.num_timesteps / self.n_envs / self.lr_anneal_steps)",
+        "return min(0.0, self.num_timesteps / self.n_envs / self.lr_anneal_steps)",
     ),
     Mutant("the non-finite guard is off", "sb3_mapprop/mapprop.py", "if not np.isfinite(squares).all():", "if False:"),
     Mutant(

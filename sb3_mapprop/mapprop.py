@@ -147,7 +147,8 @@ class MAPProp(OnPolicyAlgorithm):
     :param actor_lr_scales_end: per-layer scales reached after ``lr_anneal_steps`` env steps
         (linear from ``actor_lr_scales``, then constant); None keeps them constant
     :param critic_lr_scales_end: the same for the critic
-    :param lr_anneal_steps: env steps of the linear annealing (the reference's ``end_t``)
+    :param lr_anneal_steps: steps per env of the linear annealing (the reference's ``end_t``, which counts
+        its updates at batch 1): with n envs it ends after ``n * lr_anneal_steps`` env steps
     :param critic_rule: ``"paper"`` (eq. 17, the gradient times ``A - A_bar``; the default, it learned
         CartPole faster in docs/results.md) or ``"reference"`` (the authors' code: semi-gradient TD on
         the output mean)
@@ -383,15 +384,12 @@ class MAPProp(OnPolicyAlgorithm):
             )
 
     def _validate_layer_lists(self) -> None:
+        """The per-layer lists against the networks' depth, kept as validated floats."""
         for name in NETWORKS:
             n = getattr(self.policy, name).n_layers
-            check_positive_list(f"{name}_lr_scales", getattr(self, f"{name}_lr_scales"), n)
-            end = getattr(self, f"{name}_lr_scales_end")
-            if end is not None:
-                check_positive_list(f"{name}_lr_scales_end", end, n)
-            settle_lr = getattr(self, f"{name}_settle_lr")
-            if settle_lr is not None:
-                check_positive_list(f"{name}_settle_lr", settle_lr, n - 1)
+            for key, length in ((f"{name}_lr_scales", n), (f"{name}_lr_scales_end", n), (f"{name}_settle_lr", n - 1)):
+                if getattr(self, key) is not None:
+                    setattr(self, key, check_positive_list(key, getattr(self, key), length))
 
     def settle_step_sizes(self, network: str) -> list[float]:
         """alpha_h of each hidden layer of ``"actor"`` or ``"critic"``: given, or 0.5 * its variance."""
@@ -400,17 +398,24 @@ class MAPProp(OnPolicyAlgorithm):
             return [float(a) for a in given]
         return defaults.settle_step_sizes(getattr(self.policy, network).hidden_variances)
 
+    def _anneal_fraction(self) -> float:
+        """How far the per-layer scales are annealed: steps per env over ``lr_anneal_steps`` (every env
+        steps once per update, so n envs anneal over as many updates as one)."""
+        if self.lr_anneal_steps <= 0:
+            return 1.0
+        return min(1.0, self.num_timesteps / self.n_envs / self.lr_anneal_steps)
+
     def layer_learning_rates(self, network: str) -> list[float]:
         """Current rate of each layer: ``learning_rate(progress) * scale``, the scale annealed linearly."""
         base = self.lr_schedule(self._current_progress_remaining)
         start = getattr(self, f"{network}_lr_scales")
         end = getattr(self, f"{network}_lr_scales_end") or start
-        frac = min(1.0, self.num_timesteps / self.lr_anneal_steps) if self.lr_anneal_steps > 0 else 1.0
+        frac = self._anneal_fraction()
         return [base * (s + (e - s) * frac) for s, e in zip(start, end, strict=True)]
 
     def _update_learning_rate(self, optimizers: Any = None) -> None:
         base = self.lr_schedule(self._current_progress_remaining)
-        frac = min(1.0, self.num_timesteps / self.lr_anneal_steps) if self.lr_anneal_steps > 0 else 1.0
+        frac = self._anneal_fraction()
         scales = tuple(
             None if s is None else tuple(s)
             for s in (self.actor_lr_scales, self.actor_lr_scales_end, self.critic_lr_scales, self.critic_lr_scales_end)

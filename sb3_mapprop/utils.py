@@ -19,9 +19,17 @@ def check_positive_list(name: str, values: Sequence[float], length: int, minimum
     """
     if isinstance(values, (str, bytes)) or not isinstance(values, Sequence | np.ndarray):
         raise ValueError(f"{name} must be a list of {length} numbers (one per layer, output last), got {values!r}")
-    if not all(isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) for v in values):
-        raise ValueError(f"{name} must be a list of numbers, got {list(values)}")
-    floats = [float(v) for v in values]
+    floats = []
+    for v in values:
+        # a numeric string is taken: PyYAML reads "1e-6" (no dot) as a string, as in RL-Zoo files
+        if isinstance(v, str):
+            try:
+                v = float(v)
+            except ValueError:
+                raise ValueError(f"{name} must be a list of numbers, got {list(values)}") from None
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+            raise ValueError(f"{name} must be a list of numbers, got {list(values)}")
+        floats.append(float(v))
     if len(floats) != length:
         raise ValueError(f"{name} must have {length} entries (one per layer, output last), got {len(floats)}: {floats}")
     if not all(np.isfinite(v) and v > minimum for v in floats):

@@ -220,3 +220,11 @@ def test_networks_without_hidden_layers_as_in_sb3(net_arch, mode):
     start = [p.detach().clone() for p in model.policy.parameters()]
     model.learn(40)
     assert all(not th.equal(a, b) for a, b in zip(start, model.policy.parameters(), strict=True))
+
+
+def test_per_layer_lists_take_yaml_style_numeric_strings_and_refuse_others():
+    # PyYAML reads 1e-6 (no dot) as the string "1e-06"
+    model = MAPProp("MlpPolicy", "CartPole-v1", actor_lr_scales_end=[0.1, "1e-04", "1e-06"], lr_anneal_steps=10)
+    assert model.actor_lr_scales_end == [0.1, 1e-4, 1e-6]
+    with pytest.raises(ValueError, match="actor_lr_scales must be a list of numbers"):
+        MAPProp("MlpPolicy", "CartPole-v1", actor_lr_scales=[1.0, "fast", 1e-4])

@@ -6,6 +6,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import Logger
 
 from sb3_mapprop import MAPProp
@@ -187,3 +188,13 @@ def test_mountaincar_wrappers_from_the_yaml():
         assert reward == pytest.approx(plain_reward, rel=1e-5) and -5.0 <= reward <= 5.0
     env.unwrapped.state = np.array([0.44, 0.07])  # one push from the goal: raw reward is +100 - cost
     assert env.step(np.array([0.0], dtype=np.float32))[1] == 5.0
+
+
+def test_annealing_counts_steps_per_env():
+    """n envs anneal over as many updates as one env: lr_anneal_steps counts steps per env."""
+    kwargs = dict(actor_lr_scales=(1.0, 1.0, 1.0), actor_lr_scales_end=(0.0 + 1e-9, 1.0, 1.0), lr_anneal_steps=100)
+    one = MAPProp("MlpPolicy", make_vec_env("CartPole-v1", n_envs=1), **kwargs)
+    four = MAPProp("MlpPolicy", make_vec_env("CartPole-v1", n_envs=4), **kwargs)
+    one.num_timesteps, four.num_timesteps = 50, 200
+    assert one.layer_learning_rates("actor") == four.layer_learning_rates("actor")
+    assert one.layer_learning_rates("actor")[0] == pytest.approx(0.5 * 1e-2, rel=1e-6)
