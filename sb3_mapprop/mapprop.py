@@ -25,7 +25,7 @@ from sb3_mapprop.coagent import critic_coefficients
 from sb3_mapprop.optim import KernelAdam
 from sb3_mapprop.policies import SUPPORTED_ACTION_SPACES, CnnPolicy, MAPPropPolicy, MultiInputPolicy
 from sb3_mapprop.traces import EligibilityTraces
-from sb3_mapprop.utils import WindowedExplainedVariance, check_integer, check_positive_list, check_real
+from sb3_mapprop.utils import WindowedExplainedVariance, check_integer, check_positive_list, check_real, refuse_unsupported
 
 SelfMAPProp = TypeVar("SelfMAPProp", bound="MAPProp")
 
@@ -55,15 +55,6 @@ UNSUPPORTED = {
     "rollout_buffer_class": "MAPProp's rollout buffer also stores the sampled hidden values, the settling's start",
     "rollout_buffer_kwargs": "MAPProp's rollout buffer also stores the sampled hidden values, the settling's start",
 }
-
-
-def refuse_unsupported(kwargs: dict[str, Any]) -> None:
-    """A clear error for an argument MAPProp does not take (naming why, for A2C/PPO arguments)."""
-    for key in kwargs:
-        if key in UNSUPPORTED:
-            raise ValueError(f"MAPProp does not take {key}: {UNSUPPORTED[key]}")
-    if kwargs:
-        raise TypeError(f"MAPProp got unexpected keyword arguments {sorted(kwargs)}")
 
 
 def check_env_output(obs: VecEnvObs, rewards: np.ndarray) -> None:
@@ -208,7 +199,7 @@ class MAPProp(OnPolicyAlgorithm):
         _init_setup_model: bool = True,
         **unsupported: Any,
     ) -> None:
-        refuse_unsupported(unsupported)
+        refuse_unsupported("MAPProp", unsupported, UNSUPPORTED)
         super().__init__(
             policy,  # type: ignore[arg-type]  # any BasePolicy works; SB3 annotates ActorCriticPolicy
             env,

@@ -366,30 +366,12 @@ class KernelAdam(th.optim.Adam):
                 p.copy_(master)
 
 
-@njit(cache=True)
-def copy_arrays(sources, targets):
-    """``targets[i][:] = sources[i]`` for every pair, one compiled call."""
-    for a in range(len(sources)):
-        targets[a][:] = sources[a]
-
-
-@njit(cache=True)
-def first_non_finite(arrays):
-    """Index of the first array holding a non-finite entry, or -1."""
-    for a in range(len(arrays)):
-        flat = arrays[a]
-        for i in range(flat.size):
-            if not np.isfinite(flat[i]):
-                return a
-    return -1
-
-
 class StepGuard:
     """
     Takes an optimizer step and keeps it only if every resulting parameter is finite; otherwise the
-    parameters and the optimizer's state are put back as they were. For :class:`KernelAdam` on the CPU
-    the copy and the check are compiled calls over flat views (a few microseconds); any other optimizer
-    is snapshotted with torch (slower, but the same guarantee).
+    parameters and the optimizer's state stay (or are put back) as they were. :class:`KernelAdam`'s
+    compiled step is checked before it is taken (:meth:`KernelAdam.checked_step`, a few microseconds);
+    any other step is snapshotted with torch and undone (slower, the same guarantee).
 
     :param optimizer: the optimizer
     """
@@ -397,25 +379,6 @@ class StepGuard:
     def __init__(self, optimizer: th.optim.Optimizer) -> None:
         self.optimizer = optimizer
         self.params = [p for g in optimizer.param_groups for p in g["params"]]
-        self._key: tuple | None = None
-
-    def _kernel_state(self) -> tuple | None:
-        optimizer = self.optimizer
-        if not isinstance(optimizer, KernelAdam):
-            return None
-        views = optimizer._prepare()
-        if views is None:
-            return None
-        if self._key is None or self._key[0] is not views:
-            # what a step changes: parameters, both moments, step counters, float64 masters
-            state = (*views[0], *views[2], *views[3], *views[4])
-            masters = tuple(views[5]) if optimizer.master_weights else ()
-            live = tuple(a for a in (*state, *masters) if a.dtype == np.float32) or ()
-            live64 = tuple(a for a in (*state, *masters) if a.dtype != np.float32)
-            backup = tuple(a.copy() for a in live)
-            backup64 = tuple(a.copy() for a in live64)
-            self._key = (views, live, backup, live64, backup64)
-        return self._key
 
     def step(self, step: Callable[[], Any]) -> int:
         """Run ``step``; :return: -1 if it was kept, else the index (optimizer order) of the first parameter
@@ -425,19 +388,6 @@ class StepGuard:
                 return self.optimizer.checked_step()
             except LookupError:
                 pass
-        kernel_state = self._kernel_state()
-        if kernel_state is not None:
-            views, live, backup, live64, backup64 = kernel_state
-            copy_arrays(live, backup)
-            if live64:
-                copy_arrays(live64, backup64)
-            step()
-            bad = first_non_finite(views[0])
-            if bad >= 0:
-                copy_arrays(backup, live)
-                if live64:
-                    copy_arrays(backup64, live64)
-            return bad
         saved_params = [p.detach().clone() for p in self.params]
         saved_state = copy.deepcopy(self.optimizer.state_dict())
         step()

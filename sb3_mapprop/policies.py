@@ -27,7 +27,7 @@ from sb3_mapprop.coagent import (
     OutputHead,
 )
 from sb3_mapprop.optim import KernelAdam, StepGuard
-from sb3_mapprop.utils import check_positive_list
+from sb3_mapprop.utils import check_positive_list, refuse_unsupported
 
 SUPPORTED_ACTION_SPACES = (spaces.Discrete, spaces.Box, spaces.MultiDiscrete, spaces.MultiBinary)
 
@@ -78,15 +78,6 @@ UNSUPPORTED_POLICY_ARGUMENTS = {
     "ortho_init": "the weights start Glorot-uniform with zero biases, the reference's initialisation",
     "share_features_extractor": "actor and critic share the features extractor, which has no trainable parameters",
 }
-
-
-def refuse_policy_arguments(kwargs: dict[str, Any]) -> None:
-    """A clear error for an ActorCriticPolicy argument MAPPropPolicy does not take."""
-    for key in kwargs:
-        if key in UNSUPPORTED_POLICY_ARGUMENTS:
-            raise ValueError(f"MAPPropPolicy does not take {key}: {UNSUPPORTED_POLICY_ARGUMENTS[key]}")
-    if kwargs:
-        raise TypeError(f"MAPPropPolicy got unexpected keyword arguments {sorted(kwargs)}")
 
 
 def make_head(action_space: spaces.Space, temperature: float, output_variance: float) -> OutputHead:
@@ -156,7 +147,7 @@ class MAPPropPolicy(BasePolicy):
         use_sde: bool = False,
         **unsupported: Any,
     ) -> None:
-        refuse_policy_arguments(unsupported)
+        refuse_unsupported("MAPPropPolicy", unsupported, UNSUPPORTED_POLICY_ARGUMENTS)
         if use_sde:
             raise ValueError("use_sde is not supported by MAPPropPolicy (exploration comes from its stochastic units)")
         if optimizer_kwargs is None:

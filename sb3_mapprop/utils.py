@@ -60,6 +60,21 @@ def check_real(name: str, value: object, low: float = -np.inf, high: float = np.
     return float(value)
 
 
+def refuse_unsupported(owner: str, kwargs: dict[str, object], reasons: dict[str, str]) -> None:
+    """A clear error for keyword arguments ``owner`` does not take: the reason for known ones (other
+    algorithms' or policies' arguments), Python's ``TypeError`` for the rest.
+
+    :param owner: the class name, for the message
+    :param kwargs: the arguments left over
+    :param reasons: why each known argument has no meaning here (or what to use instead)
+    """
+    for key in kwargs:
+        if key in reasons:
+            raise ValueError(f"{owner} does not take {key}: {reasons[key]}")
+    if kwargs:
+        raise TypeError(f"{owner} got unexpected keyword arguments {sorted(kwargs)}")
+
+
 class WindowedExplainedVariance:
     """
     Explained variance of predicted values over the last ``window`` (value, return) pairs: a rollout of
