@@ -20,7 +20,21 @@ from gymnasium import spaces
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs
 
 from sb3_mapprop import kernel
-from sb3_mapprop.coagent import CoagentNetwork, gaussian_log_prob, per_sample_weight_gradients, weight_gradients
+from sb3_mapprop.asynchronous import UnitState
+from sb3_mapprop.coagent import (
+    AsyncSettings,
+    CategoricalHead,
+    CoagentNetwork,
+    GaussianHead,
+    MultiCategoricalHead,
+    gaussian_log_prob,
+    output_change,
+    per_sample_weight_gradients,
+    potential_scale,
+    trace_scale,
+    unit_momentum,
+    weight_gradients,
+)
 from sb3_mapprop.traces import EligibilityTraces
 
 if TYPE_CHECKING:
@@ -103,6 +117,96 @@ class Backend(ABC):
         width = sum(self.networks[name].hidden_sizes)
         return (noise_std * self.rng.standard_normal((n_steps, n, width))).astype(np.float32)
 
+    def async_draws(
+        self, name: str, n: int, settings: AsyncSettings, clamped: bool, deterministic: bool, rng: np.random.Generator
+    ) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+        """One asynchronous phase's noise, the kernel's layout: the output's draws for every tick (standard
+        normal ``(ticks, n, potentials)`` for a Gaussian head, uniform ``(ticks, n, uniform draws)`` for a
+        discrete one; none when the output is clamped or its mode is taken), then the random schedule's
+        uniform draws ``(ticks, n, hidden layers)``."""
+        net = self.networks[name]
+        ticks = settings.n_ticks
+        normal = uniform = schedule = None
+        if not (clamped or deterministic):
+            if isinstance(net.head, GaussianHead):
+                normal = rng.standard_normal((ticks, n, net.head.n_potentials), dtype=np.float32)
+            else:
+                uniform = rng.random((ticks, n, net.head.n_uniform), dtype=np.float32)
+        if settings.schedule == "random" and net.hidden_sizes:
+            schedule = rng.random((ticks, n, len(net.hidden_sizes)), dtype=np.float32)
+        return normal, uniform, schedule
+
+    def async_phase(
+        self,
+        name: str,
+        x: Any,
+        units: UnitState,
+        settings: AsyncSettings,
+        step_sizes: list[float],
+        clamped: bool,
+        decay: float,
+        traces: EligibilityTraces | None,
+        events: np.ndarray,
+        deterministic: bool = False,
+        rng: np.random.Generator | None = None,
+    ) -> np.ndarray:
+        """
+        N' ticks of Algorithm 3 for ``name`` (lines 21-25, or with ``clamped`` lines 32-35), in place on
+        ``units``: each tick samples the output (or keeps it clamped), updates the output's momentum and
+        trace, then runs HIDDEN_UNITS_UPDATE on every hidden layer the schedule picks (eq. 8, 12, 13 and
+        a queued TD error applied to the layer's gradient).
+
+        The critic's traces carry the factor ``A - A_bar`` (eq. 17). Without ``traces`` (acting only,
+        ``predict``) no trace is kept and no TD error is applied. A TD error applied to a layer
+        adds ``-delta z / n_envs`` to its parameters' gradients and marks it in ``events`` (the optimizer
+        steps after the env step).
+
+        :param rng: where the phase's noise comes from (the policy's generator by default)
+        :return: the output layer's potential after the phase, ``(n, potentials)`` (the critic's ``A_bar`` first)
+        """
+        return torch_async_phase(
+            self, name, x, units, settings, step_sizes, clamped, decay, traces, events, deterministic, rng or self.rng
+        )
+
+    def async_deliver(
+        self,
+        name: str,
+        deltas: np.ndarray,
+        envs: np.ndarray,
+        traces: EligibilityTraces,
+        events: np.ndarray,
+        layers: str,
+        units: UnitState | None = None,
+    ) -> None:
+        """
+        A TD error reaching ``name``'s layers directly: ``layers="output"`` is line 30 (the output layer's
+        ``W^L += alpha delta z^L``); ``"all"`` is the episode's last TD error, applied to every layer
+        with its trace as it is (with the errors still queued in ``units``, which are emptied), since the
+        units are reset before they would next update.
+
+        :param deltas: per env, the TD error; only the envs in the boolean mask ``envs`` take it
+        """
+        net = self.networks[name]
+        n = len(deltas)
+        chosen = [net.n_layers - 1] if layers == "output" else list(range(net.n_layers))
+        weight = np.where(envs, deltas, 0.0).astype(np.float32)
+        for layer in chosen:
+            per_env = weight.copy()
+            if layers == "all" and units is not None and layer < net.n_layers - 1:
+                queued = units.queue[:, layer, :].sum(-1)
+                per_env = per_env + np.where(envs, queued, 0.0).astype(np.float32)
+            if not per_env.any():
+                continue
+            zw, zb = traces.weights[name][layer], traces.biases[name][layer]
+            scaled = th.as_tensor(per_env / n, device=zw.device, dtype=zw.dtype)
+            net.weights[layer].grad.sub_(th.tensordot(scaled, zw, dims=1))  # type: ignore[union-attr]
+            net.biases[layer].grad.sub_(th.tensordot(scaled, zb, dims=1))  # type: ignore[union-attr]
+            events[layer] = True
+        if layers == "all" and units is not None:
+            idx = np.flatnonzero(envs)
+            units.queue[idx] = 0.0
+            units.queue_len[idx] = 0
+
     @abstractmethod
     def features(self, obs: VecEnvObs) -> Any:
         """The networks' input ``H^0`` for a batch of raw observations."""
@@ -144,6 +248,11 @@ class Backend(ABC):
         :param coef: per-sample factor on the local gradient (1 for the actor; the critic rule's factor)
         :param signal: per-sample reinforcement: TD error, advantage, or the critic's target error
         """
+
+    def zero_gradients(self) -> None:
+        """Zero every parameter's gradient (the asynchronous mode adds its TD-error updates into them)."""
+        for p in self.params:
+            p.grad.zero_()  # type: ignore[union-attr]
 
     @abstractmethod
     def squared_norms(self) -> np.ndarray:
@@ -226,6 +335,10 @@ class KernelBackend(Backend):
 
     def squared_norms(self) -> np.ndarray:
         return kernel.squared_norms(self._flat_grads)
+
+    def zero_gradients(self) -> None:
+        for g in self._flat_grads:
+            g.fill(0.0)
 
 
 class TorchBackend(Backend):
@@ -313,6 +426,134 @@ class TorchBackend(Backend):
     def squared_norms(self) -> np.ndarray:
         norms = th._foreach_norm([p.grad for p in self.params])  # type: ignore[misc]
         return th.stack(norms).cpu().double().numpy() ** 2
+
+
+def _head_action(net: CoagentNetwork, values: th.Tensor) -> th.Tensor:
+    """The output's stored value (float, ``(n, values)``) as the head takes it."""
+    if isinstance(net.head, CategoricalHead):
+        return values[:, 0].long()
+    if isinstance(net.head, MultiCategoricalHead):
+        return values.long()
+    return values
+
+
+@th.no_grad()
+def torch_async_phase(
+    backend: Backend,
+    name: str,
+    x: th.Tensor | np.ndarray,
+    units: UnitState,
+    settings: AsyncSettings,
+    step_sizes: list[float],
+    clamped: bool,
+    decay: float,
+    traces: EligibilityTraces | None,
+    events: np.ndarray,
+    deterministic: bool,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """:meth:`Backend.async_phase` in torch, on the networks' device (the kernel's reference)."""
+    net = backend.networks[name]
+    param = net.weights[0]
+    device, dtype = param.device, param.dtype
+    tensor = lambda a: th.as_tensor(a, device=device, dtype=dtype)  # noqa: E731
+    x = tensor(x)
+    n = x.shape[0]
+    n_hidden = len(net.hidden_sizes)
+    last = net.n_layers - 1
+    normal, uniform, schedule = backend.async_draws(name, n, settings, clamped, deterministic, rng)
+    hiddens = list(th.split(tensor(units.hidden), net.hidden_sizes, dim=1)) if n_hidden else []
+    values = tensor(units.output)
+    momentum = tensor(units.momentum)
+    g_hidden = list(th.split(momentum[:, : sum(net.hidden_sizes)], net.hidden_sizes, dim=1)) if n_hidden else []
+    g_out = momentum[:, sum(net.hidden_sizes) :]
+    sampled = th.as_tensor(units.sampled, device=device)
+    queue = th.as_tensor(units.queue, device=device, dtype=dtype)
+    queue_len = th.as_tensor(units.queue_len, device=device)
+    critic = name == "critic"
+    n_envs = n if traces is None else traces.n_envs
+
+    def coefficient(potential: th.Tensor) -> th.Tensor:
+        # eq. 17: the critic's local gradients carry (A - A_bar), A_bar the mean at the current H^{L-1}
+        return (values[:, 0] - potential[:, 0]).reshape(-1, 1) if critic else th.ones((n, 1), device=device, dtype=dtype)
+
+    for tick in range(settings.n_ticks):
+        inputs = [x, *hiddens]
+        potential = net.potential(last, inputs[-1])
+        # lines 22-24 (sampled) or 33-34 (clamped): the output unit, its momentum and trace
+        if not clamped:
+            if deterministic:
+                new = net.head.mode(potential)
+            else:
+                new = net.head.sample(
+                    potential,
+                    normal=None if normal is None else tensor(normal[tick]),
+                    uniform=None if uniform is None else tensor(uniform[tick]),
+                )
+            new_values = new.to(dtype).reshape(n, -1)
+            change = output_change(net.head, values, new_values)
+            if not isinstance(net.head, GaussianHead):  # an episode's first choice is a change (from 0 for a Gaussian)
+                change = th.where(sampled.reshape(-1, 1), change, th.ones_like(change))
+            g_out = unit_momentum(g_out, change, settings.beta)
+            values = new_values
+            sampled = th.ones_like(sampled)
+        else:
+            g_out = settings.beta * g_out
+        if traces is not None:
+            scale = potential_scale(net.head, trace_scale(g_out, settings.eps, settings.alpha))
+            signal = net.head.signal(potential, _head_action(net, values)) * scale * coefficient(potential)
+            traces.weights[name][last].mul_(decay).add_(inputs[-1].unsqueeze(-1) * signal.unsqueeze(-2))
+            traces.biases[name][last].mul_(decay).add_(signal)
+        if not n_hidden:
+            continue
+        # line 25/35: one HIDDEN_UNITS_UPDATE of every hidden layer the schedule picks (lines 6-12)
+        if schedule is None:
+            active = th.ones((n, n_hidden), dtype=th.bool, device=device)
+        else:
+            active = th.as_tensor(schedule[tick] < settings.update_prob, device=device)
+        action = _head_action(net, values)
+        signals, means, _ = net.unit_signals(x, hiddens, action)
+        grads = net.hidden_gradient(hiddens, signals, means)
+        for layer in range(n_hidden):
+            on = active[:, layer : layer + 1].to(dtype)
+            change = step_sizes[layer] * grads[layer] * on  # eq. 8
+            hiddens[layer] = hiddens[layer] + change
+            moved = unit_momentum(g_hidden[layer], change, settings.beta)  # eq. 12
+            g_hidden[layer] = th.where(on > 0, moved, g_hidden[layer])
+        if traces is None:
+            continue
+        signals, _, potential = net.unit_signals(x, hiddens, action)
+        coef = coefficient(potential)
+        inputs = [x, *hiddens]
+        for layer in range(n_hidden):
+            on = active[:, layer]
+            scale = trace_scale(g_hidden[layer], settings.eps, settings.alpha)  # eq. 13
+            signal = signals[layer] * scale * coef
+            zw, zb = traces.weights[name][layer], traces.biases[name][layer]
+            keep = th.where(on, decay, 1.0).to(dtype)
+            add = on.to(dtype).reshape(-1, 1)
+            zw.mul_(keep.reshape(-1, 1, 1)).add_(inputs[layer].unsqueeze(-1) * (signal * add).unsqueeze(-2))
+            zb.mul_(keep.reshape(-1, 1)).add_(signal * add)
+            # lines 10-12: a queued TD error, applied with the trace as it is now
+            pop = on & (queue_len[:, layer] > 0)
+            if bool(pop.any()):
+                delta = th.where(pop, queue[:, layer, 0], th.zeros((), device=device, dtype=dtype)) / n_envs
+                net.weights[layer].grad.sub_(th.tensordot(delta, zw, dims=1))  # type: ignore[union-attr]
+                net.biases[layer].grad.sub_(th.tensordot(delta, zb, dims=1))  # type: ignore[union-attr]
+                events[layer] = True
+                rows = th.nonzero(pop).reshape(-1)
+                queue[rows, layer] = th.roll(queue[rows, layer], -1, dims=-1)
+                queue[rows, layer, -1] = 0.0
+                queue_len[rows, layer] -= 1
+    potential = net.potential(last, hiddens[-1] if n_hidden else x)
+    if n_hidden:
+        units.hidden[:] = th.cat(hiddens, dim=1).cpu().numpy()
+    units.output[:] = values.cpu().numpy()
+    units.sampled[:] = sampled.cpu().numpy()
+    units.momentum[:] = th.cat([*g_hidden, g_out], dim=1).cpu().numpy()
+    units.queue[:] = queue.cpu().numpy()
+    units.queue_len[:] = queue_len.cpu().numpy()
+    return potential.cpu().numpy()
 
 
 def make_backend(policy: MAPPropPolicy) -> Backend:

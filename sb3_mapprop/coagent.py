@@ -486,3 +486,73 @@ def critic_weight_gradients(
     """
     coefs = error * critic_coefficients(rule, output, mean_before, settled.output_potential[:, 0])
     return weight_gradients(net.layer_inputs(obs, settled.hiddens), settled.signals, coefs)
+
+
+# ------------------------------------------------------------- asynchronous MAP propagation (section 3.2)
+SCHEDULES = ("paper", "random")
+
+
+@dataclass(frozen=True)
+class AsyncSettings:
+    """
+    The constants of Algorithm 3 (the appendix's values by default).
+
+    :param n_ticks: N', hidden-unit updates per phase (output sampled, then clamped)
+    :param beta: beta of the unit-value momentum, eq. 12
+    :param alpha: alpha of the trace scale, eq. 13
+    :param eps: epsilon of the trace scale, eq. 13
+    :param schedule: ``"paper"``: every hidden layer updates once per tick (the appendix's "a single time
+        of HIDDEN UNITS UPDATE(1) for all layers"); ``"random"``: at each tick each hidden layer updates
+        with probability ``update_prob``, independently of the others and of the other envs
+    :param update_prob: the random schedule's probability
+    """
+
+    n_ticks: int = 20
+    beta: float = 0.7
+    alpha: float = 1e3
+    eps: float = 1e-5
+    schedule: str = "paper"
+    update_prob: float = 0.5
+
+
+def unit_momentum(momentum: ArrayT, change: ArrayT, beta: float) -> ArrayT:
+    """Eq. 12: ``g^l <- beta g^l + (1 - beta) Delta H^l``, the momentum of a unit's value."""
+    return beta * momentum + (1.0 - beta) * change
+
+
+def trace_scale(momentum: ArrayT, eps: float, alpha: float) -> ArrayT:
+    """Eq. 13's factor ``1 / (eps + alpha g^l * g^l)``: a unit's trace grows mostly once its value has stopped moving."""
+    return 1.0 / (eps + alpha * momentum * momentum)
+
+
+def output_units(head: OutputHead) -> int:
+    """How many units the output layer has for eq. 12's momentum: one per categorical choice (a
+    softmax is one unit taking one of n values), one per Gaussian or Bernoulli dimension."""
+    if isinstance(head, MultiCategoricalHead):
+        return len(head.nvec)
+    if isinstance(head, CategoricalHead):
+        return 1
+    return head.n_potentials
+
+
+def output_change(head: OutputHead, previous: torch.Tensor, new: torch.Tensor) -> torch.Tensor:
+    """Algorithm 3, line 23's ``Delta A`` per output unit, ``(batch, output_units)``: 1 where a discrete
+    unit changed its value (0 otherwise), the change itself for a continuous one."""
+    if isinstance(head, GaussianHead):
+        return (new - previous).reshape(new.shape[0], -1)
+    return (new != previous).to(torch.float32).reshape(new.shape[0], -1)
+
+
+def potential_scale(head: OutputHead, scale: torch.Tensor) -> torch.Tensor:
+    """A per-output-unit factor spread over the output layer's potentials (a softmax unit's to all its choices)."""
+    if isinstance(head, MultiCategoricalHead):
+        return torch.repeat_interleave(scale, torch.as_tensor(head.nvec, device=scale.device), dim=-1)
+    if isinstance(head, CategoricalHead):
+        return scale.expand(-1, head.n_potentials)
+    return scale
+
+
+def async_td_error(reward: ArrayT, mean: ArrayT, previous_mean: ArrayT, gamma: float) -> ArrayT:
+    """Section 3.3's asynchronous critic: ``delta <- gamma A_bar + R - A_bar'``, with ``A_bar = E[A | H^{L-1}]``
+    now and ``A_bar'`` its value one time step before."""
+    return gamma * mean + reward - previous_mean

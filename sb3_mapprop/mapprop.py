@@ -19,9 +19,18 @@ from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs
 
 from sb3_mapprop import defaults
+from sb3_mapprop.asynchronous import AsyncRun
 from sb3_mapprop.backends import NETWORKS, PolicySample
 from sb3_mapprop.buffers import MAPPropDictRolloutBuffer, MAPPropRolloutBuffer
-from sb3_mapprop.coagent import critic_coefficients
+from sb3_mapprop.coagent import (
+    SCHEDULES,
+    AsyncSettings,
+    CategoricalHead,
+    GaussianHead,
+    async_td_error,
+    critic_coefficients,
+    gaussian_log_prob,
+)
 from sb3_mapprop.optim import KernelAdam
 from sb3_mapprop.policies import SUPPORTED_ACTION_SPACES, CnnPolicy, MAPPropPolicy, MultiInputPolicy
 from sb3_mapprop.traces import EligibilityTraces
@@ -29,7 +38,7 @@ from sb3_mapprop.utils import WindowedExplainedVariance, check_integer, check_po
 
 SelfMAPProp = TypeVar("SelfMAPProp", bound="MAPProp")
 
-MODES = ("online", "gae")
+MODES = ("online", "gae", "async")
 CRITIC_RULES = ("paper", "reference")
 
 
@@ -110,6 +119,15 @@ class MAPProp(OnPolicyAlgorithm):
       stored step, in time order, makes one optimizer step by ``TD error * trace`` averaged over the
       envs. ``n_envs=1, n_steps=1`` is exactly the paper's per-step algorithm.
     * ``"gae"``: SB3's GAE advantages over the rollout, ``n_epochs`` passes of (mini)batch updates.
+    * ``"async"``: asynchronous MAP propagation (Algorithm 3, section 3.3's critic). The hidden units
+      never stop: per env step, N' (``n_settle_steps``) ticks with the output sampled choose the action
+      as a Markov chain (Theorem 2), then N' ticks with it clamped; every tick each hidden layer makes
+      one eq. 8 update and accumulates its trace scaled by its values' momentum (eq. 12, 13); TD errors
+      wait in each layer's queue until it next updates. Unit values, momenta, traces and queues persist
+      within an episode, per env, and are reset at its start. Learning happens as the agent acts (in the
+      rollout); the optimizer steps once per env step on the layers that received a TD error (the
+      episode's last TD error reaches every layer before the reset). The policy is stateful
+      (``predict(obs, state, episode_start)``).
 
     Episodes cut by a time limit are bootstrapped with the critic's value of the final observation,
     as in SB3 (the reference code instead sets the TD error to 0 there).
@@ -140,6 +158,13 @@ class MAPProp(OnPolicyAlgorithm):
     :param critic_lr_scales_end: the same for the critic
     :param lr_anneal_steps: steps per env of the linear annealing (the reference's ``end_t``, which counts
         its updates at batch 1): with n envs it ends after ``n * lr_anneal_steps`` env steps
+    :param async_beta: beta of eq. 12 (the unit-value momentum), mode ``"async"``
+    :param async_alpha: alpha of eq. 13 (the trace scale ``1 / (eps + alpha g^2)``), mode ``"async"``
+    :param async_eps: epsilon of eq. 13, mode ``"async"``
+    :param async_schedule: ``"paper"`` (every hidden layer updates once per tick, the appendix's setting) or
+        ``"random"`` (each hidden layer updates at a tick with probability ``async_update_prob``, independently
+        of the other layers and envs), mode ``"async"``
+    :param async_update_prob: the random schedule's probability per layer and tick
     :param critic_rule: ``"paper"`` (eq. 17, the gradient times ``A - A_bar``; the default, it learned
         CartPole faster in docs/results.md) or ``"reference"`` (the authors' code: semi-gradient TD on
         the output mean)
@@ -164,6 +189,9 @@ class MAPProp(OnPolicyAlgorithm):
     rollout_buffer: MAPPropRolloutBuffer
     # the forward sample of the next observation: Algorithm 2 takes the next step with it
     _pending: tuple[VecEnvObs, PolicySample] | None
+    # the asynchronous mode's units and its statistics since the last train()
+    _async_run: AsyncRun | None
+    _async_sums_: dict[str, float] | None
 
     def __init__(
         self,
@@ -186,6 +214,11 @@ class MAPProp(OnPolicyAlgorithm):
         actor_lr_scales_end: Sequence[float] | None = None,
         critic_lr_scales_end: Sequence[float] | None = None,
         lr_anneal_steps: int = 0,
+        async_beta: float = 0.7,
+        async_alpha: float = 1e3,
+        async_eps: float = 1e-5,
+        async_schedule: str = "paper",
+        async_update_prob: float = 0.5,
         critic_rule: str = "paper",
         normalize_advantage: bool = False,
         n_epochs: int = 1,
@@ -234,6 +267,11 @@ class MAPProp(OnPolicyAlgorithm):
         self.actor_lr_scales_end = None if actor_lr_scales_end is None else list(actor_lr_scales_end)
         self.critic_lr_scales_end = None if critic_lr_scales_end is None else list(critic_lr_scales_end)
         self.lr_anneal_steps = lr_anneal_steps
+        self.async_beta = async_beta
+        self.async_alpha = async_alpha
+        self.async_eps = async_eps
+        self.async_schedule = async_schedule
+        self.async_update_prob = async_update_prob
         self.critic_rule = critic_rule
         self.normalize_advantage = normalize_advantage
         self.n_epochs = n_epochs
@@ -253,6 +291,11 @@ class MAPProp(OnPolicyAlgorithm):
         kwargs.update(
             actor_variances=self.actor_variances, critic_variances=self.critic_variances, temperature=self.temperature
         )
+        if self.mode == "async":
+            for key in ("async_settings", "async_step_sizes"):
+                if key in kwargs:
+                    raise ValueError(f"{key} is set by MAPProp(mode='async') from its own arguments, not in policy_kwargs")
+            kwargs.update(async_settings=self.async_settings(), async_step_sizes=self.actor_settle_lr)
         if not (isinstance(self.policy_class, type) and issubclass(self.policy_class, MAPPropPolicy)):
             name = getattr(self.policy_class, "__name__", repr(self.policy_class))
             raise ValueError(
@@ -275,7 +318,7 @@ class MAPProp(OnPolicyAlgorithm):
             device=self.device,
             gamma=self.gamma,
             # Online mode needs one-step TD errors; lambda lives in the traces instead.
-            gae_lambda=0.0 if self.mode == "online" else self.gae_lambda,
+            gae_lambda=self.gae_lambda if self.mode == "gae" else 0.0,
             n_envs=self.n_envs,
             actor_hidden_dim=sum(self.policy.actor.hidden_sizes),
             critic_hidden_dim=sum(self.policy.critic.hidden_sizes),
@@ -300,6 +343,11 @@ class MAPProp(OnPolicyAlgorithm):
                 ):
                     mine.copy_(theirs)
         self.traces = fresh
+        run: AsyncRun | None = getattr(self, "_async_run", None)
+        if self.mode != "async":
+            self._async_run = None
+        elif run is None or not run.fits(networks, self.n_envs):
+            self._async_run = AsyncRun.zeros(networks, self.n_envs)
         sampler_state = getattr(self, "_sampler_state", None)
         if sampler_state is not None:
             self.policy._rng.bit_generator.state = sampler_state
@@ -335,12 +383,52 @@ class MAPProp(OnPolicyAlgorithm):
         self.gamma = check_real("gamma", self.gamma, 0.0, 1.0)
         self.gae_lambda = check_real("gae_lambda", self.gae_lambda, 0.0, 1.0)
         self.settle_noise = check_real("settle_noise", self.settle_noise, low=0.0)
-        if self.mode == "online":
+        if self.mode == "async":
+            self._validate_async()
+        if self.mode in ("online", "async"):
             ignored = [
                 f"{name}={getattr(self, name)!r}" for name, default in GAE_ONLY.items() if getattr(self, name) != default
             ]
             if ignored:
-                warnings.warn(f"{', '.join(ignored)} only apply to mode='gae'; online mode ignores them", stacklevel=4)
+                warnings.warn(f"{', '.join(ignored)} only apply to mode='gae'; {self.mode} mode ignores them", stacklevel=4)
+
+    def _validate_async(self) -> None:
+        """The asynchronous mode's own settings, and what it cannot take."""
+        if self.critic_rule != "paper":
+            raise ValueError(
+                f"mode='async' trains the critic by section 3.3's rule (eq. 17 on every tick), so critic_rule must be "
+                f"'paper', got {self.critic_rule!r}"
+            )
+        if self.settle_noise != 0:
+            raise ValueError(
+                "mode='async' updates the hidden units by eq. 8 without noise: settle_noise must be 0, "
+                f"got {self.settle_noise}"
+            )
+        if self.n_settle_steps < 1:
+            raise ValueError(f"mode='async' needs n_settle_steps (N', ticks per phase) >= 1, got {self.n_settle_steps}")
+        self.async_beta = check_real("async_beta", self.async_beta, 0.0, 1.0)
+        if self.async_beta == 1.0:
+            raise ValueError("async_beta must be < 1 (with 1 the momentum of eq. 12 never moves)")
+        self.async_alpha = check_real("async_alpha", self.async_alpha, low=0.0)
+        self.async_eps = check_real("async_eps", self.async_eps, low=0.0)
+        if self.async_eps <= 0:
+            raise ValueError(f"async_eps must be > 0 (eq. 13 divides by eps + alpha g^2), got {self.async_eps}")
+        if self.async_schedule not in SCHEDULES:
+            raise ValueError(f"async_schedule must be one of {SCHEDULES}, got {self.async_schedule!r}")
+        self.async_update_prob = check_real("async_update_prob", self.async_update_prob, 0.0, 1.0)
+        if self.async_update_prob <= 0:
+            raise ValueError(f"async_update_prob must be in (0, 1], got {self.async_update_prob}")
+
+    def async_settings(self) -> AsyncSettings:
+        """Algorithm 3's constants from this model's arguments."""
+        return AsyncSettings(
+            n_ticks=self.n_settle_steps,
+            beta=self.async_beta,
+            alpha=self.async_alpha,
+            eps=self.async_eps,
+            schedule=self.async_schedule,
+            update_prob=self.async_update_prob,
+        )
 
     def _setup_learn(self, *args: Any, **kwargs: Any) -> tuple[int, BaseCallback]:
         total_timesteps, callback = super()._setup_learn(*args, **kwargs)
@@ -435,6 +523,7 @@ class MAPProp(OnPolicyAlgorithm):
             "_group_scales",
             "_train_log",
             "_residual_sums",
+            "_async_sums_",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
@@ -452,6 +541,8 @@ class MAPProp(OnPolicyAlgorithm):
     ) -> bool:
         assert self._last_obs is not None and self._last_episode_starts is not None, "No previous observation was provided"
         assert isinstance(rollout_buffer, MAPPropRolloutBuffer)
+        if self.mode == "async":
+            return self._collect_async(env, callback, rollout_buffer, n_rollout_steps)
         obs: VecEnvObs = self._last_obs
         episode_starts: np.ndarray = self._last_episode_starts
         self.policy.set_training_mode(False)
@@ -471,18 +562,7 @@ class MAPProp(OnPolicyAlgorithm):
                 return False
             self._update_info_buffer(infos, dones)
             n_steps += 1
-            for idx, done in enumerate(dones):
-                if (
-                    done
-                    and infos[idx].get("terminal_observation") is not None
-                    and infos[idx].get("TimeLimit.truncated", False)
-                ):
-                    terminal = infos[idx]["terminal_observation"]
-                    if isinstance(terminal, dict):
-                        terminal_obs: VecEnvObs = {key: np.expand_dims(value, 0) for key, value in terminal.items()}
-                    else:
-                        terminal_obs = np.expand_dims(terminal, 0)
-                    rewards[idx] += self.gamma * self.policy.sample(terminal_obs).values[0]
+            self._bootstrap_truncated(rewards, dones, infos)
             rollout_buffer.add_sample(
                 obs,
                 actions,
@@ -504,6 +584,183 @@ class MAPProp(OnPolicyAlgorithm):
         callback.update_locals(locals())
         callback.on_rollout_end()
         return True
+
+    def _bootstrap_truncated(self, rewards: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]]) -> None:
+        """As SB3: an episode cut by a time limit gets ``gamma * V(final observation)`` added to its last reward
+        (the critic's ``A_bar`` of a forward sample)."""
+        for idx, done in enumerate(dones):
+            if done and infos[idx].get("terminal_observation") is not None and infos[idx].get("TimeLimit.truncated", False):
+                terminal = infos[idx]["terminal_observation"]
+                if isinstance(terminal, dict):
+                    terminal_obs: VecEnvObs = {key: np.expand_dims(value, 0) for key, value in terminal.items()}
+                else:
+                    terminal_obs = np.expand_dims(terminal, 0)
+                rewards[idx] += self.gamma * self.policy.sample(terminal_obs).values[0]
+
+    # ------------------------------------------------------------ asynchronous
+    def _collect_async(
+        self, env: VecEnv, callback: BaseCallback, rollout_buffer: MAPPropRolloutBuffer, n_rollout_steps: int
+    ) -> bool:
+        """The asynchronous mode's rollout, in which it also learns: per env step the units choose the
+        action, take the last TD error and settle on the action (:meth:`_async_act`), then the env steps
+        (the buffer keeps what SB3's logging and callbacks read; it is not learned from again)."""
+        assert self._last_obs is not None and self._last_episode_starts is not None
+        obs: VecEnvObs = self._last_obs
+        episode_starts: np.ndarray = self._last_episode_starts
+        self.policy.set_training_mode(True)
+        self._update_learning_rate()
+        rollout_buffer.reset()
+        callback.on_rollout_start()
+        space = self.action_space
+        bounds = (space.low, space.high) if isinstance(space, spaces.Box) else None
+        for _ in range(n_rollout_steps):
+            actions, values, log_probs = self._async_act(obs)
+            new_obs, rewards, dones, infos = env.step(actions if bounds is None else np.clip(actions, *bounds))
+            check_env_output(new_obs, rewards)
+            self.num_timesteps += env.num_envs
+            callback.update_locals(locals())
+            if not callback.on_step():
+                return False
+            self._update_info_buffer(infos, dones)
+            self._bootstrap_truncated(rewards, dones, infos)
+            run = self._async_run
+            assert run is not None
+            rollout_buffer.add_sample(
+                obs, actions, rewards, episode_starts, values, log_probs,
+                run.units["actor"].hidden, run.units["critic"].hidden, run.units["critic"].output[:, 0],
+            )  # fmt: skip
+            self._async_end_step(rewards, dones)
+            obs, episode_starts = new_obs, dones
+            self._last_obs, self._last_episode_starts = self.policy.check_obs(new_obs), dones
+        callback.update_locals(locals())
+        callback.on_rollout_end()
+        return True
+
+    def _async_act(self, obs: VecEnvObs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """
+        Algorithm 3's lines 21-36 for actor and critic, every env at once: N' ticks with the outputs
+        sampled; the last step's TD error (section 3.3: ``gamma A_bar + R - A_bar'``) pushed into every
+        hidden layer's queue and applied to the output layers; N' ticks with the outputs clamped; one
+        optimizer step on the layers that took a TD error.
+
+        :return: the actions, the critic's ``A_bar`` and ``log pi_L(A | H^{L-1})`` at the clamped values
+        """
+        run, backend, settings = self._async_run, self.policy.backend, self.policy.async_settings
+        assert run is not None and settings is not None
+        x = backend.features(obs)
+        decay = self.gamma * self.gae_lambda
+        events = {name: np.zeros(getattr(self.policy, name).n_layers, dtype=bool) for name in NETWORKS}
+        sizes = {name: self.settle_step_sizes(name) for name in NETWORKS}
+        backend.zero_gradients()
+        phase = lambda name, clamped: backend.async_phase(  # noqa: E731
+            name, x, run.units[name], settings, sizes[name], clamped, decay, self.traces, events[name]
+        )
+        for name in NETWORKS:
+            potential = phase(name, False)
+        mean = potential[:, 0].astype(np.float32)  # the critic's, run last
+        due = run.pending
+        if due.any():
+            deltas = async_td_error(run.reward, mean, run.previous_mean, self.gamma).astype(np.float32)
+            self._async_stats(deltas[due], run.previous_mean[due], (run.reward + self.gamma * mean)[due])
+            for name in NETWORKS:
+                run.units[name].push(deltas, due)
+                backend.async_deliver(name, deltas, due, self.traces, events[name], "output")
+        actor_potential = phase("actor", True)
+        phase("critic", True)
+        run.previous_mean = mean
+        self._async_optimize(events)
+        return self.policy.output_actions(run.units["actor"].output), mean, self._async_log_probs(actor_potential)
+
+    def _async_end_step(self, rewards: np.ndarray, dones: np.ndarray) -> None:
+        """After the env step: keep the reward for the next TD error; where an episode ended, its last TD
+        error (``R - A_bar'``, the final value bootstrapped for a time limit) reaches every layer, then
+        the units, traces and queues start from zero (line 18)."""
+        run = self._async_run
+        assert run is not None
+        run.reward = rewards.astype(np.float32)
+        run.pending = ~dones
+        if not dones.any():
+            return
+        backend = self.policy.backend
+        backend.zero_gradients()
+        events = {name: np.zeros(getattr(self.policy, name).n_layers, dtype=bool) for name in NETWORKS}
+        deltas = (run.reward - run.previous_mean).astype(np.float32)
+        self._async_stats(deltas[dones], run.previous_mean[dones], run.reward[dones])
+        for name in NETWORKS:
+            backend.async_deliver(name, deltas, dones, self.traces, events[name], "all", run.units[name])
+        self._async_optimize(events)
+        run.reset(dones)
+        self.traces.reset(np.flatnonzero(dones))
+
+    def _async_log_probs(self, potential: np.ndarray) -> np.ndarray:
+        head = self.policy.actor.head
+        values = self._async_run.units["actor"].output if self._async_run is not None else None
+        assert values is not None
+        if isinstance(head, GaussianHead):
+            return np.asarray(gaussian_log_prob(values, potential, head.variance), dtype=np.float32)  # type: ignore[arg-type]
+        if isinstance(head, CategoricalHead):
+            logits = potential / head.temperature
+            logits = logits - logits.max(-1, keepdims=True)
+            logp = logits - np.log(np.exp(logits).sum(-1, keepdims=True))
+            return logp[np.arange(len(values)), values[:, 0].astype(np.int64)].astype(np.float32)
+        return np.full(len(values), np.nan, dtype=np.float32)  # not computed for multi-unit discrete heads
+
+    def _async_optimize(self, events: dict[str, np.ndarray]) -> None:
+        """One optimizer step on the layers that took a TD error (all of them, but at an episode's first step)."""
+        flags = np.concatenate([events[name] for name in NETWORKS])
+        if not flags.any():
+            return
+        backend, optimizer, guard = self.policy.backend, self.policy.optimizer, self.policy.step_guard
+        squares = backend.squared_norms()
+        if not np.isfinite(squares).all():
+            self._refuse(int(np.flatnonzero(~np.isfinite(squares))[0]), "update")
+        if flags.all():
+            unhooked = isinstance(optimizer, KernelAdam) and not optimizer.has_step_hooks()
+            bad = guard.step(optimizer.step_unhooked if isinstance(optimizer, KernelAdam) and unhooked else optimizer.step)
+        else:
+            # only the layers that took a TD error step (Adam's moments of the others stay): torch's step skips
+            # parameters without a gradient
+            groups = optimizer.param_groups
+            saved = [(p, p.grad) for group, on in zip(groups, flags, strict=True) if not on for p in group["params"]]
+            for p, _ in saved:
+                p.grad = None
+            try:
+                bad = guard.step(optimizer.step)
+            finally:
+                for p, grad in saved:
+                    p.grad = grad
+        if bad >= 0:
+            self._refuse(bad, "weights")
+        n_actor = 2 * self.policy.actor.n_layers
+        sums = self._async_sums
+        sums["actor_update_norm"] += math.sqrt(squares[:n_actor].sum())
+        sums["critic_update_norm"] += math.sqrt(squares[n_actor:].sum())
+        sums["n_updates"] += 1
+
+    def _async_stats(self, deltas: np.ndarray, values: np.ndarray, returns: np.ndarray) -> None:
+        self._explained_variance.update(values, returns)
+        self._async_sums["mean_advantage"] += float(deltas.sum())
+        self._async_sums["n_deltas"] += deltas.size
+
+    @property
+    def _async_sums(self) -> dict[str, float]:
+        sums: dict[str, float] | None = getattr(self, "_async_sums_", None)
+        if sums is None:
+            sums = self._async_sums_ = dict.fromkeys(
+                ("actor_update_norm", "critic_update_norm", "n_updates", "mean_advantage", "n_deltas"), 0.0
+            )
+        return sums
+
+    def _train_async(self) -> None:
+        """The asynchronous mode learned while acting; what is left is its statistics."""
+        sums = self._async_sums
+        n_updates = int(sums["n_updates"])
+        self._n_updates += n_updates
+        log = {f"train/{key}": sums[key] / max(n_updates, 1) for key in ("actor_update_norm", "critic_update_norm")}
+        log["train/mean_advantage"] = sums["mean_advantage"] / max(sums["n_deltas"], 1)
+        log["train/explained_variance"] = self._explained_variance.value
+        self._train_log = log
+        self._async_sums_ = None
 
     # ------------------------------------------------------------------- train
     def _update_batches(self) -> Iterator[UpdateBatch]:
@@ -552,6 +809,9 @@ class MAPProp(OnPolicyAlgorithm):
         """One update per batch of :meth:`_update_batches`: settle actor and critic with their outputs
         clamped, write every layer's local gradient (through the traces online), check, step.
         No autograd anywhere (gradients are disabled)."""
+        if self.mode == "async":
+            self._train_async()
+            return
         self.policy.set_training_mode(True)
         self._update_learning_rate()
         backend, optimizer = self.policy.backend, self.policy.optimizer
