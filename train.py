@@ -1,6 +1,7 @@
 """Train, tune, evaluate and plot with the RL Zoo's own scripts, MAPProp registered as ``--algo mapprop``.
 
     python train.py --env CartPole-v1                      # MAPProp, defaults from hyperparams/mapprop.yml
+    python train.py --algo mapprop_async --env CartPole-v1 # asynchronous MAPProp, hyperparams/mapprop_async.yml
     python train.py --algo ppo --env CartPole-v1           # the zoo's baselines, from the same script
     python train.py --env CartPole-v1 -optimize -n 20000 --n-trials 10 --n-jobs 2 --sampler tpe --pruner median
     python train.py enjoy --env CartPole-v1 -f logs/ --no-render -n 1000       # rl_zoo3.enjoy
@@ -14,9 +15,10 @@ import importlib.util
 import sys
 from pathlib import Path
 
-from sb3_mapprop.zoo import ALGO_NAME, register
+from sb3_mapprop.zoo import ALGO_NAME, ALGO_NAMES, register
 
-HYPERPARAMS = Path(__file__).resolve().parent / "hyperparams" / "mapprop.yml"
+HYPERPARAMS_DIR = Path(__file__).resolve().parent / "hyperparams"
+HYPERPARAMS = HYPERPARAMS_DIR / "mapprop.yml"
 
 
 def _with_default_algo(args: list[str]) -> list[str]:
@@ -31,8 +33,8 @@ def train_args(args: list[str]) -> list[str]:
     """The zoo's arguments for ``args``: ``--algo mapprop``, its hyperparameter file, and a progress bar by default."""
     args = _with_default_algo(args)
     algo = args[args.index("--algo") + 1] if "--algo" in args else args[args.index("-a") + 1]
-    if algo == ALGO_NAME and "--conf-file" not in args and "-conf" not in args:
-        args += ["--conf-file", str(HYPERPARAMS)]
+    if algo in ALGO_NAMES and "--conf-file" not in args and "-conf" not in args:
+        args += ["--conf-file", str(HYPERPARAMS_DIR / f"{algo}.yml")]
     if "--no-progress" in args:
         args = [a for a in args if a != "--no-progress"]
     elif not {"-P", "--progress", "-optimize", "--optimize-hyperparameters"} & set(args) and _has_progress_bar():

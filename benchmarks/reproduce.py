@@ -36,6 +36,10 @@ ALGOS = {
     ]}),
     # the YAML's settings with Adam's steps accumulated in float64 master weights (the reference runs in float64)
     "mapprop_f64": ("mapprop", {"policy_kwargs": "dict(optimizer_kwargs=dict(eps=1e-9, master_weights=True))"}),
+    # asynchronous MAP propagation (Algorithm 3) with hyperparams/mapprop_async.yml (the paper's Table 4)
+    "mapprop_async": ("mapprop_async", {}),
+    # the same with the random schedule (each hidden layer updates at a tick with probability 0.5)
+    "mapprop_async_random": ("mapprop_async", {"async_schedule": "random"}),
     "a2c": ("a2c", {}),
     "ppo": ("ppo", {}),
 }
@@ -85,7 +89,7 @@ def run_one(task: str, algo: str, seed: int, results: str, episodes: int | None 
     max_steps = gym.spec(task).max_episode_steps or 1000
     with tempfile.TemporaryDirectory() as log_folder:
         args = argparse.Namespace(algo=zoo_algo, env=task, seed=seed)
-        config = str(ROOT / "hyperparams" / "mapprop.yml") if zoo_algo == "mapprop" else None
+        config = str(ROOT / "hyperparams" / f"{zoo_algo}.yml") if zoo_algo.startswith("mapprop") else None
         manager = rl_zoo3.train.ExperimentManager(
             args, zoo_algo, task, log_folder, n_timesteps=0, eval_freq=-1, seed=seed, verbose=0, device="cpu",
             config=config, hyperparams=dict(overrides), log_interval=-2,

@@ -55,6 +55,9 @@ if TYPE_CHECKING:
     from rl_zoo3.exp_manager import ExperimentManager
 
 ALGO_NAME = "mapprop"
+# the asynchronous variant (MAPProp with mode: async), its own hyperparameter file hyperparams/mapprop_async.yml
+ASYNC_ALGO_NAME = "mapprop_async"
+ALGO_NAMES = (ALGO_NAME, ASYNC_ALGO_NAME)
 # Seconds; a killed worker's trial is marked failed once its heartbeat is older than the grace period.
 # The environment variables exist so tests need not wait long.
 HEARTBEAT_INTERVAL = int(os.environ.get("MAPPROP_OPTUNA_HEARTBEAT_INTERVAL", "10"))
@@ -331,7 +334,7 @@ def make_experiment_manager_class() -> type[ExperimentManager]:  # noqa: C901 (t
                 self.callbacks.append(self.episode_counter)  # last: the zoo ends callbacks[0], the progress bar
 
         def learn(self, model: BaseAlgorithm) -> None:
-            if self.log_interval == -1 and self.algo == ALGO_NAME:  # the zoo's "no change": SB3's 100 rollouts
+            if self.log_interval == -1 and self.algo in ALGO_NAMES:  # the zoo's "no change": SB3's 100 rollouts
                 self.log_interval = log_interval_for(model.n_envs, getattr(model, "n_steps", 1))
             start = time.perf_counter()
             try:
@@ -505,9 +508,11 @@ def register() -> None:
     import rl_zoo3.utils
 
     for table in (rl_zoo3.utils.ALGOS, rl_zoo3.ALGOS, rl_zoo3.train.ALGOS, rl_zoo3.exp_manager.ALGOS):
-        table[ALGO_NAME] = MAPProp
-    rl_zoo3.hyperparams_opt.HYPERPARAMS_SAMPLER[ALGO_NAME] = sample_mapprop_params
-    rl_zoo3.hyperparams_opt.HYPERPARAMS_CONVERTER[ALGO_NAME] = convert_mapprop_params
+        for name in ALGO_NAMES:
+            table[name] = MAPProp
+    for name in ALGO_NAMES:
+        rl_zoo3.hyperparams_opt.HYPERPARAMS_SAMPLER[name] = sample_mapprop_params
+        rl_zoo3.hyperparams_opt.HYPERPARAMS_CONVERTER[name] = convert_mapprop_params
     if not getattr(rl_zoo3.train.ExperimentManager, "_mapprop", False):
         # rl_zoo3.train looks the class up by name when it runs, so rebinding the name is the hook
         rl_zoo3.train.ExperimentManager = make_experiment_manager_class()  # type: ignore[misc]

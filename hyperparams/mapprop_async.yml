@@ -1,0 +1,86 @@
+# Asynchronous MAP propagation (MAPProp mode: async, Algorithm 3), RL-Zoo format: the paper's Table 4.
+# gamma 0.98, N' 20 ticks per phase, no batching (n_envs 1, n_steps 1), lambda 0.997 (the traces decay
+# every tick, 2 N' times per env step), the appendix's trace constants (async_beta 0.7, async_alpha 1e3,
+# async_eps 1e-5: MAPProp's defaults). Per-layer rates are learning_rate * *_lr_scales; the paper anneals
+# them linearly to a tenth over 50k (CartPole) and 100k (Acrobot) steps and not on LunarLander and
+# MountainCar. Hidden layers [64, 32] (the default). Select with `--algo mapprop_async`.
+# n_timesteps is an upper bound; benchmarks/reproduce.py stops at the paper's episode budgets.
+
+CartPole-v1:
+  n_timesteps: !!float 5e5
+  policy: 'MlpPolicy'
+  mode: async
+  n_envs: 1
+  n_steps: 1
+  gamma: 0.98
+  gae_lambda: 0.997
+  n_settle_steps: 20
+  temperature: 2.0
+  actor_variances: [0.03, 0.1, 0.1]
+  critic_variances: [0.03, 0.1, 0.5]
+  learning_rate: !!float 1e-2
+  actor_lr_scales: [1.0, 1.0e-3, 1.0e-4]
+  actor_lr_scales_end: [0.1, 1.0e-4, 1.0e-5]
+  critic_lr_scales: [2.0, 2.0e-3, 2.0e-4]
+  critic_lr_scales_end: [0.2, 2.0e-4, 2.0e-5]
+  lr_anneal_steps: 50000
+
+Acrobot-v1:
+  n_timesteps: !!float 2.5e5
+  policy: 'MlpPolicy'
+  mode: async
+  n_envs: 1
+  n_steps: 1
+  gamma: 0.98
+  gae_lambda: 0.997
+  n_settle_steps: 20
+  temperature: 1.0
+  actor_variances: [0.03, 0.1, 0.1]
+  critic_variances: [0.03, 0.1, 0.5]
+  learning_rate: !!float 1e-2
+  actor_lr_scales: [0.4, 4.0e-4, 4.0e-5]
+  actor_lr_scales_end: [0.04, 4.0e-5, 4.0e-6]
+  critic_lr_scales: [2.0, 2.0e-3, 2.0e-4]
+  critic_lr_scales_end: [0.2, 2.0e-4, 2.0e-5]
+  lr_anneal_steps: 100000
+
+LunarLander-v3:
+  n_timesteps: !!float 2.5e6
+  policy: 'MlpPolicy'
+  mode: async
+  n_envs: 1
+  n_steps: 1
+  gamma: 0.98
+  gae_lambda: 0.997
+  n_settle_steps: 20
+  temperature: 2.0
+  actor_variances: [0.06, 0.2, 0.2]
+  critic_variances: [0.003, 0.01, 0.05]
+  learning_rate: !!float 1e-2
+  actor_lr_scales: [0.1, 1.0e-4, 1.0e-5]
+  critic_lr_scales: [1.0, 1.0e-3, 1.0e-4]
+
+MountainCarContinuous-v0:
+  n_timesteps: !!float 5e5
+  policy: 'MlpPolicy'
+  mode: async
+  n_envs: 1
+  n_steps: 1
+  gamma: 0.98
+  gae_lambda: 0.997
+  n_settle_steps: 20
+  actor_variances: [0.06, 0.2, 1.0]
+  critic_variances: [0.003, 0.01, 0.05]
+  learning_rate: !!float 1e-2
+  actor_lr_scales: [0.2, 2.0e-4, 2.0e-5]
+  critic_lr_scales: [1.0, 1.0e-3, 1.0e-4]
+  env_wrapper:
+    # the paper bounds the reward to +-5 (appendix B)
+    - gymnasium.wrappers.ClipReward:
+        min_reward: -5.0
+        max_reward: 5.0
+    # as in hyperparams/mapprop.yml: the reference code's action map clip(2a + 1, -1, 1) (the agent acts
+    # in [-1, 0], the env gets 2a + 1); drop this wrapper for the paper's plain clipping
+    - gymnasium.wrappers.RescaleAction:
+        min_action: -1.0
+        max_action: 0.0
