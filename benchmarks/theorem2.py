@@ -70,7 +70,7 @@ def forward_probs(policy: MAPPropPolicy, state: np.ndarray, n: int, seed: int) -
     th.manual_seed(seed)
     net = policy.actor
     with th.no_grad():
-        hiddens, _, potential = net.sample(th.as_tensor(np.tile(state, (n, 1))))
+        _, _, potential = net.sample(th.as_tensor(np.tile(state, (n, 1))))
         return net.head.probs(potential).double().numpy()  # type: ignore[attr-defined]
 
 
@@ -90,7 +90,9 @@ def mean_field_distribution(policy: MAPPropPolicy, state: np.ndarray) -> np.ndar
         return net.head.probs(potential)[0].double().numpy()  # type: ignore[attr-defined]
 
 
-def exact_chain(policy: MAPPropPolicy, state: np.ndarray, n_steps: int, pool: int, seed: int, burn_in: int = 500) -> np.ndarray:
+def exact_chain(
+    policy: MAPPropPolicy, state: np.ndarray, n_steps: int, pool: int, seed: int, burn_in: int = 500
+) -> np.ndarray:
     """The chain of eq. 10, ``E[pi_L(H, a') | S, A = a]`` by importance resampling; its histogram after burn-in."""
     probs = forward_probs(policy, state, pool, seed)
     rng = np.random.default_rng(seed)
@@ -164,7 +166,8 @@ def main() -> None:
     parser.add_argument("--ticks", type=int, default=40_000, help="ticks of the MAP chain")
     parser.add_argument("--calls", type=int, default=4_000, help="predict calls")
     args = parser.parse_args()
-    print("| state | P(A given S), forward samples | exact chain (eq. 10) | MAP chain (eq. 11), per tick | predict, state carried | mean-field policy |")
+    columns = "exact chain (eq. 10) | MAP chain (eq. 11), per tick | predict, state carried | mean-field policy"
+    print(f"| state | P(A given S), forward samples | {columns} |")
     print("|---|---|---|---|---|---|")
     for row in measure(args.forward, args.chain, n_ticks=args.ticks, n_calls=args.calls):
         print(
