@@ -161,6 +161,28 @@ def test_train_with_zoo_flags_then_tensorboard_enjoy_and_plot(tmp_path):
     assert (tmp_path / "curve.png").stat().st_size > 1000
 
 
+def test_the_asynchronous_variant_trains_evaluates_and_enjoys_through_the_zoo(tmp_path):
+    """``--algo mapprop_async``: hyperparams/mapprop_async.yml (Table 4), the stateful policy in the zoo's
+    EvalCallback and enjoy (both pass the state back), TensorBoard's train/ keys."""
+    run(
+        ["--algo", "mapprop_async", "--env", "CartPole-v1", "-n", "200", "--seed", "1", "-f", "logs",
+         "--tensorboard-log", "tb", "--eval-freq", "100", "--eval-episodes", "2", "--log-interval", "50",
+         "-params", "n_settle_steps:3"],
+        tmp_path,
+    )  # fmt: skip
+    run_dir = tmp_path / "logs" / "mapprop_async" / "CartPole-v1_1"
+    assert (run_dir / "evaluations.npz").exists()
+    config = (run_dir / "CartPole-v1" / "config.yml").read_text()
+    assert "async" in config and "0.997" in config
+    model = MAPProp.load(run_dir / "CartPole-v1.zip")
+    assert model.mode == "async" and model.policy.is_stateful and model.n_settle_steps == 3
+    acc = EventAccumulator(str(next((tmp_path / "tb" / "CartPole-v1").glob("MAPProp_*"))))
+    acc.Reload()
+    assert {"train/actor_update_norm", "train/mean_advantage", "rollout/ep_rew_mean"} <= set(acc.Tags()["scalars"])
+    out = run(["enjoy", "--algo", "mapprop_async", "--env", "CartPole-v1", "-f", "logs", "--no-render", "-n", "50"], tmp_path)
+    assert "Traceback" not in out
+
+
 def test_zoo_baseline_from_the_same_script(tmp_path):
     run(["--algo", "a2c", "--env", "CartPole-v1", "-n", "400", "-f", "logs", "--eval-freq", "-1"], tmp_path)
     assert (tmp_path / "logs" / "a2c" / "CartPole-v1_1" / "CartPole-v1.zip").exists()
