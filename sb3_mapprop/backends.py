@@ -19,7 +19,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs
 
-from sb3_mapprop import kernel
+from sb3_mapprop import async_kernel, kernel
 from sb3_mapprop.asynchronous import UnitState
 from sb3_mapprop.coagent import (
     AsyncSettings,
@@ -269,6 +269,10 @@ class KernelBackend(Backend):
         self._flat_grads = tuple(g.reshape(-1) for g in self._grads)
         self._offsets = {"actor": 0, "critic": 2 * policy.actor.n_layers}
         self._box = isinstance(policy.action_space, spaces.Box)
+        self._async_views: dict[str, tuple] = {}
+        self._async_consts: dict[tuple, tuple] = {}
+        self._empty3 = np.zeros((0, 0, 0), dtype=np.float32)
+        self._empty_len = np.zeros((0, 0), dtype=np.int64)
 
     @staticmethod
     def supports(policy: MAPPropPolicy) -> bool:
@@ -332,6 +336,121 @@ class KernelBackend(Backend):
         for (dw, db), gw, gb in zip(updates, grads_w, grads_b, strict=True):
             np.negative(dw.numpy(), out=gw)
             np.negative(db.numpy(), out=gb)
+
+    def _async_arrays(self, name: str) -> tuple:
+        """Per network, the gradient views and the stand-ins for absent traces (made once: never touched, of
+        the traces' types, so a phase with and one without traces share one compilation)."""
+        arrays = self._async_views.get(name)
+        if arrays is None:
+            offset = self._offsets[name]
+            n_layers = len(self.kernels[name].Ws)
+            arrays = self._async_views[name] = (
+                tuple(self._grads[offset + 2 * layer] for layer in range(n_layers)),
+                tuple(self._grads[offset + 2 * layer + 1] for layer in range(n_layers)),
+                tuple(np.zeros((1, 1, 1), dtype=np.float32) for _ in range(n_layers)),
+                tuple(np.zeros((1, 1), dtype=np.float32) for _ in range(n_layers)),
+            )
+        return arrays
+
+    def _async_constants(self, name: str, step_sizes: list[float]) -> tuple:
+        """Per network, the constants of every phase call (made again only when the step sizes change)."""
+        key = (name, *step_sizes)
+        constants = self._async_consts.get(key)
+        if constants is None:
+            k = self.kernels[name]
+            constants = self._async_consts[key] = (
+                (1.0 / k.variances).astype(np.float32),
+                np.asarray(step_sizes, dtype=np.float32).reshape(-1),
+                1.0 / k.temperature,
+                1.0 / k.out_var,
+            )
+        return constants
+
+    def async_phase(
+        self,
+        name: str,
+        x: Any,
+        units: UnitState,
+        settings: AsyncSettings,
+        step_sizes: list[float],
+        clamped: bool,
+        decay: float,
+        traces: EligibilityTraces | None,
+        events: np.ndarray,
+        deterministic: bool = False,
+        rng: np.random.Generator | None = None,
+    ) -> np.ndarray:
+        """:meth:`Backend.async_phase` as one compiled call (:func:`sb3_mapprop.async_kernel.async_phase`)."""
+        k = self.kernels[name]
+        x = np.ascontiguousarray(x, dtype=np.float32)
+        n = x.shape[0]
+        normal, uniform, schedule = self.async_draws(name, n, settings, clamped, deterministic, rng or self.rng)
+        inv_var, steps, inv_t, inv_out_var = self._async_constants(name, step_sizes)
+        gw, gb, dummy_w, dummy_b = self._async_arrays(name)
+        if traces is None:
+            zw, zb, n_envs = dummy_w, dummy_b, n
+        else:
+            (zw, zb), n_envs = traces.numpy_views(name), traces.n_envs
+        empty = self._empty3
+        return async_kernel.async_phase(
+            x,
+            k.Ws,
+            k.bs,
+            k.offs,
+            k.uoffs,
+            inv_var,
+            steps,
+            k.act,
+            k.head,
+            inv_t,
+            k._out_std,
+            inv_out_var,
+            units.hidden,
+            units.output,
+            units.sampled,
+            units.momentum,
+            units.queue,
+            units.queue_len,
+            clamped,
+            deterministic,
+            name == "critic",
+            settings.beta,
+            settings.alpha,
+            settings.eps,
+            decay,
+            settings.n_ticks,
+            empty if normal is None else normal,
+            empty if uniform is None else uniform,
+            empty if schedule is None else schedule,
+            settings.update_prob,
+            traces is not None,
+            zw,
+            zb,
+            gw,
+            gb,
+            events,
+            n_envs,
+        )
+
+    def async_deliver(
+        self,
+        name: str,
+        deltas: np.ndarray,
+        envs: np.ndarray,
+        traces: EligibilityTraces,
+        events: np.ndarray,
+        layers: str,
+        units: UnitState | None = None,
+    ) -> None:
+        """:meth:`Backend.async_deliver` as one compiled call (:func:`sb3_mapprop.async_kernel.deliver`)."""
+        k = self.kernels[name]
+        weight = np.where(envs, deltas, 0.0).astype(np.float32)
+        gw, gb, _, _ = self._async_arrays(name)
+        zw, zb = traces.numpy_views(name)
+        with_queue = layers == "all" and units is not None
+        queue, queue_len = (units.queue, units.queue_len) if units is not None else (self._empty3, self._empty_len)
+        first = len(k.Ws) - 1 if layers == "output" else 0
+        async_kernel.deliver(weight, zw, zb, gw, gb, events, first, queue, queue_len, envs, with_queue, traces.n_envs)
 
     def squared_norms(self) -> np.ndarray:
         return kernel.squared_norms(self._flat_grads)

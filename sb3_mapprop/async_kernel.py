@@ -1,0 +1,378 @@
+"""Compiled CPU kernels of asynchronous MAP propagation (Algorithm 3): a whole phase of N' ticks as one call.
+
+:func:`async_phase` is :func:`sb3_mapprop.backends.torch_async_phase` (the specification) in numba, on
+numpy views: the :class:`~sb3_mapprop.asynchronous.UnitState` arrays, the traces, the optimizer's
+gradients and the parameters are all updated in place, float32 throughout. Envs are independent
+except for the gradients they add to, so each env runs its N' ticks in turn. :func:`deliver` is
+:meth:`sb3_mapprop.backends.Backend.async_deliver` likewise. ``tests/test_async_kernel.py`` holds
+the two implementations equal.
+
+Layout as in :mod:`sb3_mapprop.kernel`: ``h[:, offs[l]:offs[l+1]]`` is ``H^{l+1}``; the potentials and
+unit signals of every layer (output last) are concatenated with ``uoffs``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+HEAD_CATEGORICAL = 0  # as sb3_mapprop.kernel's codes
+ACT_SOFTPLUS = 0
+
+_F0 = np.float32(0.0)
+_F1 = np.float32(1.0)
+# contraction and fast reciprocals, no reassociation (so the element-wise loops vectorise, sums stay in order)
+_FM = {"nnan", "ninf", "nsz", "arcp", "contract", "afn"}
+
+
+def _jit(fn):
+    return njit(cache=True, fastmath=_FM, error_model="numpy")(fn)
+
+
+def _inline(fn):
+    return njit(cache=True, fastmath=_FM, error_model="numpy", inline="always")(fn)
+
+
+@_inline
+def _activate(p, act):
+    """``g(p)`` and ``g'(p)`` of a hidden unit (softplus or relu), float32."""
+    if act == ACT_SOFTPLUS:
+        e = np.exp(-abs(p))
+        s = _F1 / (_F1 + e)
+        return max(p, _F0) + np.log1p(e), (s if p > _F0 else e * s)
+    return max(p, _F0), (_F1 if p > _F0 else _F0)
+
+
+@_inline
+def _affine_row(src, a, W, b, pot, c):
+    """``pot[c:c+fan_out] = src[a:a+fan_in] @ W + b`` for one sample (axpy over W's rows)."""
+    fan_in, fan_out = W.shape
+    for j in range(fan_out):
+        pot[c + j] = b[j]
+    for i in range(fan_in):
+        v = src[a + i]
+        for j in range(fan_out):
+            pot[c + j] += v * W[i, j]
+
+
+@_jit
+def _transposed(Ws):
+    """C-contiguous transposes of the weights (the feedback products of eq. 9 read them; layer 1's is empty)."""
+    out = []
+    for layer in range(len(Ws)):
+        W = Ws[layer]
+        if layer == 0:
+            out.append(np.empty((0, 0), dtype=np.float32))
+        else:
+            fan_in, fan_out = W.shape
+            WT = np.empty((fan_out, fan_in), dtype=np.float32)
+            for i in range(fan_in):
+                for j in range(fan_out):
+                    WT[j, i] = W[i, j]
+            out.append(WT)
+    return out
+
+
+@_inline
+def _upper_potentials(h, Ws, bs, offs, uoffs, act, pot, mean, slope):
+    """Potentials of layers 2..L at ``h`` (layer 1's depends only on the observation), and the hidden ones' means."""
+    n_hidden = len(Ws) - 1
+    for layer in range(1, n_hidden + 1):
+        _affine_row(h, offs[layer - 1], Ws[layer], bs[layer], pot, uoffs[layer])
+        if layer < n_hidden:
+            for k in range(offs[layer], offs[layer + 1]):
+                mean[k], slope[k] = _activate(pot[k], act)
+
+
+@_inline
+def _hidden_signals(h, n_h, inv_var, offs, mean, slope, sig):
+    """``(H^l - g(pot)) g'(pot) / sigma_l^2`` of every hidden unit."""
+    layer = 0
+    for k in range(n_h):
+        while k >= offs[layer + 1]:
+            layer += 1
+        sig[k] = (h[k] - mean[k]) * slope[k] * inv_var[layer]
+
+
+@_inline
+def _softmax(pot, start, stop, inv_t, probs):
+    m = pot[start]
+    for k in range(start, stop):
+        m = max(m, pot[k])
+    total = _F0
+    for k in range(start, stop):
+        e = np.exp((pot[k] - m) * inv_t)
+        probs[k - start] = e
+        total += e
+    r = _F1 / total
+    for k in range(start, stop):
+        probs[k - start] *= r
+
+
+@_jit
+def async_phase(
+    x,
+    Ws,
+    bs,
+    offs,
+    uoffs,
+    inv_var,
+    steps,
+    act,
+    head,
+    inv_t,
+    out_std,
+    inv_out_var,
+    hidden,
+    output,
+    sampled,
+    momentum,
+    queue,
+    queue_len,
+    clamped,
+    deterministic,
+    critic,
+    beta,
+    alpha,
+    eps,
+    decay,
+    n_ticks,
+    normal,
+    uniform,
+    schedule,
+    update_prob,
+    has_traces,
+    Zw,
+    Zb,
+    Gw,
+    Gb,
+    events,
+    n_envs,
+):
+    """
+    N' ticks of Algorithm 3 on every env, in place (see :meth:`sb3_mapprop.backends.Backend.async_phase`).
+
+    :param hidden, output, sampled, momentum, queue, queue_len: the :class:`UnitState` arrays
+    :param normal: ``(ticks, n, potentials)`` standard normal draws of a sampled Gaussian output, else empty
+    :param uniform: ``(ticks, n, 1)`` uniform draws of a sampled softmax output, else empty
+    :param schedule: ``(ticks, n, hidden layers)`` uniform draws of the random schedule, else empty (every
+        layer updates at every tick)
+    :param has_traces: whether to keep the traces ``Zw``/``Zb`` and apply queued TD errors to ``Gw``/``Gb``
+        (otherwise these are not touched)
+    :param events: per layer, set where a TD error was applied
+    :param n_envs: the traces' envs (a TD error adds ``-delta z / n_envs``)
+    :return: the output layer's potential after the phase, ``(n, potentials)``
+    """
+    n = x.shape[0]
+    n_layers = len(Ws)
+    n_hidden = n_layers - 1
+    n_h = offs[n_hidden]
+    p0 = uoffs[n_hidden]
+    n_pot = uoffs[n_layers] - p0
+    n_units = uoffs[n_layers]
+    n_out = output.shape[1]
+    f_beta = np.float32(beta)
+    f_keep = np.float32(1.0 - beta)
+    f_alpha = np.float32(alpha)
+    f_eps = np.float32(eps)
+    f_decay = np.float32(decay)
+    f_prob = np.float32(update_prob)
+    f_inv_t = np.float32(inv_t)
+    f_std = np.float32(out_std)
+    f_inv_var = np.float32(inv_out_var)
+    f_envs = np.float32(n_envs)
+    gaussian = head != HEAD_CATEGORICAL
+    random = schedule.shape[0] > 0
+    WTs = _transposed(Ws)
+    pot = np.zeros(n_units, dtype=np.float32)
+    mean = np.zeros(max(n_h, 1), dtype=np.float32)
+    slope = np.zeros(max(n_h, 1), dtype=np.float32)
+    sig = np.zeros(n_units, dtype=np.float32)
+    grad = np.zeros(max(n_h, 1), dtype=np.float32)
+    probs = np.zeros(n_pot, dtype=np.float32)
+    s = np.zeros(n_pot, dtype=np.float32)
+    scale = np.zeros(max(n_h, n_pot), dtype=np.float32)
+    active = np.ones(max(n_hidden, 1), dtype=np.bool_)
+    result = np.empty((n, n_pot), dtype=np.float32)
+    for e in range(n):
+        xe = x[e]
+        h = hidden[e]
+        g = momentum[e]
+        val = output[e]
+        last_in = xe if n_hidden == 0 else h
+        last_a = 0 if n_hidden == 0 else offs[n_hidden - 1]
+        # layer 1's potential, mean and slope depend only on the observation
+        _affine_row(xe, 0, Ws[0], bs[0], pot, 0)
+        for k in range(offs[1] if n_hidden > 0 else 0):
+            mean[k], slope[k] = _activate(pot[k], act)
+        if n_hidden > 0:
+            _upper_potentials(h, Ws, bs, offs, uoffs, act, pot, mean, slope)
+        is_sampled = sampled[e]
+        for tick in range(n_ticks):
+            # pot[p0:] is the output's potential at the current H^{L-1}
+            if not gaussian:
+                _softmax(pot, p0, p0 + n_pot, f_inv_t, probs)
+            if not clamped:
+                if gaussian:
+                    for k in range(n_pot):
+                        new = pot[p0 + k] if deterministic else pot[p0 + k] + f_std * normal[tick, e, k]
+                        g[n_h + k] = f_beta * g[n_h + k] + f_keep * (new - val[k])
+                        val[k] = new
+                else:
+                    chosen = 0
+                    if deterministic:
+                        for k in range(n_pot):
+                            if pot[p0 + k] > pot[p0 + chosen]:
+                                chosen = k
+                    else:
+                        cum = _F0
+                        u = uniform[tick, e, 0]
+                        for k in range(n_pot):
+                            cum += probs[k]
+                            if cum <= u:
+                                chosen += 1
+                        chosen = min(chosen, n_pot - 1)
+                    new = np.float32(chosen)
+                    change = _F1 if (new != val[0] or not is_sampled) else _F0
+                    g[n_h] = f_beta * g[n_h] + f_keep * change
+                    val[0] = new
+                is_sampled = True
+            else:
+                for k in range(n_out):
+                    g[n_h + k] = f_beta * g[n_h + k]
+            # the output's unit signal at (potential, A): d log pi_L / d potential
+            if gaussian:
+                for k in range(n_pot):
+                    sig[p0 + k] = (val[k] - pot[p0 + k]) * f_inv_var
+            else:
+                a = np.int64(val[0])
+                for k in range(n_pot):
+                    onehot = _F1 if k == a else _F0
+                    sig[p0 + k] = (onehot - probs[k]) * f_inv_t
+            coef = (val[0] - pot[p0]) if critic else _F1
+            if has_traces:
+                zw = Zw[n_hidden][e]
+                zb = Zb[n_hidden][e]
+                for k in range(n_pot):
+                    gk = g[n_h + k] if gaussian else g[n_h]
+                    s[k] = sig[p0 + k] * (_F1 / (f_eps + f_alpha * gk * gk)) * coef
+                for k in range(n_pot):
+                    zb[k] = f_decay * zb[k] + s[k]
+                for i in range(zw.shape[0]):
+                    v = last_in[last_a + i]
+                    for k in range(n_pot):
+                        zw[i, k] = f_decay * zw[i, k] + v * s[k]
+            if n_hidden == 0:
+                continue
+            # one HIDDEN_UNITS_UPDATE of every hidden layer the schedule picks, all from the current values
+            for layer in range(n_hidden):
+                active[layer] = (schedule[tick, e, layer] < f_prob) if random else True
+            _hidden_signals(h, n_h, inv_var, offs, mean, slope, sig)
+            for layer in range(n_hidden):
+                a, b = offs[layer], offs[layer + 1]
+                iv = inv_var[layer]
+                for k in range(a, b):
+                    grad[k] = (mean[k] - h[k]) * iv
+                WT = WTs[layer + 1]
+                up = uoffs[layer + 1]
+                for j in range(WT.shape[0]):
+                    sj = sig[up + j]
+                    for k in range(b - a):
+                        grad[a + k] += sj * WT[j, k]
+            for layer in range(n_hidden):
+                if not active[layer]:
+                    continue
+                alpha_h = np.float32(steps[layer])
+                for k in range(offs[layer], offs[layer + 1]):
+                    change = alpha_h * grad[k]
+                    h[k] = h[k] + change
+                    g[k] = f_beta * g[k] + f_keep * change
+            _upper_potentials(h, Ws, bs, offs, uoffs, act, pot, mean, slope)
+            if not has_traces:
+                continue
+            _hidden_signals(h, n_h, inv_var, offs, mean, slope, sig)
+            coef = (val[0] - pot[p0]) if critic else _F1
+            for layer in range(n_hidden):
+                if not active[layer]:
+                    continue
+                a, b = offs[layer], offs[layer + 1]
+                zw = Zw[layer][e]
+                zb = Zb[layer][e]
+                for k in range(a, b):
+                    scale[k - a] = sig[k] * (_F1 / (f_eps + f_alpha * g[k] * g[k])) * coef
+                for k in range(b - a):
+                    zb[k] = f_decay * zb[k] + scale[k]
+                for i in range(zw.shape[0]):
+                    v = xe[i] if layer == 0 else h[offs[layer - 1] + i]
+                    for k in range(b - a):
+                        zw[i, k] = f_decay * zw[i, k] + v * scale[k]
+                # lines 10-12: a queued TD error, applied with the trace as it is now
+                length = queue_len[e, layer]
+                if length > 0:
+                    q = queue[e, layer]
+                    d = q[0] / f_envs
+                    gw = Gw[layer]
+                    gb = Gb[layer]
+                    for k in range(b - a):
+                        gb[k] -= d * zb[k]
+                    for i in range(zw.shape[0]):
+                        for k in range(b - a):
+                            gw[i, k] -= d * zw[i, k]
+                    events[layer] = True
+                    for k in range(q.shape[0] - 1):
+                        q[k] = q[k + 1]
+                    q[q.shape[0] - 1] = _F0
+                    queue_len[e, layer] = length - 1
+        sampled[e] = is_sampled
+        for k in range(n_pot):
+            result[e, k] = pot[p0 + k]
+    return result
+
+
+@_jit
+def deliver(weight, Zw, Zb, Gw, Gb, events, first, queue, queue_len, envs, with_queue, n_envs):
+    """
+    :meth:`sb3_mapprop.backends.Backend.async_deliver` in place: for layers ``first..L-1``, ``G -= sum_env
+    (w / n_envs) z`` with ``w`` the env's TD error (``weight``, 0 where it does not take one) plus, with
+    ``with_queue`` and for a hidden layer, the sum of that layer's queue; a layer whose every ``w`` is 0 is
+    skipped. With ``with_queue`` the chosen envs' queues are emptied afterwards.
+    """
+    n = weight.shape[0]
+    n_layers = len(Zw)
+    n_hidden = n_layers - 1
+    per_env = np.empty(n, dtype=np.float32)
+    f_envs = np.float32(n_envs)
+    for layer in range(first, n_layers):
+        nonzero = False
+        for e in range(n):
+            w = weight[e]
+            if with_queue and layer < n_hidden and envs[e]:
+                total = _F0
+                for k in range(queue.shape[2]):
+                    total += queue[e, layer, k]
+                w = w + total
+            per_env[e] = w
+            nonzero = nonzero or w != _F0
+        if not nonzero:
+            continue
+        gw = Gw[layer]
+        gb = Gb[layer]
+        for e in range(n):
+            d = per_env[e] / f_envs
+            if d == _F0:
+                continue
+            zw = Zw[layer][e]
+            zb = Zb[layer][e]
+            for j in range(zb.shape[0]):
+                gb[j] -= d * zb[j]
+            for i in range(zw.shape[0]):
+                for j in range(zw.shape[1]):
+                    gw[i, j] -= d * zw[i, j]
+        events[layer] = True
+    if with_queue:
+        for e in range(n):
+            if envs[e]:
+                for layer in range(queue.shape[1]):
+                    for k in range(queue.shape[2]):
+                        queue[e, layer, k] = _F0
+                    queue_len[e, layer] = 0
