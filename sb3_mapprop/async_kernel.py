@@ -109,6 +109,127 @@ def _softmax(pot, start, stop, inv_t, probs):
         probs[k - start] *= r
 
 
+@_inline
+def _sample_output(pot, p0, probs, val, g, n_h, gaussian, deterministic, draws, tick, e, is_sampled, beta, keep, std):
+    """Lines 22-23: a new output value (or the mode) at the current potential, and the output's momentum (eq. 12)."""
+    n_pot = probs.shape[0]
+    if gaussian:
+        for k in range(n_pot):
+            new = pot[p0 + k] if deterministic else pot[p0 + k] + std * draws[tick, e, k]
+            g[n_h + k] = beta * g[n_h + k] + keep * (new - val[k])
+            val[k] = new
+        return
+    chosen = 0
+    if deterministic:
+        for k in range(n_pot):
+            if pot[p0 + k] > pot[p0 + chosen]:
+                chosen = k
+    else:  # inverse CDF: how many cumulative probabilities are <= the draw
+        cum = _F0
+        u = draws[tick, e, 0]
+        for k in range(n_pot):
+            cum += probs[k]
+            if cum <= u:
+                chosen += 1
+        chosen = min(chosen, n_pot - 1)
+    new = np.float32(chosen)
+    change = _F1 if (new != val[0] or not is_sampled) else _F0  # an episode's first choice is a change
+    g[n_h] = beta * g[n_h] + keep * change
+    val[0] = new
+
+
+@_inline
+def _output_signal(pot, p0, probs, val, gaussian, inv_t, inv_var, sig):
+    """``d log pi_L(A | H^{L-1}) / d potential`` into ``sig[p0:]``."""
+    n_pot = probs.shape[0]
+    if gaussian:
+        for k in range(n_pot):
+            sig[p0 + k] = (val[k] - pot[p0 + k]) * inv_var
+    else:
+        a = np.int64(val[0])
+        for k in range(n_pot):
+            sig[p0 + k] = ((_F1 if k == a else _F0) - probs[k]) * inv_t
+
+
+@_inline
+def _accumulate(zw, zb, src, a, s, width, decay):
+    """``z <- decay z + H^{l-1} (outer) s`` (the layer's input ``src[a:a+fan_in]``), and the bias trace."""
+    for k in range(width):
+        zb[k] = decay * zb[k] + s[k]
+    for i in range(zw.shape[0]):
+        v = src[a + i]
+        for k in range(width):
+            zw[i, k] = decay * zw[i, k] + v * s[k]
+
+
+@_inline
+def _hidden_gradients(h, WTs, offs, uoffs, inv_var, mean, sig, grad):
+    """eq. 9 for every hidden layer from the current values: ``(g(pot) - H^l) / sigma_l^2 + signal^{l+1} (W^{l+1})^T``."""
+    for layer in range(len(offs) - 1):
+        a, b = offs[layer], offs[layer + 1]
+        iv = inv_var[layer]
+        for k in range(a, b):
+            grad[k] = (mean[k] - h[k]) * iv
+        WT = WTs[layer + 1]
+        up = uoffs[layer + 1]
+        for j in range(WT.shape[0]):
+            sj = sig[up + j]
+            for k in range(b - a):
+                grad[a + k] += sj * WT[j, k]
+
+
+@_inline
+def _descend(gw, gb, zw, zb, d):
+    """``G -= d z`` for a layer's weights and biases."""
+    for k in range(gb.shape[0]):
+        gb[k] -= d * zb[k]
+    for i in range(gw.shape[0]):
+        for k in range(gw.shape[1]):
+            gw[i, k] -= d * zw[i, k]
+
+
+@_inline
+def _update_hidden(h, g, WTs, offs, uoffs, inv_var, steps, mean, sig, grad, active, beta, keep):
+    """eq. 8 on every active hidden layer, all from the current values, and eq. 12's momentum."""
+    _hidden_gradients(h, WTs, offs, uoffs, inv_var, mean, sig, grad)
+    for layer in range(len(offs) - 1):
+        if active[layer]:
+            alpha_h = np.float32(steps[layer])
+            for k in range(offs[layer], offs[layer + 1]):
+                change = alpha_h * grad[k]
+                h[k] = h[k] + change
+                g[k] = beta * g[k] + keep * change
+
+
+@_inline
+def _hidden_traces(
+    e, xe, h, g, offs, sig, s, active, coef, alpha, eps, decay, Zw, Zb, Gw, Gb, queue, queue_len, events, n_envs
+):
+    """Line 9 (eq. 13) on every active hidden layer at the new values, then lines 10-12 where its queue holds a TD error."""
+    for layer in range(len(offs) - 1):
+        if not active[layer]:
+            continue
+        a, b = offs[layer], offs[layer + 1]
+        for k in range(a, b):
+            s[k - a] = sig[k] * (_F1 / (eps + alpha * g[k] * g[k])) * coef
+        zw, zb = Zw[layer][e], Zb[layer][e]
+        _accumulate(zw, zb, xe if layer == 0 else h, 0 if layer == 0 else offs[layer - 1], s, b - a, decay)
+        if queue_len[e, layer] > 0:
+            _pop(queue, queue_len, e, layer, zw, zb, Gw[layer], Gb[layer], np.float32(n_envs))
+            events[layer] = True
+
+
+@_inline
+def _pop(queue, queue_len, e, layer, zw, zb, gw, gb, n_envs):
+    """Lines 10-12: the oldest queued TD error of the layer, applied with its trace as it is (``G -= delta z / n_envs``)."""
+    q = queue[e, layer]
+    _descend(gw, gb, zw, zb, q[0] / n_envs)
+    for k in range(q.shape[0] - 1):
+        q[k] = q[k + 1]
+    q[q.shape[0] - 1] = _F0
+    queue_len[e, layer] -= 1
+
+
 @_jit
 def async_phase(
     x,
@@ -164,169 +285,108 @@ def async_phase(
     :return: the output layer's potential after the phase, ``(n, potentials)``
     """
     n = x.shape[0]
-    n_layers = len(Ws)
-    n_hidden = n_layers - 1
+    n_hidden = len(Ws) - 1
     n_h = offs[n_hidden]
     p0 = uoffs[n_hidden]
-    n_pot = uoffs[n_layers] - p0
-    n_units = uoffs[n_layers]
-    n_out = output.shape[1]
-    f_beta = np.float32(beta)
-    f_keep = np.float32(1.0 - beta)
-    f_alpha = np.float32(alpha)
-    f_eps = np.float32(eps)
-    f_decay = np.float32(decay)
-    f_prob = np.float32(update_prob)
-    f_inv_t = np.float32(inv_t)
-    f_std = np.float32(out_std)
-    f_inv_var = np.float32(inv_out_var)
-    f_envs = np.float32(n_envs)
+    n_pot = uoffs[n_hidden + 1] - p0
+    f_beta, f_keep = np.float32(beta), np.float32(1.0 - beta)
+    f_alpha, f_eps, f_decay = np.float32(alpha), np.float32(eps), np.float32(decay)
+    f_inv_t, f_inv_var, f_std = np.float32(inv_t), np.float32(inv_out_var), np.float32(out_std)
     gaussian = head != HEAD_CATEGORICAL
-    random = schedule.shape[0] > 0
     WTs = _transposed(Ws)
-    pot = np.zeros(n_units, dtype=np.float32)
+    pot = np.zeros(p0 + n_pot, dtype=np.float32)
+    sig = np.zeros(p0 + n_pot, dtype=np.float32)
     mean = np.zeros(max(n_h, 1), dtype=np.float32)
     slope = np.zeros(max(n_h, 1), dtype=np.float32)
-    sig = np.zeros(n_units, dtype=np.float32)
     grad = np.zeros(max(n_h, 1), dtype=np.float32)
     probs = np.zeros(n_pot, dtype=np.float32)
-    s = np.zeros(n_pot, dtype=np.float32)
-    scale = np.zeros(max(n_h, n_pot), dtype=np.float32)
+    s = np.zeros(max(n_h, n_pot), dtype=np.float32)
     active = np.ones(max(n_hidden, 1), dtype=np.bool_)
     result = np.empty((n, n_pot), dtype=np.float32)
     for e in range(n):
-        xe = x[e]
-        h = hidden[e]
-        g = momentum[e]
-        val = output[e]
+        xe, h, g, val = x[e], hidden[e], momentum[e], output[e]
         last_in = xe if n_hidden == 0 else h
         last_a = 0 if n_hidden == 0 else offs[n_hidden - 1]
         # layer 1's potential, mean and slope depend only on the observation
         _affine_row(xe, 0, Ws[0], bs[0], pot, 0)
-        for k in range(offs[1] if n_hidden > 0 else 0):
-            mean[k], slope[k] = _activate(pot[k], act)
         if n_hidden > 0:
+            for k in range(offs[1]):
+                mean[k], slope[k] = _activate(pot[k], act)
             _upper_potentials(h, Ws, bs, offs, uoffs, act, pot, mean, slope)
         is_sampled = sampled[e]
         for tick in range(n_ticks):
-            # pot[p0:] is the output's potential at the current H^{L-1}
+            # pot[p0:] is the output's potential at the current H^{L-1}; lines 22-24 (or 33-34 clamped)
             if not gaussian:
                 _softmax(pot, p0, p0 + n_pot, f_inv_t, probs)
-            if not clamped:
-                if gaussian:
-                    for k in range(n_pot):
-                        new = pot[p0 + k] if deterministic else pot[p0 + k] + f_std * normal[tick, e, k]
-                        g[n_h + k] = f_beta * g[n_h + k] + f_keep * (new - val[k])
-                        val[k] = new
-                else:
-                    chosen = 0
-                    if deterministic:
-                        for k in range(n_pot):
-                            if pot[p0 + k] > pot[p0 + chosen]:
-                                chosen = k
-                    else:
-                        cum = _F0
-                        u = uniform[tick, e, 0]
-                        for k in range(n_pot):
-                            cum += probs[k]
-                            if cum <= u:
-                                chosen += 1
-                        chosen = min(chosen, n_pot - 1)
-                    new = np.float32(chosen)
-                    change = _F1 if (new != val[0] or not is_sampled) else _F0
-                    g[n_h] = f_beta * g[n_h] + f_keep * change
-                    val[0] = new
-                is_sampled = True
-            else:
-                for k in range(n_out):
+            if clamped:
+                for k in range(output.shape[1]):
                     g[n_h + k] = f_beta * g[n_h + k]
-            # the output's unit signal at (potential, A): d log pi_L / d potential
-            if gaussian:
-                for k in range(n_pot):
-                    sig[p0 + k] = (val[k] - pot[p0 + k]) * f_inv_var
             else:
-                a = np.int64(val[0])
-                for k in range(n_pot):
-                    onehot = _F1 if k == a else _F0
-                    sig[p0 + k] = (onehot - probs[k]) * f_inv_t
-            coef = (val[0] - pot[p0]) if critic else _F1
+                draws = normal if gaussian else uniform
+                _sample_output(
+                    pot, p0, probs, val, g, n_h, gaussian, deterministic, draws, tick, e, is_sampled, f_beta, f_keep, f_std
+                )
+                is_sampled = True
+            _output_signal(pot, p0, probs, val, gaussian, f_inv_t, f_inv_var, sig)
             if has_traces:
-                zw = Zw[n_hidden][e]
-                zb = Zb[n_hidden][e]
-                for k in range(n_pot):
+                coef = (val[0] - pot[p0]) if critic else _F1  # eq. 17's (A - A_bar) for the critic
+                for k in range(n_pot):  # eq. 13 on line 24 (a softmax is one unit: one momentum)
                     gk = g[n_h + k] if gaussian else g[n_h]
                     s[k] = sig[p0 + k] * (_F1 / (f_eps + f_alpha * gk * gk)) * coef
-                for k in range(n_pot):
-                    zb[k] = f_decay * zb[k] + s[k]
-                for i in range(zw.shape[0]):
-                    v = last_in[last_a + i]
-                    for k in range(n_pot):
-                        zw[i, k] = f_decay * zw[i, k] + v * s[k]
+                _accumulate(Zw[n_hidden][e], Zb[n_hidden][e], last_in, last_a, s, n_pot, f_decay)
             if n_hidden == 0:
                 continue
-            # one HIDDEN_UNITS_UPDATE of every hidden layer the schedule picks, all from the current values
+            # line 25/35: one HIDDEN_UNITS_UPDATE of every hidden layer the schedule picks, from the current values
             for layer in range(n_hidden):
-                active[layer] = (schedule[tick, e, layer] < f_prob) if random else True
+                active[layer] = (schedule[tick, e, layer] < np.float32(update_prob)) if schedule.shape[0] > 0 else True
             _hidden_signals(h, n_h, inv_var, offs, mean, slope, sig)
-            for layer in range(n_hidden):
-                a, b = offs[layer], offs[layer + 1]
-                iv = inv_var[layer]
-                for k in range(a, b):
-                    grad[k] = (mean[k] - h[k]) * iv
-                WT = WTs[layer + 1]
-                up = uoffs[layer + 1]
-                for j in range(WT.shape[0]):
-                    sj = sig[up + j]
-                    for k in range(b - a):
-                        grad[a + k] += sj * WT[j, k]
-            for layer in range(n_hidden):
-                if not active[layer]:
-                    continue
-                alpha_h = np.float32(steps[layer])
-                for k in range(offs[layer], offs[layer + 1]):
-                    change = alpha_h * grad[k]
-                    h[k] = h[k] + change
-                    g[k] = f_beta * g[k] + f_keep * change
+            _update_hidden(h, g, WTs, offs, uoffs, inv_var, steps, mean, sig, grad, active, f_beta, f_keep)
             _upper_potentials(h, Ws, bs, offs, uoffs, act, pot, mean, slope)
-            if not has_traces:
-                continue
-            _hidden_signals(h, n_h, inv_var, offs, mean, slope, sig)
-            coef = (val[0] - pot[p0]) if critic else _F1
-            for layer in range(n_hidden):
-                if not active[layer]:
-                    continue
-                a, b = offs[layer], offs[layer + 1]
-                zw = Zw[layer][e]
-                zb = Zb[layer][e]
-                for k in range(a, b):
-                    scale[k - a] = sig[k] * (_F1 / (f_eps + f_alpha * g[k] * g[k])) * coef
-                for k in range(b - a):
-                    zb[k] = f_decay * zb[k] + scale[k]
-                for i in range(zw.shape[0]):
-                    v = xe[i] if layer == 0 else h[offs[layer - 1] + i]
-                    for k in range(b - a):
-                        zw[i, k] = f_decay * zw[i, k] + v * scale[k]
-                # lines 10-12: a queued TD error, applied with the trace as it is now
-                length = queue_len[e, layer]
-                if length > 0:
-                    q = queue[e, layer]
-                    d = q[0] / f_envs
-                    gw = Gw[layer]
-                    gb = Gb[layer]
-                    for k in range(b - a):
-                        gb[k] -= d * zb[k]
-                    for i in range(zw.shape[0]):
-                        for k in range(b - a):
-                            gw[i, k] -= d * zw[i, k]
-                    events[layer] = True
-                    for k in range(q.shape[0] - 1):
-                        q[k] = q[k + 1]
-                    q[q.shape[0] - 1] = _F0
-                    queue_len[e, layer] = length - 1
+            if has_traces:
+                _hidden_signals(h, n_h, inv_var, offs, mean, slope, sig)
+                coef = (val[0] - pot[p0]) if critic else _F1
+                _hidden_traces(
+                    e,
+                    xe,
+                    h,
+                    g,
+                    offs,
+                    sig,
+                    s,
+                    active,
+                    coef,
+                    f_alpha,
+                    f_eps,
+                    f_decay,
+                    Zw,
+                    Zb,
+                    Gw,
+                    Gb,
+                    queue,
+                    queue_len,
+                    events,
+                    n_envs,
+                )
         sampled[e] = is_sampled
         for k in range(n_pot):
             result[e, k] = pot[p0 + k]
     return result
+
+
+@_inline
+def _deliver_weights(weight, queue, envs, with_queue, layer, per_env):
+    """Per env, the TD error a layer takes (with its queued ones where ``with_queue``); whether any is nonzero."""
+    nonzero = False
+    for e in range(weight.shape[0]):
+        w = weight[e]
+        if with_queue and envs[e]:
+            total = _F0
+            for k in range(queue.shape[2]):
+                total += queue[e, layer, k]
+            w = w + total
+        per_env[e] = w
+        nonzero = nonzero or w != _F0
+    return nonzero
 
 
 @_jit
@@ -338,41 +398,19 @@ def deliver(weight, Zw, Zb, Gw, Gb, events, first, queue, queue_len, envs, with_
     skipped. With ``with_queue`` the chosen envs' queues are emptied afterwards.
     """
     n = weight.shape[0]
-    n_layers = len(Zw)
-    n_hidden = n_layers - 1
+    n_hidden = len(Zw) - 1
     per_env = np.empty(n, dtype=np.float32)
     f_envs = np.float32(n_envs)
-    for layer in range(first, n_layers):
-        nonzero = False
-        for e in range(n):
-            w = weight[e]
-            if with_queue and layer < n_hidden and envs[e]:
-                total = _F0
-                for k in range(queue.shape[2]):
-                    total += queue[e, layer, k]
-                w = w + total
-            per_env[e] = w
-            nonzero = nonzero or w != _F0
-        if not nonzero:
+    for layer in range(first, n_hidden + 1):
+        if not _deliver_weights(weight, queue, envs, with_queue and layer < n_hidden, layer, per_env):
             continue
-        gw = Gw[layer]
-        gb = Gb[layer]
         for e in range(n):
             d = per_env[e] / f_envs
-            if d == _F0:
-                continue
-            zw = Zw[layer][e]
-            zb = Zb[layer][e]
-            for j in range(zb.shape[0]):
-                gb[j] -= d * zb[j]
-            for i in range(zw.shape[0]):
-                for j in range(zw.shape[1]):
-                    gw[i, j] -= d * zw[i, j]
+            if d != _F0:
+                _descend(Gw[layer], Gb[layer], Zw[layer][e], Zb[layer][e], d)
         events[layer] = True
     if with_queue:
         for e in range(n):
             if envs[e]:
-                for layer in range(queue.shape[1]):
-                    for k in range(queue.shape[2]):
-                        queue[e, layer, k] = _F0
-                    queue_len[e, layer] = 0
+                queue[e] = _F0
+                queue_len[e] = 0
