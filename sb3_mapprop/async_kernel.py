@@ -16,6 +16,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from sb3_mapprop.kernel import _exp_nonpos, _softplus
+
 HEAD_CATEGORICAL = 0  # as sb3_mapprop.kernel's codes
 ACT_SOFTPLUS = 0
 
@@ -35,24 +37,24 @@ def _inline(fn):
 
 @_inline
 def _activate(p, act):
-    """``g(p)`` and ``g'(p)`` of a hidden unit (softplus or relu), float32."""
+    """``g(p)`` and ``g'(p)`` of a hidden unit (softplus or relu), float32 (the sync kernel's libm-free softplus)."""
     if act == ACT_SOFTPLUS:
-        e = np.exp(-abs(p))
-        s = _F1 / (_F1 + e)
-        return max(p, _F0) + np.log1p(e), (s if p > _F0 else e * s)
+        return _softplus(p)
     return max(p, _F0), (_F1 if p > _F0 else _F0)
 
 
 @_inline
 def _affine_row(src, a, W, b, pot, c):
-    """``pot[c:c+fan_out] = src[a:a+fan_in] @ W + b`` for one sample (axpy over W's rows)."""
+    """``pot[c:c+fan_out] = src[a:a+fan_in] @ W + b`` for one sample (axpy over W's rows, on row views)."""
     fan_in, fan_out = W.shape
+    out = pot[c : c + fan_out]
     for j in range(fan_out):
-        pot[c + j] = b[j]
+        out[j] = b[j]
     for i in range(fan_in):
         v = src[a + i]
+        row = W[i]
         for j in range(fan_out):
-            pot[c + j] += v * W[i, j]
+            out[j] += v * row[j]
 
 
 @_jit
@@ -101,7 +103,7 @@ def _softmax(pot, start, stop, inv_t, probs):
         m = max(m, pot[k])
     total = _F0
     for k in range(start, stop):
-        e = np.exp((pot[k] - m) * inv_t)
+        e = _exp_nonpos((pot[k] - m) * inv_t)
         probs[k - start] = e
         total += e
     r = _F1 / total
@@ -158,8 +160,9 @@ def _accumulate(zw, zb, src, a, s, width, decay):
         zb[k] = decay * zb[k] + s[k]
     for i in range(zw.shape[0]):
         v = src[a + i]
+        row = zw[i]
         for k in range(width):
-            zw[i, k] = decay * zw[i, k] + v * s[k]
+            row[k] = decay * row[k] + v * s[k]
 
 
 @_inline
@@ -172,10 +175,12 @@ def _hidden_gradients(h, WTs, offs, uoffs, inv_var, mean, sig, grad):
             grad[k] = (mean[k] - h[k]) * iv
         WT = WTs[layer + 1]
         up = uoffs[layer + 1]
+        out = grad[a:b]
         for j in range(WT.shape[0]):
             sj = sig[up + j]
+            row = WT[j]
             for k in range(b - a):
-                grad[a + k] += sj * WT[j, k]
+                out[k] += sj * row[k]
 
 
 @_inline
@@ -184,8 +189,9 @@ def _descend(gw, gb, zw, zb, d):
     for k in range(gb.shape[0]):
         gb[k] -= d * zb[k]
     for i in range(gw.shape[0]):
+        g_row, z_row = gw[i], zw[i]
         for k in range(gw.shape[1]):
-            gw[i, k] -= d * zw[i, k]
+            g_row[k] -= d * z_row[k]
 
 
 @_inline
