@@ -40,6 +40,8 @@ SelfMAPProp = TypeVar("SelfMAPProp", bound="MAPProp")
 
 MODES = ("online", "gae", "async")
 CRITIC_RULES = ("paper", "reference")
+# where the asynchronous mode's traces are discounted: once per env step, or at every unit update
+TRACE_DISCOUNTS = ("step", "tick")
 
 
 # GAE-mode settings and their defaults (online mode warns when one is changed)
@@ -165,6 +167,10 @@ class MAPProp(OnPolicyAlgorithm):
         ``"random"`` (each hidden layer updates at a tick with probability ``async_update_prob``, independently
         of the other layers and envs), mode ``"async"``
     :param async_update_prob: the random schedule's probability per layer and tick
+    :param async_trace_discount: where eq. 13's ``gamma`` applies: ``"step"`` (default) discounts the traces
+        once per env step and decays them by ``lambda`` at every unit update (``gamma`` is the discount per
+        time step of TD(lambda)); ``"tick"`` applies ``gamma * lambda`` at every update, as eq. 13 is printed,
+        which discounts the traces by ``gamma^(2 N')`` per env step (0.45 for the paper's 0.98 and N' = 20)
     :param critic_rule: ``"paper"`` (eq. 17, the gradient times ``A - A_bar``; the default, it learned
         CartPole faster in docs/results.md) or ``"reference"`` (the authors' code: semi-gradient TD on
         the output mean)
@@ -219,6 +225,7 @@ class MAPProp(OnPolicyAlgorithm):
         async_eps: float = 1e-5,
         async_schedule: str = "paper",
         async_update_prob: float = 0.5,
+        async_trace_discount: str = "step",
         critic_rule: str = "paper",
         normalize_advantage: bool = False,
         n_epochs: int = 1,
@@ -272,6 +279,7 @@ class MAPProp(OnPolicyAlgorithm):
         self.async_eps = async_eps
         self.async_schedule = async_schedule
         self.async_update_prob = async_update_prob
+        self.async_trace_discount = async_trace_discount
         self.critic_rule = critic_rule
         self.normalize_advantage = normalize_advantage
         self.n_epochs = n_epochs
@@ -413,6 +421,8 @@ class MAPProp(OnPolicyAlgorithm):
         self.async_eps = check_real("async_eps", self.async_eps, low=0.0)
         if self.async_eps <= 0:
             raise ValueError(f"async_eps must be > 0 (eq. 13 divides by eps + alpha g^2), got {self.async_eps}")
+        if self.async_trace_discount not in TRACE_DISCOUNTS:
+            raise ValueError(f"async_trace_discount must be one of {TRACE_DISCOUNTS}, got {self.async_trace_discount!r}")
         if self.async_schedule not in SCHEDULES:
             raise ValueError(f"async_schedule must be one of {SCHEDULES}, got {self.async_schedule!r}")
         self.async_update_prob = check_real("async_update_prob", self.async_update_prob, 0.0, 1.0)
@@ -648,7 +658,11 @@ class MAPProp(OnPolicyAlgorithm):
         run, backend, settings = self._async_run, self.policy.backend, self.policy.async_settings
         assert run is not None and settings is not None
         x = backend.features(obs)
-        decay = self.gamma * self.gae_lambda
+        if self.async_trace_discount == "step":
+            decay = self.gae_lambda
+            self.traces.scale(self.gamma)
+        else:
+            decay = self.gamma * self.gae_lambda
         events = {name: np.zeros(getattr(self.policy, name).n_layers, dtype=bool) for name in NETWORKS}
         sizes = {name: self.settle_step_sizes(name) for name in NETWORKS}
         backend.zero_gradients()

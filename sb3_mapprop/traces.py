@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -41,6 +42,10 @@ class EligibilityTraces:
                     z.zero_()
                 else:
                     z[th.as_tensor(np.asarray(envs), device=z.device)] = 0.0
+
+    def scale(self, factor: float) -> None:
+        """``z <- factor * z`` for every trace (the asynchronous mode's discount, once per env step)."""
+        th._foreach_mul_([*itertools.chain(*self.weights.values(), *self.biases.values())], factor)
 
     def accumulate(self, name: str, per_sample: Sequence[tuple[th.Tensor, th.Tensor]], decay: th.Tensor) -> None:
         """``z <- decay * z + g`` for every layer of ``name``; ``per_sample`` holds ``(gw, gb)`` per layer, per env.

@@ -166,3 +166,33 @@ def test_box_actions_and_several_envs_learn_without_error():
     assert all(th.isfinite(p).all() for p in model.policy.parameters())
     action, state = model.predict(model.get_env().reset())
     assert action.shape == (3, 1) and state is not None and state[0].shape == (3, 8)
+
+
+@pytest.mark.parametrize(
+    ("where", "expected"), [("step", lambda g, lam, k: g * lam**k), ("tick", lambda g, lam, k: (g * lam) ** k)]
+)
+def test_the_traces_are_discounted_once_per_env_step_or_at_every_update(where, expected):
+    """Traces decay by lambda at each of the 2 N' updates of an env step and by gamma once per step
+    (``"step"``), or by gamma * lambda at every update (``"tick"``, eq. 13 as printed). What a trace held
+    before the step is its only part that depends on where it was: the difference of two otherwise
+    identical steps is that part times the decay."""
+    gamma, lam, ticks = 0.9, 0.8, 3
+    model = MAPProp(
+        "MlpPolicy", "CartPole-v1", seed=0, learning_rate=0.0, async_trace_discount=where,
+        **{**SMALL, "n_settle_steps": ticks, "gamma": gamma, "gae_lambda": lam},
+    )  # fmt: skip
+    model.learn(5)
+    obs = model._last_obs
+    start = copy.deepcopy((model._async_run, model.policy._rng.bit_generator.state))
+    after = []
+    for fill in (0.0, 1.0):
+        model._async_run, state = copy.deepcopy(start)
+        model.policy._rng.bit_generator.state = state
+        for z in model.traces.weights["actor"] + model.traces.biases["actor"]:
+            z.fill_(fill)
+        model._async_act(obs)
+        after.append([z.clone() for z in model.traces.weights["actor"] + model.traces.biases["actor"]])
+    for without, with_ones in zip(*after, strict=True):
+        th.testing.assert_close(
+            with_ones - without, th.full_like(without, expected(gamma, lam, 2 * ticks)), rtol=1e-4, atol=1e-4
+        )
