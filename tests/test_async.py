@@ -3,15 +3,20 @@
 from __future__ import annotations
 
 import copy
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch as th
+import yaml
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 
 from benchmarks import theorem2
+from benchmarks.common import mapprop_kwargs
 from sb3_mapprop import MAPProp
+
+ROOT = Path(__file__).resolve().parent.parent
 
 SMALL = dict(mode="async", n_settle_steps=5, gae_lambda=0.99, policy_kwargs={"net_arch": [8, 4]})
 
@@ -196,3 +201,19 @@ def test_the_traces_are_discounted_once_per_env_step_or_at_every_update(where, e
         th.testing.assert_close(
             with_ones - without, th.full_like(without, expected(gamma, lam, 2 * ticks)), rtol=1e-4, atol=1e-4
         )
+
+
+def test_the_random_schedule_learns_cartpole_where_reinforce_on_every_unit_does_not():
+    """No two layers synchronised (each updates with probability 0.5 per tick), hyperparams/mapprop_async.yml's
+    CartPole settings with N' = 10, 12k steps: the last 20 episodes average 105-124 over seeds 0-2, against
+    12-32 for REINFORCE on every unit (online mode, N = 0, hyperparams/mapprop.yml) at the same budget."""
+    hp = yaml.safe_load((ROOT / "hyperparams" / "mapprop_async.yml").read_text())["CartPole-v1"]
+    for key in ("n_timesteps", "policy", "n_envs"):
+        hp.pop(key)
+    env = make_vec_env("CartPole-v1", n_envs=1, seed=0)
+    MAPProp("MlpPolicy", env, seed=0, **{**hp, "async_schedule": "random", "n_settle_steps": 10}).learn(12_000)
+    reinforce_env = make_vec_env("CartPole-v1", n_envs=1, seed=0)
+    MAPProp("MlpPolicy", reinforce_env, seed=0, **{**mapprop_kwargs("CartPole-v1"), "n_settle_steps": 0}).learn(12_000)
+    asynchronous = np.mean(env.envs[0].get_episode_rewards()[-20:])  # type: ignore[attr-defined]
+    reinforce = np.mean(reinforce_env.envs[0].get_episode_rewards()[-20:])  # type: ignore[attr-defined]
+    assert asynchronous > 80 and asynchronous > 2 * reinforce, (asynchronous, reinforce)
