@@ -105,9 +105,12 @@ class Step:
         self.obs = self.rng.standard_normal((batch, 4)).astype(np.float32)
         # the algorithm's order: W^1, b^1, W^2, b^2, ... of the actor, then of the critic
         params = [p for net in (self.actor, self.critic) for w, b in zip(net.weights, net.biases, strict=True) for p in (w, b)]
-        for p in params:
-            p.grad = th.zeros_like(p)
+        # as MAPProp's backend allocates them: views into one buffer where this checkout does so
+        grads = omod.flat_zeros_like(params) if hasattr(omod, "flat_zeros_like") else [th.zeros_like(p) for p in params]
+        for p, g in zip(params, grads, strict=True):
+            p.grad = g
         self.opt = omod.KernelAdam([{"params": [p], "lr": 1e-3} for p in params], eps=1e-9)
+        self._flat = None
         self.grads = tuple(p.grad.numpy() for p in params)
         self.flat_grads = tuple(g.reshape(-1) for g in self.grads)  # as the algorithm passes them
         self.traces = {
@@ -137,14 +140,22 @@ class Step:
                           tuple(self.grads[offset + 2 * layer + 1] for layer in range(n)))  # fmt: skip
 
     def adam(self):
-        """The compiled Adam step on KernelAdam's views (what KernelAdam.step calls after its Python checks)."""
-        if self.opt._views is None:
+        """The compiled Adam step as MAPProp takes it (checked: kept only if every new weight is finite),
+        on KernelAdam's state, without the Python of KernelAdam.checked_step."""
+        if hasattr(self.O, "flat_numpy"):  # flat optimizer state: one call checks and steps
+            if self._flat is None:
+                self._flat = self.opt._prepare()
+            self.opt._compiled_step(self._flat, check=True)
+            return
+        if self.opt._views is None:  # an older checkout: a tuple per state key, a dry run before the step
             self.opt.step()  # builds the views (and takes one step)
         params, grads, exp_avgs, exp_avg_sqs, steps, masters, _, _ = self.opt._views
         g = self.opt.param_groups[0]
         lrs = self._lrs if hasattr(self, "_lrs") else np.array([g["lr"] for g in self.opt.param_groups for _ in g["params"]])
         self._lrs = lrs
-        self.O.adam_step(params, grads, exp_avgs, exp_avg_sqs, steps, lrs, g["betas"][0], g["betas"][1], g["eps"], masters)
+        args = (params, grads, exp_avgs, exp_avg_sqs, steps, lrs, g["betas"][0], g["betas"][1], g["eps"], masters)
+        if self.O.adam_step_finite(*args) < 0:
+            self.O.adam_step(*args)
 
     def full(self, wrapper: bool = False):
         (ha, _, ia, _), (hc, _potc, _, vc) = self.sample()
@@ -154,7 +165,7 @@ class Step:
         self.trace(self.kc, hc, sig_c, self.ones, self.n_actor)
         self.K.squared_norms(self.flat_grads)
         if wrapper:
-            self.opt.step()
+            self.opt.checked_step() if hasattr(self.opt, "checked_step") else self.opt.step()
         else:
             self.adam()
 
@@ -200,20 +211,20 @@ def measure(batch: int, kmod, omod, min_time: float) -> list[tuple[str, float, f
     for _ in range(3000):  # let the moments decay towards denormals first
         s.adam()
     t = timeit(s.adam, min_time)
-    rows.append(("Adam step kernel (12 params, zero grads)", t, None))
+    rows.append(("Adam step kernel, checked (12 params, zero grads)", t, None))
     rng = np.random.default_rng(1)
     for g in s.grads:
         g[...] = rng.standard_normal(g.shape) * 1e-3
     t = timeit(s.adam, min_time)
-    rows.append(("Adam step kernel (12 params, random grads)", t, None))
-    t = timeit(s.opt.step, min_time)
-    rows.append(("KernelAdam.step (the kernel + its Python checks)", t, None))
+    rows.append(("Adam step kernel, checked (12 params, random grads)", t, None))
+    t = timeit(s.opt.checked_step if hasattr(s.opt, "checked_step") else s.opt.step, min_time)
+    rows.append(("KernelAdam.checked_step (the kernel + its Python)", t, None))
     for w, v in zip((*s.ka.Ws, *s.ka.bs, *s.kc.Ws, *s.kc.bs), saved, strict=True):
         w[...] = v  # undo the random walk of the timed Adam steps (in place: the views stay)
     t = timeit(s.full, min_time)
-    rows.append(("whole kernel step (sample, settle, trace, norms, Adam kernel)", t, None))
+    rows.append(("whole kernel step (sample, settle, trace, norms, checked Adam kernel)", t, None))
     t = timeit(lambda: s.full(wrapper=True), min_time)
-    rows.append(("the same with KernelAdam.step", t, None))
+    rows.append(("the same with KernelAdam.checked_step", t, None))
     return rows
 
 

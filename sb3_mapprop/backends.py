@@ -21,6 +21,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs
 
 from sb3_mapprop import kernel
 from sb3_mapprop.coagent import CoagentNetwork, gaussian_log_prob, per_sample_weight_gradients, weight_gradients
+from sb3_mapprop.optim import flat_zeros_like
 from sb3_mapprop.traces import EligibilityTraces
 
 if TYPE_CHECKING:
@@ -78,6 +79,10 @@ class Backend(ABC):
         self.policy = policy
         self.networks: dict[str, CoagentNetwork] = {"actor": policy.actor, "critic": policy.critic}
         self.params = [p for group in policy.optimizer.param_groups for p in group["params"]]
+        if all(p.grad is None for p in self.params):
+            # views into one buffer: the compiled Adam step reads them as one array
+            for p, grad in zip(self.params, flat_zeros_like(self.params), strict=True):
+                p.grad = grad
         for p in self.params:
             if p.grad is None:
                 p.grad = th.zeros_like(p)
@@ -159,6 +164,14 @@ class KernelBackend(Backend):
         self._grads = [p.grad.numpy() for p in self.params]  # type: ignore[union-attr]
         self._flat_grads = tuple(g.reshape(-1) for g in self._grads)
         self._offsets = {"actor": 0, "critic": 2 * policy.actor.n_layers}
+        # per network, its layers' weight and bias gradients (optimizer order: W^1, b^1, W^2, ...)
+        self._layer_grads = {
+            name: (
+                tuple(self._grads[self._offsets[name] + 2 * layer] for layer in range(len(k.Ws))),
+                tuple(self._grads[self._offsets[name] + 2 * layer + 1] for layer in range(len(k.Ws))),
+            )
+            for name, k in self.kernels.items()
+        }
         self._box = isinstance(policy.action_space, spaces.Box)
 
     @staticmethod
@@ -208,10 +221,7 @@ class KernelBackend(Backend):
     ) -> None:
         h, sig = settled.state
         k = self.kernels[name]
-        n_layers = len(k.Ws)
-        offset = self._offsets[name]
-        grads_w = tuple(self._grads[offset + 2 * layer] for layer in range(n_layers))
-        grads_b = tuple(self._grads[offset + 2 * layer + 1] for layer in range(n_layers))
+        grads_w, grads_b = self._layer_grads[name]
         if traces is not None:
             zw, zb = traces.numpy_views(name)
             kernel.trace_step(x, h, k.offs, k.uoffs, sig, coef, decay, signal, zw, zb, grads_w, grads_b)

@@ -6,11 +6,12 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
 from numba import njit
+from torch.optim import optimizer as torch_optimizer
 
 
 # moments below this are flushed to zero: with zero gradients exp_avg decays by beta1 per step into
@@ -107,65 +108,116 @@ def _adam_master_finite(w, g, m, v, beta1, beta2, step_size, bias2_sqrt, eps):
 
 
 @njit(cache=True)
-def adam_step_finite(params, grads, exp_avgs, exp_avg_sqs, steps, lrs, beta1, beta2, eps, masters):
-    """Index of the first parameter that :func:`adam_step` with the same arguments would make non-finite,
-    or -1; nothing is written (a step is checked before it is taken, at the cost of its arithmetic)."""
-    for a in range(len(params)):
-        step = np.float64(steps[a][0]) + 1.0
-        bias1 = 1.0 - beta1**step
-        bias2_sqrt = np.sqrt(1.0 - beta2**step)
-        step_size = lrs[a] / bias1
-        p = params[a].ravel()
-        w = masters[a].ravel()
-        if masters[a].itemsize == 8:
-            # a master changed from outside is taken over from its parameter first (as adam_step does)
-            source = w.copy()
-            for i in range(p.size):
-                if np.float32(source[i]) != p[i]:
-                    source[i] = p[i]
-            ok = _adam_master_finite(
-                source, grads[a].ravel(), exp_avgs[a].ravel(), exp_avg_sqs[a].ravel(), beta1, beta2, step_size, bias2_sqrt, eps
-            )
-        else:
-            ok = _adam_f32_finite(
-                p, grads[a].ravel(), exp_avgs[a].ravel(), exp_avg_sqs[a].ravel(), beta1, beta2, step_size, bias2_sqrt, eps
-            )
-        if not ok:
-            return a
-    return -1
+def adam_step(params, g, m, v, steps, lrs, offs, beta1, beta2, eps, masters, check):
+    """
+    torch.optim.Adam's update (no weight decay, amsgrad or maximize) over every parameter in one call.
 
+    The optimizer's state is flat: ``g``, ``m``, ``v`` (gradients, exp_avg, exp_avg_sq) hold every
+    parameter's entries back to back, parameter ``a`` at ``offs[a]:offs[a + 1]``; ``steps`` are the
+    per-parameter step counters (incremented here) and ``lrs`` their rates. ``masters`` are where the
+    steps accumulate: float64 copies of the parameters, flat like ``m`` (rounded into ``params`` after
+    each step: the reference's rates of 1e-8 on weights near 0.3 are below half a float32 ulp, so in
+    place most of those steps would round to nothing), or an empty array for torch's in-place float32
+    update. A master whose parameter was changed from outside (a loaded state dict) takes the
+    parameter's value first.
 
-@njit(cache=True)
-def adam_step(params, grads, exp_avgs, exp_avg_sqs, steps, lrs, beta1, beta2, eps, masters):
-    """torch.optim.Adam's update (no weight decay, amsgrad or maximize) over many arrays in one call;
-    ``steps`` are the per-parameter step counters (1-element views), incremented here.
-
-    ``masters`` are where the steps accumulate: float64 copies of the parameters, rounded into
-    ``params`` after each step (the reference's rates of 1e-8 on weights near 0.3 are below half a
-    float32 ulp, so in place most of those steps would round to nothing), or ``params`` themselves
-    for torch's in-place float32 update. A master whose parameter was changed from outside (a
-    loaded state dict) takes the parameter's value first.
+    With ``check`` the step is first computed without writing anything (the same arithmetic) and taken
+    only if every resulting parameter is finite.
 
     The in-place update is float32 throughout like torch's (the bias corrections and the step size are
     Python floats there too, computed here in float64 from the float32 step count); moments below
     1e-30 are flushed to zero so that zero gradients do not run into denormal arithmetic.
+
+    :return: -1 when the step was taken, else the index of the first parameter it would have made non-finite
     """
+    master = masters.size > 0
+    if check:
+        for a in range(len(params)):
+            step = np.float64(steps[a]) + 1.0
+            bias1 = 1.0 - beta1**step
+            bias2_sqrt = np.sqrt(1.0 - beta2**step)
+            step_size = lrs[a] / bias1
+            lo, hi = offs[a], offs[a + 1]
+            p = params[a]
+            if master:
+                # a master changed from outside is taken over from its parameter first (as the step does)
+                source = masters[lo:hi].copy()
+                for i in range(p.size):
+                    if np.float32(source[i]) != p[i]:
+                        source[i] = p[i]
+                ok = _adam_master_finite(source, g[lo:hi], m[lo:hi], v[lo:hi], beta1, beta2, step_size, bias2_sqrt, eps)
+            else:
+                ok = _adam_f32_finite(p, g[lo:hi], m[lo:hi], v[lo:hi], beta1, beta2, step_size, bias2_sqrt, eps)
+            if not ok:
+                return a
     for a in range(len(params)):
-        steps[a][0] += 1.0
-        step = np.float64(steps[a][0])
+        steps[a] += 1.0
+        step = np.float64(steps[a])
         bias1 = 1.0 - beta1**step
         bias2_sqrt = np.sqrt(1.0 - beta2**step)
-        p = params[a].ravel()
-        w = masters[a].ravel()
         step_size = lrs[a] / bias1
-        if masters[a].itemsize == 8:
-            _adam_master(
-                p, w, grads[a].ravel(), exp_avgs[a].ravel(), exp_avg_sqs[a].ravel(), beta1, beta2, step_size, bias2_sqrt, eps
-            )
+        lo, hi = offs[a], offs[a + 1]
+        if master:
+            _adam_master(params[a], masters[lo:hi], g[lo:hi], m[lo:hi], v[lo:hi], beta1, beta2, step_size, bias2_sqrt, eps)
         else:
-            _adam_f32(
-                p, grads[a].ravel(), exp_avgs[a].ravel(), exp_avg_sqs[a].ravel(), beta1, beta2, step_size, bias2_sqrt, eps
-            )
+            _adam_f32(params[a], g[lo:hi], m[lo:hi], v[lo:hi], beta1, beta2, step_size, bias2_sqrt, eps)
+    return -1
+
+
+@njit(cache=True)
+def _gather(arrays, out):
+    """``arrays`` back to back into ``out``."""
+    k = 0
+    for a in range(len(arrays)):
+        src = arrays[a]
+        for i in range(src.size):
+            out[k + i] = src[i]
+        k += src.size
+
+
+def flat_numpy(tensors: list[th.Tensor]) -> np.ndarray | None:
+    """One numpy array over ``tensors`` when they are contiguous views lying back to back, in this
+    order, in one float32 CPU buffer (as :func:`flat_zeros_like` makes them); else None."""
+    usable = (t is not None and t.device.type == "cpu" and t.dtype == th.float32 and t.is_contiguous() for t in tensors)
+    if not tensors or not all(usable):
+        return None
+    start = tensors[0].data_ptr()
+    position = start
+    for t in tensors:
+        if t.data_ptr() != position:
+            return None
+        position += 4 * t.numel()
+    base = tensors[0]._base if tensors[0]._base is not None else tensors[0]
+    if base.data_ptr() > start or base.data_ptr() + 4 * base.numel() < position or not base.is_contiguous():
+        return None
+    flat = base.detach().reshape(-1).numpy()
+    offset = (start - base.data_ptr()) // 4
+    return flat[offset : offset + (position - start) // 4]
+
+
+def flat_zeros_like(tensors: list[th.Tensor], dtype: th.dtype | None = None) -> list[th.Tensor]:
+    """Zero tensors shaped like ``tensors``, views back to back into one buffer."""
+    flat = th.zeros(sum(t.numel() for t in tensors), dtype=dtype or tensors[0].dtype, device=tensors[0].device)
+    out, k = [], 0
+    for t in tensors:
+        out.append(flat[k : k + t.numel()].view(t.shape))
+        k += t.numel()
+    return out
+
+
+class _Flat(NamedTuple):
+    """KernelAdam's compiled-step state: flat views of the optimizer state (shared with ``self.state``)."""
+
+    params: tuple[np.ndarray, ...]
+    grads: np.ndarray  # the gradients' own flat buffer, or ``gather`` filled before each step
+    gather: tuple[np.ndarray, ...] | None  # the gradients, when they are not one flat buffer
+    exp_avg: np.ndarray
+    exp_avg_sq: np.ndarray
+    steps: np.ndarray
+    offs: np.ndarray
+    masters: np.ndarray
+    first_exp_avg: th.Tensor
+    first_grad: th.Tensor
 
 
 class KernelAdam(th.optim.Adam):
@@ -191,7 +243,7 @@ class KernelAdam(th.optim.Adam):
     def __init__(self, params: Any, master_weights: bool = False, **kwargs: Any) -> None:
         super().__init__(params, **kwargs)
         self.master_weights = master_weights
-        self._views: tuple | None = None
+        self._views: _Flat | None = None
         if master_weights:
             for group in self.param_groups:
                 self._check_master_group(group)
@@ -246,30 +298,81 @@ class KernelAdam(th.optim.Adam):
             state["master"] = p.detach().double().clone()
         return state
 
-    def _prepare(self) -> tuple | None:
+    def _prepare(self) -> _Flat | None:
+        flat = self._views
+        if flat is not None:  # the per-step case: same state, same gradient tensors
+            first = self.param_groups[0]["params"][0]
+            if first.grad is flat.first_grad and self.state.get(first, {}).get("exp_avg") is flat.first_exp_avg:
+                return flat
         params = [p for g in self.param_groups for p in g["params"]]
-        first = self.state.get(params[0], {})
-        if self._views is not None and first.get("exp_avg") is self._views[6] and params[0].grad is self._views[7]:
-            return self._views
+        if flat is not None and self.state.get(params[0], {}).get("exp_avg") is flat.first_exp_avg:
+            if self._can_use_kernel():  # new gradient tensors (the state stays)
+                self._views = flat = flat._replace(first_grad=params[0].grad, **self._flat_grads(params, flat.grads.size))
+                return flat
         if not self._can_use_kernel():
             return None
         states = [self._init_state(p) for p in params]
-        # flat views: the compiled step takes a homogeneous tuple of 1-d arrays
-        self._views = (
-            tuple(p.detach().numpy().reshape(-1) for p in params),
-            tuple(p.grad.numpy().reshape(-1) for p in params),  # type: ignore[union-attr]
-            tuple(s["exp_avg"].numpy().reshape(-1) for s in states),
-            tuple(s["exp_avg_sq"].numpy().reshape(-1) for s in states),
-            tuple(s["step"].numpy().reshape(1) for s in states),
-            # where the steps accumulate: the float64 masters, or the parameters themselves
-            tuple(
-                (s["master"] if self.master_weights else p.detach()).numpy().reshape(-1)
-                for p, s in zip(params, states, strict=True)
-            ),
-            states[0]["exp_avg"],
-            params[0].grad,
+        sizes = [p.numel() for p in params]
+        offs = np.cumsum([0, *sizes]).astype(np.int64)
+        # the state tensors become views into flat buffers (values kept): one compiled call steps them all
+        flats: dict[str, np.ndarray] = {}
+        keys = ["exp_avg", "exp_avg_sq", *(["master"] if self.master_weights else [])]
+        for key in keys:
+            views = flat_zeros_like([p.detach() for p in params], th.float64 if key == "master" else th.float32)
+            for s, view in zip(states, views, strict=True):
+                view.copy_(s[key].reshape(view.shape))
+                s[key] = view
+            flats[key] = views[0]._base.numpy()  # type: ignore[union-attr]
+        steps = th.tensor([float(s["step"]) for s in states], dtype=th.float32)
+        for index, s in enumerate(states):
+            s["step"] = steps[index]
+        n = int(offs[-1])
+        self._views = _Flat(
+            params=tuple(p.detach().numpy().reshape(-1) for p in params),
+            exp_avg=flats["exp_avg"],
+            exp_avg_sq=flats["exp_avg_sq"],
+            steps=steps.numpy(),
+            offs=offs,
+            masters=flats.get("master", np.zeros(0, dtype=np.float64)),
+            first_exp_avg=states[0]["exp_avg"],
+            first_grad=params[0].grad,  # type: ignore[arg-type]
+            **self._flat_grads(params, n),
         )
         return self._views
+
+    @staticmethod
+    def _flat_grads(params: list[th.Tensor], n: int) -> dict[str, Any]:
+        grads = flat_numpy([p.grad for p in params])  # type: ignore[misc]
+        if grads is not None:
+            return {"grads": grads, "gather": None}
+        return {
+            "grads": np.zeros(n, dtype=np.float32),
+            "gather": tuple(p.grad.numpy().reshape(-1) for p in params),  # type: ignore[union-attr]
+        }
+
+    def _compiled_step(self, flat: _Flat, check: bool) -> int:
+        """One compiled Adam step over every parameter (:func:`adam_step`); :return: as there."""
+        if flat.gather is not None:
+            _gather(flat.gather, flat.grads)
+        group = self.param_groups[0]
+        beta1, beta2 = group["betas"]
+        return int(
+            adam_step(
+                flat.params, flat.grads, flat.exp_avg, flat.exp_avg_sq, flat.steps, self._learning_rates(), flat.offs,
+                beta1, beta2, group["eps"], flat.masters, check,
+            )
+        )  # fmt: skip
+
+    def _compiled(self) -> _Flat | None:
+        """The flat state when the compiled step applies (every group with the same betas and eps)."""
+        flat = self._prepare()
+        if flat is None:
+            return None
+        group = self.param_groups[0]
+        groups = self.param_groups
+        if len(groups) > 1 and any(g["betas"] != group["betas"] or g["eps"] != group["eps"] for g in groups):
+            return None
+        return flat
 
     @th.no_grad()
     def step(self, closure: Any = None) -> Any:  # type: ignore[override]
@@ -278,17 +381,14 @@ class KernelAdam(th.optim.Adam):
                 loss = closure()
             self._master_step_torch()
             return loss
-        views = self._prepare() if closure is None else None
-        beta1, beta2 = self.param_groups[0]["betas"]
-        eps = self.param_groups[0]["eps"]
-        if views is None or any(g["betas"] != (beta1, beta2) or g["eps"] != eps for g in self.param_groups):
+        flat = self._compiled() if closure is None else None
+        if flat is None:
             self._views = None
             if self.master_weights:
                 self._master_step_torch()
                 return None
             return super().step(closure)
-        params, grads, exp_avgs, exp_avg_sqs, steps, masters, _, _ = views
-        adam_step(params, grads, exp_avgs, exp_avg_sqs, steps, self._learning_rates(), beta1, beta2, eps, masters)
+        self._compiled_step(flat, check=False)
         return None
 
     def _learning_rates(self) -> np.ndarray:
@@ -301,8 +401,6 @@ class KernelAdam(th.optim.Adam):
 
     def has_step_hooks(self) -> bool:
         """Whether any optimizer step hook (this optimizer's or torch's global ones) is registered."""
-        from torch.optim import optimizer as torch_optimizer
-
         return bool(
             self._optimizer_step_pre_hooks
             or self._optimizer_step_post_hooks
@@ -316,34 +414,24 @@ class KernelAdam(th.optim.Adam):
         more than the compiled update itself. The caller holds ``torch.no_grad`` and has checked
         :meth:`has_step_hooks`; anything the compiled step does not cover goes through :meth:`step`.
         """
-        views = self._prepare()
-        group = self.param_groups[0]
-        if views is None or any(g["betas"] != group["betas"] or g["eps"] != group["eps"] for g in self.param_groups):
+        flat = self._compiled()
+        if flat is None:
             self.step()
             return
-        params, grads, exp_avgs, exp_avg_sqs, steps, masters = views[:6]
-        beta1, beta2 = group["betas"]
-        adam_step(params, grads, exp_avgs, exp_avg_sqs, steps, self._learning_rates(), beta1, beta2, group["eps"], masters)
+        self._compiled_step(flat, check=False)
 
     def checked_step(self) -> int:
         """
-        :meth:`step_unhooked`, taken only if every resulting parameter is finite (checked first, with the
-        same arithmetic, so nothing needs undoing).
+        :meth:`step_unhooked`, taken only if every resulting parameter is finite (the new values are
+        computed aside first, so nothing needs undoing).
 
         :return: -1 when the step was taken, else the index (optimizer order) of the first parameter it
             would have made non-finite; None-like fallbacks (no compiled path) raise ``LookupError``
         """
-        views = self._prepare()
-        group = self.param_groups[0]
-        if views is None or any(g["betas"] != group["betas"] or g["eps"] != group["eps"] for g in self.param_groups):
+        flat = self._compiled()
+        if flat is None:
             raise LookupError("no compiled step for these parameters")
-        params, grads, exp_avgs, exp_avg_sqs, steps, masters = views[:6]
-        beta1, beta2 = group["betas"]
-        rates = self._learning_rates()
-        bad = adam_step_finite(params, grads, exp_avgs, exp_avg_sqs, steps, rates, beta1, beta2, group["eps"], masters)
-        if bad < 0:
-            adam_step(params, grads, exp_avgs, exp_avg_sqs, steps, rates, beta1, beta2, group["eps"], masters)
-        return int(bad)
+        return self._compiled_step(flat, check=True)
 
     @th.no_grad()
     def _master_step_torch(self) -> None:

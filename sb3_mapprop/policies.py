@@ -237,7 +237,7 @@ class MAPPropPolicy(BasePolicy):
         # construction): an update then sees the same features the action was sampled from, a BatchNorm
         # extractor works at batch 1, Dropout stays off. The networks have no mode-dependent layers, and
         # nn.Module.train's recursion costs more than a settle: only the flag is set.
-        self.training = mode
+        self.__dict__["training"] = mode  # nn.Module.__setattr__ costs microseconds; a bool needs none of it
 
     @property
     def backend(self) -> Backend:
