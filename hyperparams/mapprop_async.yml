@@ -1,6 +1,7 @@
 # Asynchronous MAP propagation (MAPProp mode: async, Algorithm 3), RL-Zoo format: the paper's Table 4.
 # gamma 0.98, N' 20 ticks per phase, no batching (n_envs 1, n_steps 1), lambda 0.997 (the traces decay
-# every tick, 2 N' times per env step), the appendix's trace constants (async_beta 0.7, async_alpha 1e3,
+# by lambda at every unit update, 2 N' times per env step, and by gamma once per env step: MAPProp's
+# default async_trace_discount), the appendix's trace constants (async_beta 0.7, async_alpha 1e3,
 # async_eps 1e-5: MAPProp's defaults). Per-layer rates are learning_rate * *_lr_scales; the paper anneals
 # them linearly to a tenth over 50k (CartPole) and 100k (Acrobot) steps and not on LunarLander and
 # MountainCar. Hidden layers [64, 32] (the default). Select with `--algo mapprop_async`.
