@@ -120,6 +120,20 @@ class MAPPropRolloutBuffer(RolloutBuffer):
         """The observations at a step (or flattened indices, once :meth:`get` has run)."""
         return self.observations[index]
 
+    def td_error(self, step: int, next_values: np.ndarray, next_dones: np.ndarray) -> np.ndarray:
+        """The one-step TD error of a stored step, written to ``advantages[step]``: the arithmetic of
+        :meth:`compute_returns_and_advantage` with lambda 0 (what the online mode learns from at once).
+
+        :param step: the stored step
+        :param next_values: the critic's values of the observations after it, ``(n_envs,)``
+        :param next_dones: whether that step ended each env's episode
+        """
+        next_non_terminal = 1.0 - next_dones.astype(np.float32)
+        next_values = np.asarray(next_values, dtype=np.float32).reshape(-1)
+        delta = self.rewards[step] + self.gamma * next_values * next_non_terminal - self.values[step]
+        np.add(delta, 0.0, out=self.advantages[step])  # + 0 * last_gae_lam, as there: -0.0 becomes 0.0
+        return self.advantages[step]
+
     def compute_returns_and_advantage(self, last_values: th.Tensor | np.ndarray, dones: np.ndarray) -> None:
         """SB3's GAE (same arithmetic, same order), from numpy ``last_values`` without a torch round trip.
 

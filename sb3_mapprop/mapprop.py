@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any, ClassVar, NamedTuple, TypeVar
 
 import numpy as np
@@ -198,6 +198,8 @@ class MAPProp(OnPolicyAlgorithm):
     # the asynchronous mode's units and its statistics since the last train()
     _async_run: AsyncRun | None
     _async_sums_: dict[str, float] | None
+    # the online mode's statistics of the updates made since the last train()
+    _online_sums: dict[str, float] | None
 
     def __init__(
         self,
@@ -534,6 +536,7 @@ class MAPProp(OnPolicyAlgorithm):
             "_train_log",
             "_residual_sums",
             "_async_sums_",
+            "_online_sums",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
@@ -561,6 +564,10 @@ class MAPProp(OnPolicyAlgorithm):
         callback.on_rollout_start()
         space = self.action_space
         bounds = (space.low, space.high) if isinstance(space, spaces.Box) else None
+        # Online, every step is learned from as soon as the next observation's forward sample gives its TD
+        # error (Algorithm 2 for any n_steps: the rollout's length only sets when callbacks and logs see it)
+        online = self.mode == "online"
+        tools = self._update_tools() if online else None
         while n_steps < n_rollout_steps:
             sample = self._sample_for(obs)
             actions = sample.actions
@@ -584,12 +591,17 @@ class MAPProp(OnPolicyAlgorithm):
                 sample.critic_hidden,
                 sample.critic_output,
             )
+            if tools is not None:
+                # the forward sample at S_{t+1}, drawn before the update with delta_t (and reused to act there)
+                next_sample = self.policy.sample(new_obs)
+                self._pending = (new_obs, next_sample)
+                self._online_update(rollout_buffer, next_sample.values, dones, tools)
             obs, episode_starts = new_obs, dones
             self._last_obs, self._last_episode_starts = self.policy.check_obs(new_obs), dones
-        # The next observation's forward sample bootstraps this rollout; in online mode it is also
-        # the next rollout's first step, taken with the weights the action was chosen under.
-        next_sample = self.policy.sample(obs)
-        self._pending = (obs, next_sample) if self.mode == "online" else None
+        if not online:
+            # the next observation's forward sample bootstraps this rollout
+            next_sample = self.policy.sample(obs)
+            self._pending = None
         rollout_buffer.compute_returns_and_advantage(last_values=next_sample.values, dones=dones)
         callback.update_locals(locals())
         callback.on_rollout_end()
@@ -778,29 +790,9 @@ class MAPProp(OnPolicyAlgorithm):
 
     # ------------------------------------------------------------------- train
     def _update_batches(self) -> Iterator[UpdateBatch]:
-        """
-        What each optimizer step learns from. Online (Algorithm 2): the stored steps in time order,
-        each with its one-step TD errors and the traces' decay (0 where an episode starts). GAE:
-        ``n_epochs`` passes of minibatches with their advantages and the critic's target error.
-        """
+        """What each optimizer step of the GAE mode learns from: ``n_epochs`` passes of minibatches with
+        their advantages and the critic's target error (the online mode learns inside the rollout)."""
         buf = self.rollout_buffer
-        if self.mode == "online":
-            decay_rate = self.gamma * self.gae_lambda
-            for t in range(buf.buffer_size):
-                delta = buf.advantages[t]  # one-step TD errors (the buffer's lambda is 0)
-                decay = (decay_rate * (1.0 - buf.episode_starts[t])).astype(np.float32)
-                yield UpdateBatch(
-                    buf.observations_at(t),
-                    buf.actions[t],
-                    buf.actor_hidden[t],
-                    buf.critic_hidden[t],
-                    buf.critic_output[t],
-                    buf.values[t],
-                    delta,
-                    delta,
-                    decay,
-                )
-            return
         for _ in range(self.n_epochs):
             for data in buf.get(self.batch_size):
                 advantages = data.advantages
@@ -819,62 +811,114 @@ class MAPProp(OnPolicyAlgorithm):
                     None,
                 )
 
+    def _update_tools(self) -> tuple[Callable[[], Any], dict[str, list[float]]]:
+        """The optimizer's step (torch wraps every step in a profiler record and hook dispatch: skipped
+        when unused) and the settle step sizes, for the updates of one train() or rollout."""
+        optimizer = self.policy.optimizer
+        unhooked = isinstance(optimizer, KernelAdam) and not optimizer.has_step_hooks()
+        step = optimizer.step_unhooked if isinstance(optimizer, KernelAdam) and unhooked else optimizer.step
+        return step, {name: self.settle_step_sizes(name) for name in NETWORKS}
+
+    def _apply_update(
+        self,
+        batch: UpdateBatch,
+        step: Callable[[], Any],
+        step_sizes: dict[str, list[float]],
+        sums: dict[str, float],
+    ) -> None:
+        """One update: settle actor and critic with their outputs clamped, write every layer's local
+        gradient (through the traces online), check, step; its statistics are added to ``sums``."""
+        backend = self.policy.backend
+        x = backend.features(batch.observations)
+        actor = backend.settle(
+            "actor", x, batch.actor_hidden, batch.actions, self.n_settle_steps, step_sizes["actor"], self.settle_noise
+        )
+        critic = backend.settle(
+            "critic", x, batch.critic_hidden, batch.critic_output, self.n_settle_steps, step_sizes["critic"],
+            self.settle_noise,
+        )  # fmt: skip
+        critic_coef = critic_coefficients(self.critic_rule, batch.critic_output, batch.values, critic.output_mean)
+        traces = None if batch.decay is None else self.traces
+        ones = np.ones_like(batch.actor_signal)
+        backend.write_gradients("actor", x, actor, ones, batch.actor_signal, traces, batch.decay)
+        backend.write_gradients("critic", x, critic, critic_coef.astype(np.float32), batch.critic_signal, traces, batch.decay)
+        squares = backend.squared_norms()
+        if not np.isfinite(squares).all():
+            self._refuse(int(np.flatnonzero(~np.isfinite(squares))[0]), "update")
+        bad = self.policy.step_guard.step(step)
+        if bad >= 0:
+            self._refuse(bad, "weights")
+        n_actor = 2 * self.policy.actor.n_layers
+        sums["actor_update_norm"] += math.sqrt(squares[:n_actor].sum())
+        sums["critic_update_norm"] += math.sqrt(squares[n_actor:].sum())
+        sums["settle_residual_actor"] += actor.residual
+        sums["settle_residual_critic"] += critic.residual
+        sums["advantage"] += float(batch.actor_signal.sum()) / batch.actor_signal.size
+        sums["n_updates"] += 1
+
+    @staticmethod
+    def _new_sums() -> dict[str, float]:
+        keys = ("actor_update_norm", "critic_update_norm", "settle_residual_actor", "settle_residual_critic")
+        return dict.fromkeys((*keys, "advantage", "n_updates"), 0.0)
+
+    def _online_update(
+        self,
+        buf: MAPPropRolloutBuffer,
+        next_values: np.ndarray,
+        next_dones: np.ndarray,
+        tools: tuple[Callable[[], Any], dict[str, list[float]]],
+    ) -> None:
+        """Algorithm 2's update with the TD error of the step just stored: settle it with its action and
+        critic output clamped, accumulate the traces (decay 0 where an episode started), step."""
+        t = buf.pos - 1
+        delta = buf.td_error(t, next_values, next_dones)
+        decay = (self.gamma * self.gae_lambda * (1.0 - buf.episode_starts[t])).astype(np.float32)
+        batch = UpdateBatch(
+            buf.observations_at(t),
+            buf.actions[t],
+            buf.actor_hidden[t],
+            buf.critic_hidden[t],
+            buf.critic_output[t],
+            buf.values[t],
+            delta,
+            delta,
+            decay,
+        )
+        # the rates SB3's learn loop would set before a train() after this step
+        self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
+        self._update_learning_rate()
+        sums: dict[str, float] | None = getattr(self, "_online_sums", None)
+        if sums is None:
+            sums = self._online_sums = self._new_sums()
+        with th.no_grad():
+            self._apply_update(batch, *tools, sums)
+
     def train(self) -> None:
-        """One update per batch of :meth:`_update_batches`: settle actor and critic with their outputs
-        clamped, write every layer's local gradient (through the traces online), check, step.
+        """GAE: one update per minibatch and epoch of :meth:`_update_batches`. Online, the rollout
+        learned from every step as it was stored; what is left is its statistics (as async).
         No autograd anywhere (gradients are disabled)."""
         if self.mode == "async":
             self._train_async()
             return
-        self.policy.set_training_mode(True)
-        self._update_learning_rate()
-        backend, optimizer = self.policy.backend, self.policy.optimizer
-        # torch wraps every optimizer step in a profiler record and hook dispatch; skip it when unused
-        step = (
-            optimizer.step_unhooked if isinstance(optimizer, KernelAdam) and not optimizer.has_step_hooks() else optimizer.step
-        )
-        step_sizes = {name: self.settle_step_sizes(name) for name in NETWORKS}
-        guard = self.policy.step_guard
-        n_actor = 2 * self.policy.actor.n_layers
-        sums = dict.fromkeys(
-            ("actor_update_norm", "critic_update_norm", "settle_residual_actor", "settle_residual_critic"), 0.0
-        )
-        advantages, n_updates = 0.0, 0
-        with th.no_grad():
-            for batch in self._update_batches():
-                x = backend.features(batch.observations)
-                actor = backend.settle(
-                    "actor", x, batch.actor_hidden, batch.actions, self.n_settle_steps, step_sizes["actor"], self.settle_noise
-                )
-                critic = backend.settle(
-                    "critic", x, batch.critic_hidden, batch.critic_output, self.n_settle_steps, step_sizes["critic"],
-                    self.settle_noise,
-                )  # fmt: skip
-                critic_coef = critic_coefficients(self.critic_rule, batch.critic_output, batch.values, critic.output_mean)
-                traces = None if batch.decay is None else self.traces
-                ones = np.ones_like(batch.actor_signal)
-                backend.write_gradients("actor", x, actor, ones, batch.actor_signal, traces, batch.decay)
-                backend.write_gradients(
-                    "critic", x, critic, critic_coef.astype(np.float32), batch.critic_signal, traces, batch.decay
-                )
-                squares = backend.squared_norms()
-                if not np.isfinite(squares).all():
-                    self._refuse(int(np.flatnonzero(~np.isfinite(squares))[0]), "update")
-                bad = guard.step(step)
-                if bad >= 0:
-                    self._refuse(bad, "weights")
-                sums["actor_update_norm"] += math.sqrt(squares[:n_actor].sum())
-                sums["critic_update_norm"] += math.sqrt(squares[n_actor:].sum())
-                sums["settle_residual_actor"] += actor.residual
-                sums["settle_residual_critic"] += critic.residual
-                advantages += float(batch.actor_signal.sum()) / batch.actor_signal.size
-                n_updates += 1
+        if self.mode == "online":
+            sums = getattr(self, "_online_sums", None) or self._new_sums()
+            self._online_sums = None
+        else:
+            self.policy.set_training_mode(True)
+            self._update_learning_rate()
+            tools = self._update_tools()
+            sums = self._new_sums()
+            with th.no_grad():
+                for batch in self._update_batches():
+                    self._apply_update(batch, *tools, sums)
+        n_updates = int(sums.pop("n_updates"))
         self._n_updates += n_updates
+        advantages = sums.pop("advantage")
         buf = self.rollout_buffer
         # recorded when the logs are dumped (dump_logs): a logger.record per key and step costs more than a settle
-        self._train_log = {f"train/{key}": value / n_updates for key, value in sums.items()}
+        self._train_log = {f"train/{key}": value / max(n_updates, 1) for key, value in sums.items()}
         self._train_log["train/explained_variance"] = self._explained_variance.update(buf.values, buf.returns)
-        self._train_log["train/mean_advantage"] = advantages / n_updates
+        self._train_log["train/mean_advantage"] = advantages / max(n_updates, 1)
         self._watch_residual(sums["settle_residual_actor"], sums["settle_residual_critic"], n_updates)
 
     def _watch_residual(self, actor_sum: float, critic_sum: float, n_updates: int) -> None:

@@ -121,11 +121,13 @@ class Reference:
                 self.nets[name].biases[layer] += self.lrs[name][layer] * db
 
 
-def run_online_reference(model: MAPProp, env: DummyVecEnv, n_rollouts: int, critic_rule: str) -> Reference:
-    """Algorithm 2 with n_envs envs and rollouts of n_steps: actions of a rollout are sampled with its
-    starting weights, then one update per stored step, traces per env kept across rollouts."""
+def run_online_reference(model: MAPProp, env: DummyVecEnv, n_env_steps: int, critic_rule: str) -> Reference:
+    """Algorithm 2 with n_envs envs, step by step: act with the forward sample at S_t (drawn after the
+    previous update's env step, before that update), step the env, sample at S_{t+1}, then settle step t
+    with A_t clamped, accumulate the traces and ascend along delta_t * trace; traces per env. The
+    rollout length does not appear: it only sets when callbacks and logs see the run."""
     ref = Reference(model)
-    n_envs, n_steps = env.num_envs, model.n_steps
+    n_envs = env.num_envs
     traces = {
         name: [
             [(th.zeros_like(w), th.zeros_like(b)) for w, b in zip(net.weights, net.biases, strict=True)] for _ in range(n_envs)
@@ -133,52 +135,41 @@ def run_online_reference(model: MAPProp, env: DummyVecEnv, n_rollouts: int, crit
         for name, net in ref.nets.items()
     }
     obs = env.reset()
-    episode_start = np.ones(n_envs, dtype=bool)
-    pending = None
-    for _ in range(n_rollouts):
-        steps = []
-        for _ in range(n_steps):
-            sample = pending if pending is not None else ref.sample(obs)
-            pending = None
-            _, action, _a_pot = sample["actor"]
-            env_action = np.clip(action.numpy(), -1, 1) if ref.box else action.numpy()
-            new_obs, rewards, dones, infos = env.step(env_action)
-            rewards = rewards.astype(np.float32)
+    starts = np.ones(n_envs, dtype=bool)
+    sample = ref.sample(obs)
+    for _ in range(n_env_steps):
+        _, action, _a_pot = sample["actor"]
+        env_action = np.clip(action.numpy(), -1, 1) if ref.box else action.numpy()
+        new_obs, rewards, dones, infos = env.step(env_action)
+        rewards = rewards.astype(np.float32)
+        for i in range(n_envs):
+            if dones[i] and infos[i].get("TimeLimit.truncated", False):
+                rewards[i] += GAMMA * ref.sample(infos[i]["terminal_observation"][None])["critic"][2][0, 0].item()
+        next_sample = ref.sample(new_obs)
+        next_value, next_nonterminal = next_sample["critic"][2][:, 0], 1.0 - dones.astype(np.float32)
+        value = sample["critic"][2][:, 0]
+        delta = th.as_tensor(rewards) + GAMMA * next_value * th.as_tensor(next_nonterminal) - value
+        for name in ref.nets:
+            hiddens, output, _ = sample[name]
+            directions = None
             for i in range(n_envs):
-                if dones[i] and infos[i].get("TimeLimit.truncated", False):
-                    rewards[i] += GAMMA * ref.sample(infos[i]["terminal_observation"][None])["critic"][2][0, 0].item()
-            steps.append((obs, sample, rewards, episode_start))
-            obs, episode_start = new_obs, dones
-        pending = ref.sample(obs)
-        for t, (s_obs, sample, rewards, starts) in enumerate(steps):
-            if t + 1 < n_steps:
-                next_value, next_nonterminal = steps[t + 1][1]["critic"][2][:, 0], 1.0 - steps[t + 1][3].astype(np.float32)
-            else:
-                next_value, next_nonterminal = pending["critic"][2][:, 0], 1.0 - episode_start.astype(np.float32)
-            value = sample["critic"][2][:, 0]
-            delta = th.as_tensor(rewards) + GAMMA * next_value * th.as_tensor(next_nonterminal) - value
-            for name in ref.nets:
-                hiddens, output, _ = sample[name]
-                directions = None
-                for i in range(n_envs):
-                    x = th.as_tensor(s_obs[i : i + 1])
-                    out_i = output[i : i + 1]
-                    grads, settled_mean = ref.local_gradients(name, x, [h[i : i + 1] for h in hiddens], out_i)
-                    coef = 1.0
-                    if name == "critic":
-                        coef = float(critic_coefficients(critic_rule, out_i[0, 0], value[i], settled_mean))
-                    decay = 0.0 if starts[i] else GAMMA * LAMBDA
-                    traces[name][i] = [
-                        (decay * zw + coef * gw, decay * zb + coef * gb)
-                        for (zw, zb), (gw, gb) in zip(traces[name][i], grads, strict=True)
-                    ]
-                    step = [(delta[i] * zw / n_envs, delta[i] * zb / n_envs) for zw, zb in traces[name][i]]
-                    directions = (
-                        step
-                        if directions is None
-                        else [(a + c, b + d) for (a, b), (c, d) in zip(directions, step, strict=True)]
-                    )
-                ref.ascend(name, directions)
+                x = th.as_tensor(obs[i : i + 1])
+                out_i = output[i : i + 1]
+                grads, settled_mean = ref.local_gradients(name, x, [h[i : i + 1] for h in hiddens], out_i)
+                coef = 1.0
+                if name == "critic":
+                    coef = float(critic_coefficients(critic_rule, out_i[0, 0], value[i], settled_mean))
+                decay = 0.0 if starts[i] else GAMMA * LAMBDA
+                traces[name][i] = [
+                    (decay * zw + coef * gw, decay * zb + coef * gb)
+                    for (zw, zb), (gw, gb) in zip(traces[name][i], grads, strict=True)
+                ]
+                step = [(delta[i] * zw / n_envs, delta[i] * zb / n_envs) for zw, zb in traces[name][i]]
+                directions = (
+                    step if directions is None else [(a + c, b + d) for (a, b), (c, d) in zip(directions, step, strict=True)]
+                )
+            ref.ascend(name, directions)
+        obs, starts, sample = new_obs, dones, next_sample
     return ref
 
 
@@ -209,10 +200,12 @@ def snapshot(model: MAPProp) -> dict:
 @pytest.mark.parametrize("critic_rule", ["paper", "reference"])
 @pytest.mark.parametrize("box", [False, True], ids=["discrete", "box"])
 def test_online_mode_equals_algorithm_2(fast, n_envs, critic_rule, box):
-    n_steps, n_rollouts = 2, 4  # 8 steps per env: a terminal at step 3, truncations at steps 4 and 8
+    # 4 rollouts of 2 steps, 8 steps per env: a terminal at step 3, truncations at steps 4 and 8; every step
+    # is learned from at once, so the steps of a rollout act with weights its earlier steps updated
+    n_steps, n_rollouts = 2, 4
     model = sgd_model(make_env(n_envs, box), n_steps=n_steps, critic_rule=critic_rule, fast=fast)
     initial = snapshot(model)
-    ref = run_online_reference(model, make_env(n_envs, box), n_rollouts, critic_rule)
+    ref = run_online_reference(model, make_env(n_envs, box), n_steps * n_rollouts, critic_rule)
     model.learn(n_envs * n_steps * n_rollouts)
     assert_same_weights(model, ref, initial)
 

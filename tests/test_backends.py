@@ -168,7 +168,18 @@ def test_torch_path_and_kernel_path_give_the_same_update(mode):
     slow.rollout_buffer.full = True
     slow.rollout_buffer.generator_ready = fast.rollout_buffer.generator_ready  # gae's get() flattened them
     slow.set_logger(Logger(folder=None, output_formats=[]))
-    slow.train()  # the same rollout through the torch path
+    if mode == "gae":
+        slow.train()  # the same rollout through the torch path
+    else:  # the online mode learned from each step as it was stored: the same updates, step by step
+        buf = slow.rollout_buffer
+        slow.num_timesteps, slow._total_timesteps = fast.num_timesteps, fast._total_timesteps
+        tools = slow._update_tools()
+        for t in range(buf.buffer_size):
+            buf.pos = t + 1
+            last = t + 1 == buf.buffer_size
+            next_values = fast._pending[1].values if last else buf.values[t + 1]
+            next_dones = fast._last_episode_starts if last else buf.episode_starts[t + 1]
+            slow._online_update(buf, next_values, next_dones, tools)
     for a, b, s in zip(params_of(fast), params_of(slow), start, strict=True):
         assert not th.equal(a, s)
         assert th.allclose(a, b, atol=1e-6)

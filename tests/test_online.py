@@ -34,9 +34,12 @@ def settled_values(model, name, obs, t):
     return net, settled, out
 
 
-def fill_buffer(model, episode_starts):
-    """A rollout of chosen steps: random observations, the policy's own samples."""
+def fill_buffer(model, episode_starts, learn=False):
+    """A rollout of chosen steps: random observations, the policy's own samples; with ``learn``, the
+    online mode's update after each step, as in a rollout (the TD errors are made up: rewards 1, next values 0)."""
     buf = model.rollout_buffer
+    model._total_timesteps = len(episode_starts)
+    tools = model._update_tools()
     buf.reset()
     rng = np.random.default_rng(0)
     for start in episode_starts:
@@ -53,6 +56,8 @@ def fill_buffer(model, episode_starts):
             s.critic_hidden,
             s.critic_output,
         )
+        if learn:
+            model._online_update(buf, np.zeros(1, dtype=np.float32), np.zeros(1, dtype=bool), tools)
     buf.compute_returns_and_advantage(torch.zeros(1), np.zeros(1))
 
 
@@ -61,7 +66,7 @@ def test_trace_bookkeeping_across_an_episode_boundary(second_start, decay):
     # learning rate 0: the weights stay put, so both steps' gradients are taken at the same weights
     model = MAPProp("MlpPolicy", "CartPole-v1", n_steps=2, learning_rate=0.0, seed=0, critic_rule="paper")
     model.set_logger(Logger(folder=None, output_formats=[]))
-    fill_buffer(model, [1.0, second_start])
+    fill_buffer(model, [1.0, second_start], learn=True)
     model.train()
     buf = model.rollout_buffer
     for name in ("actor", "critic"):
