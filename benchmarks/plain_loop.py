@@ -21,10 +21,11 @@ from sb3_mapprop import MAPProp
 from sb3_mapprop.coagent import critic_coefficients
 
 
-def make_model(env_id: str, seed: int) -> MAPProp:
-    """MAPProp with the YAML settings, one env, one step per update (what the plain loop reproduces)."""
+def make_model(env_id: str, seed: int, n_steps: int = 1) -> MAPProp:
+    """MAPProp with the YAML settings, one env (what the plain loop reproduces: online, any ``n_steps``
+    is the same per-step algorithm; the rollout length only sets when callbacks and logs see it)."""
     kwargs = mapprop_kwargs(env_id) if env_id in ("CartPole-v1", "Acrobot-v1") else {}
-    kwargs.update(n_steps=1)
+    kwargs.update(n_steps=n_steps)
     return MAPProp("MlpPolicy", make_vec_env(env_id, n_envs=1, seed=seed), seed=seed, **kwargs)
 
 

@@ -129,10 +129,17 @@ class MAPPropRolloutBuffer(RolloutBuffer):
         :param next_dones: whether that step ended each env's episode
         """
         next_non_terminal = 1.0 - next_dones.astype(np.float32)
-        next_values = np.asarray(next_values, dtype=np.float32).reshape(-1)
+        if not isinstance(next_values, np.ndarray) or next_values.dtype != np.float32 or next_values.ndim != 1:
+            next_values = np.asarray(next_values, dtype=np.float32).reshape(-1)
         delta = self.rewards[step] + self.gamma * next_values * next_non_terminal - self.values[step]
-        np.add(delta, 0.0, out=self.advantages[step])  # + 0 * last_gae_lam, as there: -0.0 becomes 0.0
-        return self.advantages[step]
+        out = self.advantages[step]
+        np.add(delta, 0.0, out=out)  # + 0 * last_gae_lam, as there: -0.0 becomes 0.0
+        return out
+
+    def returns_from_td_errors(self) -> None:
+        """Returns of a rollout whose advantages are its one-step TD errors, all written by :meth:`td_error`
+        (the same values :meth:`compute_returns_and_advantage` gives with lambda 0, without its loop)."""
+        np.add(self.advantages, self.values, out=self.returns)
 
     def compute_returns_and_advantage(self, last_values: th.Tensor | np.ndarray, dones: np.ndarray) -> None:
         """SB3's GAE (same arithmetic, same order), from numpy ``last_values`` without a torch round trip.

@@ -71,6 +71,13 @@ UNSUPPORTED = {
 def check_env_output(obs: VecEnvObs, rewards: np.ndarray) -> None:
     """Refuse non-finite observations or rewards before anything is stored or learned from them."""
     # one sum per array: NaN or inf anywhere makes it non-finite (cheaper than isfinite().all() per step)
+    if (
+        isinstance(obs, np.ndarray)
+        and obs.dtype.kind == "f"
+        and rewards.dtype.kind == "f"
+        and math.isfinite(float(rewards.sum()) + float(obs.sum()))
+    ):
+        return  # the per-step case: one float sum over both arrays
     arrays = [rewards, *(obs.values() if isinstance(obs, dict) else obs if isinstance(obs, tuple) else [obs])]
     for array in arrays:
         if array.dtype.kind == "f" and not math.isfinite(float(array.sum())) and not np.isfinite(array).all():
@@ -598,11 +605,14 @@ class MAPProp(OnPolicyAlgorithm):
                 self._online_update(rollout_buffer, next_sample.values, dones, tools)
             obs, episode_starts = new_obs, dones
             self._last_obs, self._last_episode_starts = self.policy.check_obs(new_obs), dones
-        if not online:
+        if online:
+            # every step's TD error is in the buffer already (lambda 0: its advantage)
+            rollout_buffer.returns_from_td_errors()
+        else:
             # the next observation's forward sample bootstraps this rollout
             next_sample = self.policy.sample(obs)
             self._pending = None
-        rollout_buffer.compute_returns_and_advantage(last_values=next_sample.values, dones=dones)
+            rollout_buffer.compute_returns_and_advantage(last_values=next_sample.values, dones=dones)
         callback.update_locals(locals())
         callback.on_rollout_end()
         return True
@@ -843,14 +853,15 @@ class MAPProp(OnPolicyAlgorithm):
         backend.write_gradients("actor", x, actor, ones, batch.actor_signal, traces, batch.decay)
         backend.write_gradients("critic", x, critic, critic_coef.astype(np.float32), batch.critic_signal, traces, batch.decay)
         squares = backend.squared_norms()
-        if not np.isfinite(squares).all():
+        listed = squares.tolist()  # a dozen floats: Python's sums beat numpy's per-call cost
+        if not math.isfinite(sum(listed)) and not np.isfinite(squares).all():
             self._refuse(int(np.flatnonzero(~np.isfinite(squares))[0]), "update")
         bad = self.policy.step_guard.step(step)
         if bad >= 0:
             self._refuse(bad, "weights")
         n_actor = 2 * self.policy.actor.n_layers
-        sums["actor_update_norm"] += math.sqrt(squares[:n_actor].sum())
-        sums["critic_update_norm"] += math.sqrt(squares[n_actor:].sum())
+        sums["actor_update_norm"] += math.sqrt(sum(listed[:n_actor]))
+        sums["critic_update_norm"] += math.sqrt(sum(listed[n_actor:]))
         sums["settle_residual_actor"] += actor.residual
         sums["settle_residual_critic"] += critic.residual
         sums["advantage"] += float(batch.actor_signal.sum()) / batch.actor_signal.size

@@ -56,7 +56,7 @@ def make_env(n_envs: int, box: bool) -> DummyVecEnv:
     return DummyVecEnv(fns)
 
 
-def sgd_model(env, **kwargs) -> MAPProp:
+def sgd_model(env, learning_rate: float = 0.05, **kwargs) -> MAPProp:
     return MAPProp(
         "MlpPolicy",
         env,
@@ -64,7 +64,7 @@ def sgd_model(env, **kwargs) -> MAPProp:
         gamma=GAMMA,
         gae_lambda=LAMBDA,
         n_settle_steps=5,
-        learning_rate=0.05,
+        learning_rate=learning_rate,
         actor_lr_scales=(1.0, 0.5, 0.5),
         critic_lr_scales=(1.0, 0.5, 0.5),
         temperature=1.5,
@@ -203,7 +203,10 @@ def test_online_mode_equals_algorithm_2(fast, n_envs, critic_rule, box):
     # 4 rollouts of 2 steps, 8 steps per env: a terminal at step 3, truncations at steps 4 and 8; every step
     # is learned from at once, so the steps of a rollout act with weights its earlier steps updated
     n_steps, n_rollouts = 2, 4
-    model = sgd_model(make_env(n_envs, box), n_steps=n_steps, critic_rule=critic_rule, fast=fast)
+    # the reference rule's critic coefficient 1 / (A - A_bar) makes plain SGD erratic: where a sampled A lands
+    # near A_bar the step is huge, and the run (the reference's alike) diverges. Which runs do depends on the
+    # rate (at 0.05: 4 box envs; at 0.02: 1 box env); at 0.04 none of these 16 does
+    model = sgd_model(make_env(n_envs, box), learning_rate=0.04, n_steps=n_steps, critic_rule=critic_rule, fast=fast)
     initial = snapshot(model)
     ref = run_online_reference(model, make_env(n_envs, box), n_steps * n_rollouts, critic_rule)
     model.learn(n_envs * n_steps * n_rollouts)

@@ -203,3 +203,25 @@ def test_annealing_counts_steps_per_env():
     one.num_timesteps, four.num_timesteps = 50, 200
     assert one.layer_learning_rates("actor") == four.layer_learning_rates("actor")
     assert one.layer_learning_rates("actor")[0] == pytest.approx(0.5 * 1e-2, rel=1e-6)
+
+
+def test_rollout_length_does_not_change_online_learning():
+    """Online, every step is learned from as it is stored (Algorithm 2 exactly): rollouts of 16 steps end
+    on the same weights, Adam state, traces and episodes as rollouts of 1, bit for bit."""
+    kwargs = dict(seed=0, gamma=0.98, gae_lambda=0.95, critic_rule="reference", lr_anneal_steps=100,
+                  actor_lr_scales_end=[0.1, 1e-4, 1e-6], learning_rate=lambda progress: 1e-2 * progress)  # fmt: skip
+    models = [MAPProp("MlpPolicy", make_vec_env("CartPole-v1", n_envs=1, seed=0), n_steps=n, **kwargs) for n in (1, 16)]
+    for model in models:
+        model.learn(320)  # a multiple of 16, several episodes
+    one, sixteen = models
+    assert one.num_timesteps == sixteen.num_timesteps == 320
+    for a, b in zip(one.policy.parameters(), sixteen.policy.parameters(), strict=True):
+        assert torch.equal(a, b)
+    for a, b in zip(one.policy.optimizer.state.values(), sixteen.policy.optimizer.state.values(), strict=True):
+        assert all(torch.equal(a[k], b[k]) for k in a)
+    for name in ("actor", "critic"):
+        for za, zb in zip(one.traces.weights[name], sixteen.traces.weights[name], strict=True):
+            assert torch.equal(za, zb)
+    assert one._n_updates == sixteen._n_updates == 320
+    returns = [m.get_env().envs[0].get_episode_rewards() for m in models]
+    assert len(returns[0]) >= 5 and returns[0] == returns[1]
