@@ -125,8 +125,10 @@ class MAPProp(OnPolicyAlgorithm):
 
     * ``"online"`` (default): the paper's Algorithm 2. Per-env eligibility traces for every layer,
       decayed by ``gamma * gae_lambda`` and cleared at episode starts, persist across rollouts; every
-      stored step, in time order, makes one optimizer step by ``TD error * trace`` averaged over the
-      envs. ``n_envs=1, n_steps=1`` is exactly the paper's per-step algorithm.
+      env step makes one optimizer step by ``TD error * trace`` averaged over the envs, inside the
+      rollout, as soon as the next observation's forward sample gives the TD error. With one env it
+      is exactly the paper's per-step algorithm for any ``n_steps``: the rollout length only sets how
+      often callbacks' ``on_rollout_end`` and the log table come (the same weights, bit for bit).
     * ``"gae"``: SB3's GAE advantages over the rollout, ``n_epochs`` passes of (mini)batch updates.
     * ``"async"``: asynchronous MAP propagation (Algorithm 3, section 3.3's critic). The hidden units
       never stop: per env step, N' (``n_settle_steps``) ticks with the output sampled choose the action
@@ -145,7 +147,8 @@ class MAPProp(OnPolicyAlgorithm):
     :param env: the environment, or its registered id
     :param learning_rate: base learning rate, a float or an SB3 schedule of the remaining progress;
         each layer's rate is this times its scale (``actor_lr_scales``, ``critic_lr_scales``)
-    :param n_steps: steps per env per rollout
+    :param n_steps: steps per env per rollout (online: learning is per step whatever it is; a longer
+        rollout pays SB3's per-rollout cost less often)
     :param gamma: discount factor
     :param gae_lambda: lambda: the eligibility-trace decay (online) or GAE's lambda (gae)
     :param mode: ``"online"`` (eligibility traces, Algorithm 2) or ``"gae"``
