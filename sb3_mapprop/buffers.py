@@ -120,6 +120,27 @@ class MAPPropRolloutBuffer(RolloutBuffer):
         """The observations at a step (or flattened indices, once :meth:`get` has run)."""
         return self.observations[index]
 
+    def td_error(self, step: int, next_values: np.ndarray, next_dones: np.ndarray) -> np.ndarray:
+        """The one-step TD error of a stored step, written to ``advantages[step]``: the arithmetic of
+        :meth:`compute_returns_and_advantage` with lambda 0 (what the online mode learns from at once).
+
+        :param step: the stored step
+        :param next_values: the critic's values of the observations after it, ``(n_envs,)``
+        :param next_dones: whether that step ended each env's episode
+        """
+        next_non_terminal = 1.0 - next_dones.astype(np.float32)
+        if not isinstance(next_values, np.ndarray) or next_values.dtype != np.float32 or next_values.ndim != 1:
+            next_values = np.asarray(next_values, dtype=np.float32).reshape(-1)
+        delta = self.rewards[step] + self.gamma * next_values * next_non_terminal - self.values[step]
+        out = self.advantages[step]
+        np.add(delta, 0.0, out=out)  # + 0 * last_gae_lam, as there: -0.0 becomes 0.0
+        return out
+
+    def returns_from_td_errors(self) -> None:
+        """Returns of a rollout whose advantages are its one-step TD errors, all written by :meth:`td_error`
+        (the same values :meth:`compute_returns_and_advantage` gives with lambda 0, without its loop)."""
+        np.add(self.advantages, self.values, out=self.returns)
+
     def compute_returns_and_advantage(self, last_values: th.Tensor | np.ndarray, dones: np.ndarray) -> None:
         """SB3's GAE (same arithmetic, same order), from numpy ``last_values`` without a torch round trip.
 

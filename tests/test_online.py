@@ -34,9 +34,12 @@ def settled_values(model, name, obs, t):
     return net, settled, out
 
 
-def fill_buffer(model, episode_starts):
-    """A rollout of chosen steps: random observations, the policy's own samples."""
+def fill_buffer(model, episode_starts, learn=False):
+    """A rollout of chosen steps: random observations, the policy's own samples; with ``learn``, the
+    online mode's update after each step, as in a rollout (the TD errors are made up: rewards 1, next values 0)."""
     buf = model.rollout_buffer
+    model._total_timesteps = len(episode_starts)
+    tools = model._update_tools()
     buf.reset()
     rng = np.random.default_rng(0)
     for start in episode_starts:
@@ -53,6 +56,8 @@ def fill_buffer(model, episode_starts):
             s.critic_hidden,
             s.critic_output,
         )
+        if learn:
+            model._online_update(buf, np.zeros(1, dtype=np.float32), np.zeros(1, dtype=bool), tools)
     buf.compute_returns_and_advantage(torch.zeros(1), np.zeros(1))
 
 
@@ -61,7 +66,7 @@ def test_trace_bookkeeping_across_an_episode_boundary(second_start, decay):
     # learning rate 0: the weights stay put, so both steps' gradients are taken at the same weights
     model = MAPProp("MlpPolicy", "CartPole-v1", n_steps=2, learning_rate=0.0, seed=0, critic_rule="paper")
     model.set_logger(Logger(folder=None, output_formats=[]))
-    fill_buffer(model, [1.0, second_start])
+    fill_buffer(model, [1.0, second_start], learn=True)
     model.train()
     buf = model.rollout_buffer
     for name in ("actor", "critic"):
@@ -198,3 +203,25 @@ def test_annealing_counts_steps_per_env():
     one.num_timesteps, four.num_timesteps = 50, 200
     assert one.layer_learning_rates("actor") == four.layer_learning_rates("actor")
     assert one.layer_learning_rates("actor")[0] == pytest.approx(0.5 * 1e-2, rel=1e-6)
+
+
+def test_rollout_length_does_not_change_online_learning():
+    """Online, every step is learned from as it is stored (Algorithm 2 exactly): rollouts of 16 steps end
+    on the same weights, Adam state, traces and episodes as rollouts of 1, bit for bit."""
+    kwargs = dict(seed=0, gamma=0.98, gae_lambda=0.95, critic_rule="reference", lr_anneal_steps=100,
+                  actor_lr_scales_end=[0.1, 1e-4, 1e-6], learning_rate=lambda progress: 1e-2 * progress)  # fmt: skip
+    models = [MAPProp("MlpPolicy", make_vec_env("CartPole-v1", n_envs=1, seed=0), n_steps=n, **kwargs) for n in (1, 16)]
+    for model in models:
+        model.learn(320)  # a multiple of 16, several episodes
+    one, sixteen = models
+    assert one.num_timesteps == sixteen.num_timesteps == 320
+    for a, b in zip(one.policy.parameters(), sixteen.policy.parameters(), strict=True):
+        assert torch.equal(a, b)
+    for a, b in zip(one.policy.optimizer.state.values(), sixteen.policy.optimizer.state.values(), strict=True):
+        assert all(torch.equal(a[k], b[k]) for k in a)
+    for name in ("actor", "critic"):
+        for za, zb in zip(one.traces.weights[name], sixteen.traces.weights[name], strict=True):
+            assert torch.equal(za, zb)
+    assert one._n_updates == sixteen._n_updates == 320
+    returns = [m.get_env().envs[0].get_episode_rewards() for m in models]
+    assert len(returns[0]) >= 5 and returns[0] == returns[1]
