@@ -40,6 +40,10 @@ ALGOS = {
     "mapprop_async": ("mapprop_async", {}),
     # the same with the random schedule (each hidden layer updates at a tick with probability 0.5)
     "mapprop_async_random": ("mapprop_async", {"async_schedule": "random"}),
+    # not the paper's: the critic's output variance of the synchronous settings (0.1, Table 4 has 0.5)
+    "mapprop_async_cvar": ("mapprop_async", {"critic_variances": [0.03, 0.1, 0.1]}),
+    # not the paper's: CartPole's actor output rate annealed to 1/100 (the reference code's end value), not 1/10
+    "mapprop_async_anneal": ("mapprop_async", {"actor_lr_scales_end": [0.1, 1.0e-4, 1.0e-6]}),
     "a2c": ("a2c", {}),
     "ppo": ("ppo", {}),
 }
