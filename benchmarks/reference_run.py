@@ -246,9 +246,7 @@ class Run:
             self.value_old = np.copy(value_new)
             self.mean_value_old = np.copy(mean_value_new)
             self.prev_isEnd = np.copy(self.isEnd)
-            self.state, self.reward, self.isEnd, self.info = env.step(
-                util.from_one_hot(action) if self.dis_act else action
-            )
+            self.state, self.reward, self.isEnd, self.info = env.step(util.from_one_hot(action) if self.dis_act else action)
             self.i = i + 1
             steps += 1
             self.c_eps_ret += self.reward
