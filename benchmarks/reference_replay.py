@@ -42,6 +42,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from benchmarks.common import mapprop_kwargs
 from sb3_mapprop import MAPProp
+from sb3_mapprop.traces import EligibilityTraces
 
 NETS = ("actor", "critic")
 
@@ -136,11 +137,54 @@ class Snapshots(BaseCallback):
         )
 
 
-def record(env_id: str, steps: int, seed: int, master_weights: bool, sync: set[int]):
+class _Numpy64(types.ModuleType):
+    """numpy, except that ``float32`` is ``float64``: for ``--float64``, swapped into the modules that allocate
+    or cast the learning state to float32 (rollout buffers, draws, TD errors, trace decays)."""
+
+    def __init__(self) -> None:
+        super().__init__("numpy")
+        self.float32 = np.float64
+
+    def __getattr__(self, name: str):
+        return getattr(np, name)
+
+
+FLOAT32_MODULES = (
+    "stable_baselines3.common.buffers",
+    "sb3_mapprop.buffers",
+    "sb3_mapprop.backends",
+    "sb3_mapprop.mapprop",
+    "sb3_mapprop.traces",
+    "sb3_mapprop.policies",
+)
+
+
+def float64_everywhere() -> None:
+    """Our side in float64 end to end: every float32 of the learning path's modules becomes float64 (the
+    policy itself is cast with ``.double()`` and runs on the torch backend)."""
+    for name in FLOAT32_MODULES:
+        importlib.import_module(name).np = _Numpy64()
+    from sb3_mapprop.policies import MAPPropPolicy
+
+    features = MAPPropPolicy.features
+    if not getattr(features, "float64", False):
+        # SB3's preprocessing gives float32 features, which a double network's addmm refuses
+
+        def features64(self, obs):
+            return features(self, obs).double()
+
+        features64.float64 = True  # type: ignore[attr-defined]
+        MAPPropPolicy.features = features64  # type: ignore[method-assign]
+
+
+def record(env_id: str, steps: int, seed: int, master_weights: bool, sync: set[int], float64: bool = False):
     """Train MAPProp for ``steps`` env steps with the YAML's settings, recording everything."""
     hp = mapprop_kwargs(env_id)
     if master_weights:
         hp["policy_kwargs"] = dict(optimizer_kwargs=dict(eps=1e-9, master_weights=True))
+    if float64:
+        float64_everywhere()
+        hp["policy_kwargs"] = dict(hp.get("policy_kwargs", {}), use_fast_kernel=False)
     envs: list[RecordEnv] = []
 
     def make() -> RecordEnv:
@@ -150,6 +194,9 @@ def record(env_id: str, steps: int, seed: int, master_weights: bool, sync: set[i
     venv = DummyVecEnv([make])
     venv.seed(seed)
     model = MAPProp("MlpPolicy", venv, seed=seed, **hp)
+    if float64:
+        model.policy.double()
+        model.traces = EligibilityTraces({n: getattr(model.policy, n) for n in NETS}, model.n_envs)  # float64 too
     if not isinstance(model.action_space, gym.spaces.Discrete):
         raise ValueError(f"--env must have a Discrete action space for the replay, got {model.action_space}")
     init = {
@@ -251,6 +298,12 @@ class Replay:
         self.actor.learn(delta.copy(), lr=list(rates["actor"]))
 
     def _settle(self, prev_end: np.ndarray) -> None:
+        if self.conventions == "ours":
+            # their settling starts from the means and potentials of the forward pass, computed with the
+            # weights before this step's update; ours (and the paper's eq. 8/9) from the current weights
+            for _, net in self.nets():
+                for layer in net.layers:
+                    layer.compute_pot_mean(layer.inputs if layer.prev_layer is None else layer.prev_layer.values)
         self.critic.clear_trace(~prev_end)
         self.critic.map_grad_ascent(steps=20, state=None, gate=True, lambda_=self.decay, update_size=self.steps_c)
         self.actor.clear_trace(~prev_end)
@@ -401,6 +454,9 @@ def main() -> None:
     parser.add_argument("--conventions", choices=["authors", "ours"], default="authors")
     parser.add_argument("--master-weights", action="store_true")
     parser.add_argument(
+        "--float64", action="store_true", help="run our side in float64 end to end (torch backend, policy.double())"
+    )
+    parser.add_argument(
         "--control", action="store_true", help="also replay the authors' code from weights moved by 1e-7 (without --sync)"
     )
     args = parser.parse_args()
@@ -410,14 +466,16 @@ def main() -> None:
         parser.error(f"--sync steps must lie in (1, --steps={args.steps}), got {args.sync}")
     ref, util = load_reference(args.reference)
     keep = {t for s in args.sync for t in (s - 1, s)}  # the state before and after each sync step
-    model, hp, init, log, draws, snaps = record(args.env, args.steps, args.seed, args.master_weights, keep)
+    model, hp, init, log, draws, snaps = record(
+        args.env, args.steps, args.seed, args.master_weights, keep, args.float64
+    )
     replay = Replay(ref, util, hp, init, model.action_space.n, model.observation_space.shape[0], args.conventions)
     out = replay.run(log, draws, snaps, args.steps, set(args.sync))
     n = min(100, len(out["deltas"]))
     ours, theirs = np.array(snaps.deltas[:n]), np.array(out["deltas"][:n])
     print(
         f"{args.env}, {args.steps} steps, {sum('reset' in e for e in log[1:])} episodes ended, "
-        f"conventions {args.conventions}, master weights {args.master_weights}"
+        f"conventions {args.conventions}, master weights {args.master_weights}, float64 {args.float64}"
     )
     print(
         # relative to the mean size: a TD error near zero would make a per-step ratio meaningless

@@ -12,6 +12,8 @@ Scalar regression (batch 128):
     python -m benchmarks.single_step --task multiplexer --samples 2000000 --seeds 0 1 2
     python -m benchmarks.single_step --task regression --samples 1000000 --seeds 0 1 2
     python -m benchmarks.single_step --report
+    python -m benchmarks.single_step --task regression --settings table2 --samples 1000000 --log-every 400 \
+        --results benchmarks/results/single_step_table2
 Results go to benchmarks/results/single_step/ (one file per run, kept and skipped on rerun).
 """
 
@@ -40,6 +42,12 @@ BATCH = 128
 # the reference code's settings (NOTES.md)
 MUX = dict(variances=[0.3, 1.0, 1.0], lrs=[4e-2, 4e-5, 4e-6], temperature=1.0)
 REG = dict(variances=[0.0075, 0.025, 0.025], lrs=[6e-2, 6e-5, 6e-6])
+# the regression's settings: the reference code's (batch 128, alpha_h = 0.5 sigma^2) or the paper's Table 2
+# (batch 16, alpha_h = 5e-2 = sigma^2 on both hidden layers); backprop keeps its one Adam rate
+REG_SETTINGS = {
+    "reference": dict(batch=BATCH, variances=REG["variances"], lrs=REG["lrs"], step_sizes=None),
+    "table2": dict(batch=16, variances=[5e-2, 5e-2, 5e-2], lrs=[5e-2, 5e-6, 5e-8], step_sizes=[5e-2, 5e-2]),
+}
 BACKPROP_LR = 1e-3  # one Adam rate for every layer (not tuned)
 METHODS = {"multiplexer": ["map", "reinforce", "backprop"], "regression": ["map_eq16", "map_rl", "backprop"]}
 
@@ -114,21 +122,25 @@ def run_multiplexer(method: str, seed: int, samples: int, log_every: int, hook=N
     return {"curve": curve}
 
 
-def run_regression(method: str, seed: int, samples: int, log_every: int) -> dict:
+def run_regression(method: str, seed: int, samples: int, log_every: int, settings: str = "reference") -> dict:
+    cfg = REG_SETTINGS[settings]
+    batch_size, variances = cfg["batch"], cfg["variances"]
     env = ScalarRegressionEnv(8, 16, target_seed=0)
     rng = np.random.default_rng(seed)
     X_test = rng.standard_normal((4096, 8)).astype(np.float32)
     y_test = env.target(X_test)
     if method == "backprop":
         th.manual_seed(seed)
-        net = CoagentNetwork(8, [64, 32], GaussianHead(1, REG["variances"][2]), REG["variances"][:2])
+        net = CoagentNetwork(8, [64, 32], GaussianHead(1, variances[2]), variances[:2])
         optimizer = th.optim.Adam(net.parameters(), lr=BACKPROP_LR)
     else:
         signal = "eq16" if method == "map_eq16" else "reward"
-        reg = MAPPropRegressor(8, (64, 32), REG["variances"], REG["lrs"], 20, signal=signal, seed=seed)
+        reg = MAPPropRegressor(8, (64, 32), variances, cfg["lrs"], 20, signal=signal, seed=seed)
+        if cfg["step_sizes"] is not None:
+            reg.step_sizes = list(cfg["step_sizes"])
     curve = []
-    for batch in range(samples // BATCH):
-        X = rng.standard_normal((BATCH, 8)).astype(np.float32)
+    for batch in range(samples // batch_size):
+        X = rng.standard_normal((batch_size, 8)).astype(np.float32)
         y = env.target(X).astype(np.float32)
         if method == "backprop":
             loss = ((reparam_forward(net, th.from_numpy(X))[:, 0] - th.from_numpy(y)) ** 2).mean()
@@ -144,8 +156,8 @@ def run_regression(method: str, seed: int, samples: int, log_every: int) -> dict
                 pred = pred[:, 0].numpy()
             else:
                 pred = reg.predict(X_test)
-            curve.append(((batch + 1) * BATCH, float(np.mean((pred - y_test) ** 2))))
-    return {"curve": curve, "target_variance": float(np.var(y_test))}
+            curve.append(((batch + 1) * batch_size, float(np.mean((pred - y_test) ** 2))))
+    return {"curve": curve, "target_variance": float(np.var(y_test)), "settings": settings, "batch": batch_size}
 
 
 def report(figures: Path, results: Path = RESULTS) -> str:
@@ -188,6 +200,12 @@ def main() -> None:
     parser.add_argument("--samples", type=int, default=2_000_000)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--log-every", type=int, default=50, help="batches per curve point")
+    parser.add_argument(
+        "--settings",
+        choices=list(REG_SETTINGS),
+        default="reference",
+        help="regression only: the reference code's settings (batch 128) or the paper's Table 2 (batch 16)",
+    )
     parser.add_argument("--report", action="store_true")
     parser.add_argument("--figures", type=Path, default=ROOT / "docs" / "figures")
     parser.add_argument("--results", type=Path, default=RESULTS)
@@ -202,8 +220,10 @@ def main() -> None:
             if path.exists():
                 continue
             start = time.time()
-            run = run_multiplexer if args.task == "multiplexer" else run_regression
-            result = run(method, seed, args.samples, args.log_every)
+            if args.task == "multiplexer":
+                result = run_multiplexer(method, seed, args.samples, args.log_every)
+            else:
+                result = run_regression(method, seed, args.samples, args.log_every, args.settings)
             result.update(task=args.task, method=method, seed=seed, samples=args.samples, wall_s=time.time() - start)
             write_json_atomic(path, result)
             final = result["curve"][-1][1]
