@@ -13,10 +13,14 @@ same noise. It prints how closely the two agree:
   the ``--sync`` steps: the check that the per-step rules are the same;
 * how far the weights have drifted apart after ``--steps`` steps, relative to how far they moved.
 
-``--conventions ours`` gives the authors' code this package's episode-boundary conventions (no
-zero-TD-error Adam step at an episode's start, no forward pass on the terminal state, exact Adam bias
-correction: theirs switches it off from step 1000), so that what is left is arithmetic (float32 here,
-float64 there). ``--master-weights`` runs MAPProp with float64 master weights.
+``--conventions ours`` gives the authors' code this package's conventions (no zero-TD-error Adam step
+at an episode's start, no forward pass on the terminal state, exact Adam bias correction: theirs
+switches it off from step 1000; and settling that starts from means computed with the current weights:
+theirs takes the first settling step from the means and potentials of the forward pass, computed
+before that step's update), so that what is left is arithmetic (float32 here, float64 there).
+``--master-weights`` runs MAPProp with float64 master weights; ``--float64`` runs our side in float64 end
+to end (policy ``.double()`` on the torch backend, buffers, draws and TD errors in float64), where the
+two agree to about 1e-12 per step.
 
     python -m benchmarks.reference_replay --reference ../map_prop --steps 3000 --sync 500 1500 2400 \\
         --conventions ours --master-weights
@@ -466,9 +470,7 @@ def main() -> None:
         parser.error(f"--sync steps must lie in (1, --steps={args.steps}), got {args.sync}")
     ref, util = load_reference(args.reference)
     keep = {t for s in args.sync for t in (s - 1, s)}  # the state before and after each sync step
-    model, hp, init, log, draws, snaps = record(
-        args.env, args.steps, args.seed, args.master_weights, keep, args.float64
-    )
+    model, hp, init, log, draws, snaps = record(args.env, args.steps, args.seed, args.master_weights, keep, args.float64)
     replay = Replay(ref, util, hp, init, model.action_space.n, model.observation_space.shape[0], args.conventions)
     out = replay.run(log, draws, snaps, args.steps, set(args.sync))
     n = min(100, len(out["deltas"]))

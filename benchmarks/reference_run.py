@@ -23,7 +23,8 @@ from the checkpoint; a resumed run gives the same episodes as one run straight t
     python -m benchmarks.reference_run --reference ../map_prop --seed 0
     nice -n 19 nohup python -m benchmarks.reference_run --reference ../map_prop --seed 0 > ref0.log 2>&1 &
 
-``--profile N`` runs N steps from a fresh start under cProfile, prints the top entries and writes nothing.
+``--profile N`` runs N steps from a fresh start under cProfile, prints the top entries and writes nothing;
+``--report`` prints the JSON's blocks of 100 episodes as a markdown table and trains nothing.
 """
 
 from __future__ import annotations
@@ -276,6 +277,19 @@ def summary(returns: list[float], lengths: list[int], limit: int, block: int = 1
     return rows
 
 
+def report(data: dict[str, Any]) -> str:
+    lines = [
+        "| episodes | mean return | share at the time limit | env steps |",
+        "|---|---|---|---|",
+        *(f"| {b['episodes']} | {b['mean_return']:.1f} | {b['at_time_limit']:.0%} | {b['steps']} |" for b in data["blocks"]),
+    ]
+    lines.append(
+        f"\n{data['env']} seed {data['seed']}: {data['episodes']} episodes, {data['steps']} steps, "
+        f"mean return over all episodes so far {data['mean_return']:.2f}"
+    )
+    return "\n".join(lines)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--reference", type=Path, required=True, help="checkout of stephen-chung-mh/map_prop")
@@ -285,6 +299,7 @@ def main() -> None:
     parser.add_argument("--save-every", type=int, default=25)
     parser.add_argument("--out", type=Path, default=OUT)
     parser.add_argument("--profile", type=int, default=0, help="profile this many steps from a fresh start")
+    parser.add_argument("--report", action="store_true", help="print the results so far as a markdown table")
     args = parser.parse_args()
     seed = args.seed
     ref, util = load_reference(args.reference, lambda name: OldGymEnv(args.env, seed))
@@ -304,6 +319,9 @@ def main() -> None:
         return
     args.out.mkdir(parents=True, exist_ok=True)
     ckpt, res = args.out / f"{args.env}_seed{seed}.pkl", args.out / f"{args.env}_seed{seed}.json"
+    if args.report:
+        print(report(json.loads(res.read_text())))
+        return
     if ckpt.exists():
         with open(ckpt, "rb") as f:
             run.load_state_dict(pickle.load(f))
