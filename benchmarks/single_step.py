@@ -12,8 +12,9 @@ Scalar regression (batch 128):
     python -m benchmarks.single_step --task multiplexer --samples 2000000 --seeds 0 1 2
     python -m benchmarks.single_step --task regression --samples 1000000 --seeds 0 1 2
     python -m benchmarks.single_step --report
-    python -m benchmarks.single_step --task regression --settings table2 --samples 1000000 --log-every 400 \
+    python -m benchmarks.single_step --task regression --settings table2 --samples 1000000 --log-every 250 \
         --results benchmarks/results/single_step_table2
+    python -m benchmarks.single_step --settings table2 --settle-check 0.05 0.04 0.03 0.025
 Results go to benchmarks/results/single_step/ (one file per run, kept and skipped on rerun).
 """
 
@@ -47,6 +48,10 @@ REG = dict(variances=[0.0075, 0.025, 0.025], lrs=[6e-2, 6e-5, 6e-6])
 REG_SETTINGS = {
     "reference": dict(batch=BATCH, variances=REG["variances"], lrs=REG["lrs"], step_sizes=None),
     "table2": dict(batch=16, variances=[5e-2, 5e-2, 5e-2], lrs=[5e-2, 5e-6, 5e-8], step_sizes=[5e-2, 5e-2]),
+    # Table 2 with one setting changed, to find what makes it fail
+    "table2_half_step": dict(batch=16, variances=[5e-2] * 3, lrs=[5e-2, 5e-6, 5e-8], step_sizes=[2.5e-2, 2.5e-2]),
+    "table2_batch128": dict(batch=128, variances=[5e-2] * 3, lrs=[5e-2, 5e-6, 5e-8], step_sizes=[5e-2, 5e-2]),
+    "table2_lr6e-2": dict(batch=16, variances=[5e-2] * 3, lrs=[6e-2, 6e-5, 6e-6], step_sizes=[5e-2, 5e-2]),
 }
 BACKPROP_LR = 1e-3  # one Adam rate for every layer (not tuned)
 METHODS = {"multiplexer": ["map", "reinforce", "backprop"], "regression": ["map_eq16", "map_rl", "backprop"]}
@@ -138,7 +143,7 @@ def run_regression(method: str, seed: int, samples: int, log_every: int, setting
         reg = MAPPropRegressor(8, (64, 32), variances, cfg["lrs"], 20, signal=signal, seed=seed)
         if cfg["step_sizes"] is not None:
             reg.step_sizes = list(cfg["step_sizes"])
-    curve = []
+    curve, residuals = [], []
     for batch in range(samples // batch_size):
         X = rng.standard_normal((batch_size, 8)).astype(np.float32)
         y = env.target(X).astype(np.float32)
@@ -156,8 +161,40 @@ def run_regression(method: str, seed: int, samples: int, log_every: int, setting
                 pred = pred[:, 0].numpy()
             else:
                 pred = reg.predict(X_test)
+                residuals.append(((batch + 1) * batch_size, *settle_residuals(reg, X_test[:256])))
             curve.append(((batch + 1) * batch_size, float(np.mean((pred - y_test) ** 2))))
-    return {"curve": curve, "target_variance": float(np.var(y_test)), "settings": settings, "batch": batch_size}
+    out = {"curve": curve, "target_variance": float(np.var(y_test)), "settings": settings, "batch": batch_size}
+    if residuals:
+        out["settle_residual"] = residuals  # (samples, mean |grad_H| after N steps, before settling)
+    return out
+
+
+@th.no_grad()
+def settle_residuals(reg: MAPPropRegressor, X: np.ndarray) -> tuple[float, float]:
+    """Mean norm of grad_H log Pr(H | S, A) after the regressor's N settling steps and before any, on a
+    forward sample of ``X`` (output clamped to its sample): whether settling converges."""
+    x = th.from_numpy(X)
+    hiddens, output, _ = reg.net.sample(x)
+    after = reg.net.settle(x, hiddens, output[:, 0], reg.n_settle_steps, reg.step_sizes).residual
+    before = reg.net.settle(x, hiddens, output[:, 0], 0, reg.step_sizes).residual
+    return float(after.mean()), float(before.mean())
+
+
+def settle_check(settings: str, seeds: list[int], step_sizes: list[float]) -> str:
+    """At initialisation, mean |grad_H log Pr(H | S, A)| before settling and after N = 20 steps, for
+    each settling step size alpha_h (the same on both hidden layers), with ``settings``' other values."""
+    cfg = REG_SETTINGS[settings]
+    X = np.random.default_rng(0).standard_normal((256, 8)).astype(np.float32)
+    lines = [f"| alpha_h | {' | '.join(f'seed {s}: after / before' for s in seeds)} |", "|---" * (len(seeds) + 1) + "|"]
+    for alpha in step_sizes:
+        cells = []
+        for seed in seeds:
+            reg = MAPPropRegressor(8, (64, 32), cfg["variances"], cfg["lrs"], 20, seed=seed)
+            reg.step_sizes = [alpha, alpha]
+            after, before = settle_residuals(reg, X)
+            cells.append(f"{after:.3g} / {before:.3g}")
+        lines.append(f"| {alpha:g} | {' | '.join(cells)} |")
+    return "\n".join(lines)
 
 
 def report(figures: Path, results: Path = RESULTS) -> str:
@@ -209,7 +246,18 @@ def main() -> None:
     parser.add_argument("--report", action="store_true")
     parser.add_argument("--figures", type=Path, default=ROOT / "docs" / "figures")
     parser.add_argument("--results", type=Path, default=RESULTS)
+    parser.add_argument(
+        "--settle-check",
+        type=float,
+        nargs="+",
+        default=None,
+        metavar="ALPHA_H",
+        help="regression: print the settling residual at initialisation for these alpha_h and exit",
+    )
     args = parser.parse_args()
+    if args.settle_check:
+        print(settle_check(args.settings, args.seeds, args.settle_check))
+        return
     if args.report:
         print(report(args.figures, args.results))
         return
