@@ -32,6 +32,7 @@ end before a time limit within ``--steps`` (a truncation bootstraps here and add
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import itertools
 import sys
@@ -163,22 +164,29 @@ FLOAT32_MODULES = (
 )
 
 
-def float64_everywhere() -> None:
-    """Our side in float64 end to end: every float32 of the learning path's modules becomes float64 (the
-    policy itself is cast with ``.double()`` and runs on the torch backend)."""
-    for name in FLOAT32_MODULES:
-        importlib.import_module(name).np = _Numpy64()
+@contextlib.contextmanager
+def float64_everywhere():
+    """Our side in float64 end to end while inside: every float32 of the learning path's modules becomes
+    float64, and the policy's features are cast to float64 (the policy itself is cast with ``.double()``
+    and runs on the torch backend). Everything is put back on exit."""
     from sb3_mapprop.policies import MAPPropPolicy
 
+    modules = [importlib.import_module(name) for name in FLOAT32_MODULES]
+    saved = [m.np for m in modules]
     features = MAPPropPolicy.features
-    if not getattr(features, "float64", False):
-        # SB3's preprocessing gives float32 features, which a double network's addmm refuses
 
-        def features64(self, obs):
-            return features(self, obs).double()
+    def features64(self, obs):  # SB3's preprocessing gives float32, which a double network's addmm refuses
+        return features(self, obs).double()
 
-        features64.float64 = True  # type: ignore[attr-defined]
-        MAPPropPolicy.features = features64  # type: ignore[method-assign]
+    for m in modules:
+        m.np = _Numpy64()
+    MAPPropPolicy.features = features64  # type: ignore[method-assign]
+    try:
+        yield
+    finally:
+        for m, np_ in zip(modules, saved, strict=True):
+            m.np = np_
+        MAPPropPolicy.features = features  # type: ignore[method-assign]
 
 
 def record(env_id: str, steps: int, seed: int, master_weights: bool, sync: set[int], float64: bool = False):
@@ -187,8 +195,12 @@ def record(env_id: str, steps: int, seed: int, master_weights: bool, sync: set[i
     if master_weights:
         hp["policy_kwargs"] = dict(optimizer_kwargs=dict(eps=1e-9, master_weights=True))
     if float64:
-        float64_everywhere()
         hp["policy_kwargs"] = dict(hp.get("policy_kwargs", {}), use_fast_kernel=False)
+    with float64_everywhere() if float64 else contextlib.nullcontext():
+        return _record(env_id, steps, seed, sync, float64, hp)
+
+
+def _record(env_id: str, steps: int, seed: int, sync: set[int], float64: bool, hp: dict[str, Any]):
     envs: list[RecordEnv] = []
 
     def make() -> RecordEnv:

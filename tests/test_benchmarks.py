@@ -125,3 +125,23 @@ def test_reference_replay_records_what_the_replay_needs(tmp_path):
     assert np.array_equal(snaps.weights[30]["critic"][1], model.policy.critic.weights[1].detach().double().numpy())
     with pytest.raises(FileNotFoundError, match="--reference"):
         reference_replay.load_reference(tmp_path)
+
+
+def test_reference_replay_float64_records_in_float64_and_restores_numpy():
+    """``--float64``: our side learns in float64 (weights, draws), and the float32 modules are put back."""
+    from benchmarks import reference_replay
+    from sb3_mapprop import buffers, policies
+
+    model, _, _, _, draws, snaps = reference_replay.record("CartPole-v1", 12, 0, False, set(), float64=True)
+    assert model.policy.actor.weights[0].dtype == th.float64
+    assert draws[0].dtype == np.float64 and len(snaps.deltas) == 12
+    assert buffers.np is np and policies.np is np
+    assert policies.MAPPropPolicy.features.__name__ == "features"
+
+
+def test_single_step_table2_settings_run_and_record_the_settle_residual():
+    from benchmarks import single_step
+
+    out = single_step.run_regression("map_eq16", 0, 160, 5, "table2")
+    assert out["batch"] == 16 and len(out["curve"]) == 2 and len(out["settle_residual"]) == 2
+    assert all(len(r) == 3 for r in out["settle_residual"])
