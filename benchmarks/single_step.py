@@ -48,10 +48,14 @@ REG = dict(variances=[0.0075, 0.025, 0.025], lrs=[6e-2, 6e-5, 6e-6])
 REG_SETTINGS = {
     "reference": dict(batch=BATCH, variances=REG["variances"], lrs=REG["lrs"], step_sizes=None),
     "table2": dict(batch=16, variances=[5e-2, 5e-2, 5e-2], lrs=[5e-2, 5e-6, 5e-8], step_sizes=[5e-2, 5e-2]),
-    # Table 2 with one setting changed, to find what makes it fail
+    # Table 2 with alpha_h = 0.5 sigma^2 (the appendix's RL rule and the reference code's), where settling
+    # converges; then one more setting changed
     "table2_half_step": dict(batch=16, variances=[5e-2] * 3, lrs=[5e-2, 5e-6, 5e-8], step_sizes=[2.5e-2, 2.5e-2]),
-    "table2_batch128": dict(batch=128, variances=[5e-2] * 3, lrs=[5e-2, 5e-6, 5e-8], step_sizes=[5e-2, 5e-2]),
-    "table2_lr6e-2": dict(batch=16, variances=[5e-2] * 3, lrs=[6e-2, 6e-5, 6e-6], step_sizes=[5e-2, 5e-2]),
+    "table2_half_step_batch128": dict(batch=128, variances=[5e-2] * 3, lrs=[5e-2, 5e-6, 5e-8], step_sizes=[2.5e-2, 2.5e-2]),
+    "table2_half_step_upper_lrs_x100": dict(
+        batch=16, variances=[5e-2] * 3, lrs=[5e-2, 5e-4, 5e-6], step_sizes=[2.5e-2, 2.5e-2]
+    ),
+    "table2_half_step_lr1_5e-3": dict(batch=16, variances=[5e-2] * 3, lrs=[5e-3, 5e-6, 5e-8], step_sizes=[2.5e-2, 2.5e-2]),
 }
 BACKPROP_LR = 1e-3  # one Adam rate for every layer (not tuned)
 METHODS = {"multiplexer": ["map", "reinforce", "backprop"], "regression": ["map_eq16", "map_rl", "backprop"]}
