@@ -14,11 +14,13 @@ Seeding (their script seeds nothing): numpy's global generator, which all their 
 ``--seed``; episode ``k`` (counted from 0) starts with ``env.reset(seed=seed * 100003 + k)``.
 
 Resuming: every ``--save-every`` episodes (and at the end) the script writes, atomically (temp file, then
-rename), ``OUT/seed{S}.pkl`` (both networks with their Adam moments and traces, the loop's variables, the
+rename), ``OUT/{ENV}_seed{S}.pkl`` (both networks with their Adam moments and traces, the loop's variables, the
 step counter, numpy's generator state; the env is not saved, because a checkpoint is taken right after an
-episode ended, and their driver resets the env on its next step) and ``OUT/seed{S}.json`` (returns and
+episode ended, and their driver resets the env on its next step) and ``OUT/{ENV}_seed{S}.json`` (returns and
 lengths so far). Run the same command again, with the same or a larger ``--episodes``, and it continues
-from the checkpoint; a resumed run gives the same episodes as one run straight through.
+from the checkpoint; a resumed run gives the same episodes as one run straight through. The checkpoint
+holds their classes, so it loads only with a ``--reference`` checkout of their code. BLAS threads are
+set to 1 before numpy loads: their products are 1 x 64, and extra threads only contend for cores.
 
     python -m benchmarks.reference_run --reference ../map_prop --seed 0
     nice -n 19 nohup python -m benchmarks.reference_run --reference ../map_prop --seed 0 > ref0.log 2>&1 &
