@@ -279,16 +279,31 @@ def summary(returns: list[float], lengths: list[int], limit: int, block: int = 1
     return rows
 
 
-def report(data: dict[str, Any]) -> str:
+def report(data: dict[str, Any], compare: list[Path] = ()) -> str:
+    """Blocks of 100 episodes; with ``compare`` (result JSONs with ``returns``, e.g. this package's runs
+    in ``benchmarks/results/LunarLander-v3/``) their mean return over the same blocks, across runs."""
+    others = [json.loads(p.read_text())["returns"] for p in compare]
+    extra = f" {len(others)} compared runs, mean (min, max) |" if others else ""
     lines = [
-        "| episodes | mean return | share at the time limit | env steps |",
-        "|---|---|---|---|",
-        *(f"| {b['episodes']} | {b['mean_return']:.1f} | {b['at_time_limit']:.0%} | {b['steps']} |" for b in data["blocks"]),
+        f"| episodes | mean return | share at the time limit | env steps |{extra}",
+        "|---|---|---|---|" + ("---|" if others else ""),
     ]
+    n = data["episodes"]
+    for a, b in zip(range(0, n, 100), data["blocks"], strict=True):
+        row = f"| {b['episodes']} | {b['mean_return']:.1f} | {b['at_time_limit']:.0%} | {b['steps']} |"
+        if others:
+            means = [float(np.mean(r[a : min(a + 100, n)])) for r in others]
+            row += f" {np.mean(means):.1f} ({min(means):.1f}, {max(means):.1f}) |"
+        lines.append(row)
     lines.append(
         f"\n{data['env']} seed {data['seed']}: {data['episodes']} episodes, {data['steps']} steps, "
-        f"mean return over all episodes so far {data['mean_return']:.2f}"
+        f"mean return over all episodes so far {data['mean_return']:.2f}."
     )
+    if others:
+        means = [float(np.mean(r[:n])) for r in others]
+        lines.append(
+            f"The compared runs over their first {n} episodes: {np.mean(means):.2f} ({', '.join(f'{m:.1f}' for m in means)})"
+        )
     return "\n".join(lines)
 
 
@@ -302,6 +317,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=OUT)
     parser.add_argument("--profile", type=int, default=0, help="profile this many steps from a fresh start")
     parser.add_argument("--report", action="store_true", help="print the results so far as a markdown table")
+    parser.add_argument("--compare", type=Path, nargs="*", default=[], help="with --report: result JSONs to set beside")
     args = parser.parse_args()
     seed = args.seed
     ref, util = load_reference(args.reference, lambda name: OldGymEnv(args.env, seed))
@@ -322,7 +338,7 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     ckpt, res = args.out / f"{args.env}_seed{seed}.pkl", args.out / f"{args.env}_seed{seed}.json"
     if args.report:
-        print(report(json.loads(res.read_text())))
+        print(report(json.loads(res.read_text()), args.compare))
         return
     if ckpt.exists():
         with open(ckpt, "rb") as f:
