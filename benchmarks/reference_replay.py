@@ -19,7 +19,7 @@ switches it off from step 1000; and settling that starts from means computed wit
 theirs takes the first settling step from the means and potentials of the forward pass, computed
 before that step's update), so that what is left is arithmetic (float32 here, float64 there).
 ``--master-weights`` runs MAPProp with float64 master weights; ``--float64`` runs our side in float64 end
-to end (policy ``.double()`` on the torch backend, buffers, draws and TD errors in float64), where the
+to end (policy ``.double()`` on the torch backend; rewards, buffers, draws and TD errors in float64), where the
 two agree to about 1e-12 per step.
 
     python -m benchmarks.reference_replay --reference ../map_prop --steps 3000 --sync 500 1500 2400 \\
@@ -144,7 +144,7 @@ class Snapshots(BaseCallback):
 
 class _Numpy64(types.ModuleType):
     """numpy, except that ``float32`` is ``float64``: for ``--float64``, swapped into the modules that allocate
-    or cast the learning state to float32 (rollout buffers, draws, TD errors, trace decays)."""
+    or cast the learning state to float32 (rewards, rollout buffers, draws, TD errors, trace decays)."""
 
     def __init__(self) -> None:
         super().__init__("numpy")
@@ -156,6 +156,7 @@ class _Numpy64(types.ModuleType):
 
 FLOAT32_MODULES = (
     "stable_baselines3.common.buffers",
+    "stable_baselines3.common.vec_env.dummy_vec_env",  # its reward buffer
     "sb3_mapprop.buffers",
     "sb3_mapprop.backends",
     "sb3_mapprop.mapprop",
