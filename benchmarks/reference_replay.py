@@ -13,10 +13,14 @@ same noise. It prints how closely the two agree:
   the ``--sync`` steps: the check that the per-step rules are the same;
 * how far the weights have drifted apart after ``--steps`` steps, relative to how far they moved.
 
-``--conventions ours`` gives the authors' code this package's episode-boundary conventions (no
-zero-TD-error Adam step at an episode's start, no forward pass on the terminal state, exact Adam bias
-correction: theirs switches it off from step 1000), so that what is left is arithmetic (float32 here,
-float64 there). ``--master-weights`` runs MAPProp with float64 master weights.
+``--conventions ours`` gives the authors' code this package's conventions (no zero-TD-error Adam step
+at an episode's start, no forward pass on the terminal state, exact Adam bias correction: theirs
+switches it off from step 1000; and settling that starts from means computed with the current weights:
+theirs takes the first settling step from the means and potentials of the forward pass, computed
+before that step's update), so that what is left is arithmetic (float32 here, float64 there).
+``--master-weights`` runs MAPProp with float64 master weights; ``--float64`` runs our side in float64 end
+to end (policy ``.double()`` on the torch backend; rewards, buffers, draws and TD errors in float64), where the
+two agree to about 1e-12 per step.
 
     python -m benchmarks.reference_replay --reference ../map_prop --steps 3000 --sync 500 1500 2400 \\
         --conventions ours --master-weights
@@ -28,6 +32,7 @@ end before a time limit within ``--steps`` (a truncation bootstraps here and add
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import itertools
 import sys
@@ -42,6 +47,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from benchmarks.common import mapprop_kwargs
 from sb3_mapprop import MAPProp
+from sb3_mapprop.traces import EligibilityTraces
 
 NETS = ("actor", "critic")
 
@@ -136,11 +142,66 @@ class Snapshots(BaseCallback):
         )
 
 
-def record(env_id: str, steps: int, seed: int, master_weights: bool, sync: set[int]):
+class _Numpy64(types.ModuleType):
+    """numpy, except that ``float32`` is ``float64``: for ``--float64``, swapped into the modules that allocate
+    or cast the learning state to float32 (rewards, rollout buffers, draws, TD errors, trace decays)."""
+
+    def __init__(self) -> None:
+        super().__init__("numpy")
+        self.float32 = np.float64
+
+    def __getattr__(self, name: str):
+        return getattr(np, name)
+
+
+FLOAT32_MODULES = (
+    "stable_baselines3.common.buffers",
+    "stable_baselines3.common.vec_env.dummy_vec_env",  # its reward buffer
+    "sb3_mapprop.buffers",
+    "sb3_mapprop.backends",
+    "sb3_mapprop.mapprop",
+    "sb3_mapprop.traces",
+    "sb3_mapprop.policies",
+)
+
+
+@contextlib.contextmanager
+def float64_everywhere():
+    """Our side in float64 end to end while inside: every float32 of the learning path's modules becomes
+    float64, and the policy's features are cast to float64 (the policy itself is cast with ``.double()``
+    and runs on the torch backend). Everything is put back on exit."""
+    from sb3_mapprop.policies import MAPPropPolicy
+
+    modules = [importlib.import_module(name) for name in FLOAT32_MODULES]
+    saved = [m.np for m in modules]
+    features = MAPPropPolicy.features
+
+    def features64(self, obs):  # SB3's preprocessing gives float32, which a double network's addmm refuses
+        return features(self, obs).double()
+
+    for m in modules:
+        m.np = _Numpy64()
+    MAPPropPolicy.features = features64  # type: ignore[method-assign]
+    try:
+        yield
+    finally:
+        for m, np_ in zip(modules, saved, strict=True):
+            m.np = np_
+        MAPPropPolicy.features = features  # type: ignore[method-assign]
+
+
+def record(env_id: str, steps: int, seed: int, master_weights: bool, sync: set[int], float64: bool = False):
     """Train MAPProp for ``steps`` env steps with the YAML's settings, recording everything."""
     hp = mapprop_kwargs(env_id)
     if master_weights:
         hp["policy_kwargs"] = dict(optimizer_kwargs=dict(eps=1e-9, master_weights=True))
+    if float64:
+        hp["policy_kwargs"] = dict(hp.get("policy_kwargs", {}), use_fast_kernel=False)
+    with float64_everywhere() if float64 else contextlib.nullcontext():
+        return _record(env_id, steps, seed, sync, float64, hp)
+
+
+def _record(env_id: str, steps: int, seed: int, sync: set[int], float64: bool, hp: dict[str, Any]):
     envs: list[RecordEnv] = []
 
     def make() -> RecordEnv:
@@ -150,6 +211,9 @@ def record(env_id: str, steps: int, seed: int, master_weights: bool, sync: set[i
     venv = DummyVecEnv([make])
     venv.seed(seed)
     model = MAPProp("MlpPolicy", venv, seed=seed, **hp)
+    if float64:
+        model.policy.double()
+        model.traces = EligibilityTraces({n: getattr(model.policy, n) for n in NETS}, model.n_envs)  # float64 too
     if not isinstance(model.action_space, gym.spaces.Discrete):
         raise ValueError(f"--env must have a Discrete action space for the replay, got {model.action_space}")
     init = {
@@ -251,6 +315,12 @@ class Replay:
         self.actor.learn(delta.copy(), lr=list(rates["actor"]))
 
     def _settle(self, prev_end: np.ndarray) -> None:
+        if self.conventions == "ours":
+            # their settling starts from the means and potentials of the forward pass, computed with the
+            # weights before this step's update; ours (and the paper's eq. 8/9) from the current weights
+            for _, net in self.nets():
+                for layer in net.layers:
+                    layer.compute_pot_mean(layer.inputs if layer.prev_layer is None else layer.prev_layer.values)
         self.critic.clear_trace(~prev_end)
         self.critic.map_grad_ascent(steps=20, state=None, gate=True, lambda_=self.decay, update_size=self.steps_c)
         self.actor.clear_trace(~prev_end)
@@ -401,6 +471,9 @@ def main() -> None:
     parser.add_argument("--conventions", choices=["authors", "ours"], default="authors")
     parser.add_argument("--master-weights", action="store_true")
     parser.add_argument(
+        "--float64", action="store_true", help="run our side in float64 end to end (torch backend, policy.double())"
+    )
+    parser.add_argument(
         "--control", action="store_true", help="also replay the authors' code from weights moved by 1e-7 (without --sync)"
     )
     args = parser.parse_args()
@@ -410,14 +483,14 @@ def main() -> None:
         parser.error(f"--sync steps must lie in (1, --steps={args.steps}), got {args.sync}")
     ref, util = load_reference(args.reference)
     keep = {t for s in args.sync for t in (s - 1, s)}  # the state before and after each sync step
-    model, hp, init, log, draws, snaps = record(args.env, args.steps, args.seed, args.master_weights, keep)
+    model, hp, init, log, draws, snaps = record(args.env, args.steps, args.seed, args.master_weights, keep, args.float64)
     replay = Replay(ref, util, hp, init, model.action_space.n, model.observation_space.shape[0], args.conventions)
     out = replay.run(log, draws, snaps, args.steps, set(args.sync))
     n = min(100, len(out["deltas"]))
     ours, theirs = np.array(snaps.deltas[:n]), np.array(out["deltas"][:n])
     print(
         f"{args.env}, {args.steps} steps, {sum('reset' in e for e in log[1:])} episodes ended, "
-        f"conventions {args.conventions}, master weights {args.master_weights}"
+        f"conventions {args.conventions}, master weights {args.master_weights}, float64 {args.float64}"
     )
     print(
         # relative to the mean size: a TD error near zero would make a per-step ratio meaningless
