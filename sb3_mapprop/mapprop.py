@@ -564,6 +564,7 @@ class MAPProp(OnPolicyAlgorithm):
     ) -> bool:
         assert self._last_obs is not None and self._last_episode_starts is not None, "No previous observation was provided"
         assert isinstance(rollout_buffer, MAPPropRolloutBuffer)
+        self.traces.follow({name: getattr(self.policy, name) for name in NETWORKS})  # the policy may have been moved
         if self.mode == "async":
             return self._collect_async(env, callback, rollout_buffer, n_rollout_steps)
         obs: VecEnvObs = self._last_obs

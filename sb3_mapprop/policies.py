@@ -279,8 +279,11 @@ class MAPPropPolicy(BasePolicy):
         return super()._apply(fn, recurse)
 
     def features(self, obs: PyTorchObs) -> th.Tensor:
-        """The networks' input ``H^0`` for a preprocessed-to-tensor batch of observations."""
-        return self.extract_features(obs, self.features_extractor)  # type: ignore[arg-type]
+        """The networks' input ``H^0`` for a preprocessed-to-tensor batch of observations (in the
+        networks' dtype, so that a policy moved to float64 takes float32 observations)."""
+        x = self.extract_features(obs, self.features_extractor)  # type: ignore[arg-type]
+        dtype = self.actor.weights[0].dtype
+        return x if x.dtype == dtype else x.to(dtype)
 
     def features_numpy(self, obs: VecEnvObs) -> np.ndarray:
         """The networks' input ``H^0`` for a batch of raw observations, as float32 numpy."""

@@ -43,6 +43,16 @@ class EligibilityTraces:
                 else:
                     z[th.as_tensor(np.asarray(envs), device=z.device)] = 0.0
 
+    def follow(self, networks: Mapping[str, CoagentNetwork]) -> None:
+        """Move the traces to their networks' device and dtype, keeping their values (after ``policy.to()``,
+        ``.double()``...)."""
+        for name, net in networks.items():
+            for tensors, params in ((self.weights[name], net.weights), (self.biases[name], net.biases)):
+                for i, (z, p) in enumerate(zip(tensors, params, strict=True)):
+                    if z.dtype != p.dtype or z.device != p.device:
+                        tensors[i] = z.to(device=p.device, dtype=p.dtype)
+                        self._views.pop(name, None)
+
     def scale(self, factor: float) -> None:
         """``z <- factor * z`` for every trace (the asynchronous mode's discount, once per env step)."""
         th._foreach_mul_([*itertools.chain(*self.weights.values(), *self.biases.values())], factor)

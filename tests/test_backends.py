@@ -183,3 +183,17 @@ def test_torch_path_and_kernel_path_give_the_same_update(mode):
     for a, b, s in zip(params_of(fast), params_of(slow), start, strict=True):
         assert not th.equal(a, s)
         assert th.allclose(a, b, atol=1e-6)
+
+
+@pytest.mark.parametrize("mode", ["online", "gae", "async"])
+def test_a_policy_moved_to_float64_learns_on_the_torch_backend(mode):
+    """``policy.double()`` after construction: float32 observations are cast to the networks' dtype and
+    the traces follow the networks (they were allocated in float32)."""
+    model = MAPProp("MlpPolicy", "CartPole-v1", mode=mode, n_settle_steps=3, seed=0, policy_kwargs={"use_fast_kernel": False})
+    model.policy.double()
+    before = [p.detach().clone() for p in model.policy.parameters()]
+    model.learn(12)
+    after = list(model.policy.parameters())
+    assert all(p.dtype == th.float64 and th.isfinite(p).all() for p in after)
+    assert any(not th.equal(a, b) for a, b in zip(before, after, strict=True))
+    assert all(z.dtype == th.float64 for z in model.traces.weights["actor"])
