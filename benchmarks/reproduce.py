@@ -31,19 +31,32 @@ ALGOS = {
     "mapprop_n0": ("mapprop", {"n_settle_steps": 0}),
     # MountainCarContinuous only: the paper's action handling (actions clipped to [-1, 1]) instead of
     # the YAML's reference-code map clip(2a + 1, -1, 1)
-    "mapprop_identity": ("mapprop", {"env_wrapper": [
-        {"gymnasium.wrappers.ClipReward": {"min_reward": -5.0, "max_reward": 5.0}},
-    ]}),
+    "mapprop_identity": (
+        "mapprop",
+        {
+            "env_wrapper": [
+                {"gymnasium.wrappers.ClipReward": {"min_reward": -5.0, "max_reward": 5.0}},
+            ]
+        },
+    ),
     # the YAML's settings with Adam's steps accumulated in float64 master weights (the reference runs in float64)
     "mapprop_f64": ("mapprop", {"policy_kwargs": "dict(optimizer_kwargs=dict(eps=1e-9, master_weights=True))"}),
     # asynchronous MAP propagation (Algorithm 3) with hyperparams/mapprop_async.yml (the paper's Table 4)
     "mapprop_async": ("mapprop_async", {}),
     # the same with the random schedule (each hidden layer updates at a tick with probability 0.5)
     "mapprop_async_random": ("mapprop_async", {"async_schedule": "random"}),
-    # not the paper's: the critic's output variance of the synchronous settings (0.1, Table 4 has 0.5)
-    "mapprop_async_cvar": ("mapprop_async", {"critic_variances": [0.03, 0.1, 0.1]}),
-    # not the paper's: CartPole's actor output rate annealed to 1/100 (the reference code's end value), not 1/10
-    "mapprop_async_anneal": ("mapprop_async", {"actor_lr_scales_end": [0.1, 1.0e-4, 1.0e-6]}),
+    # CartPole-v1 only: every rate annealed to a tenth as the paper's text says (the YAML anneals the
+    # actor's output layer to 1/100, the reference code's end value); with the random schedule; and with
+    # the critic's output variance of the synchronous settings (0.1; Table 4 has 0.5)
+    "mapprop_async_tenth": ("mapprop_async", {"actor_lr_scales_end": [0.1, 1.0e-4, 1.0e-5]}),
+    "mapprop_async_random_tenth": (
+        "mapprop_async",
+        {"async_schedule": "random", "actor_lr_scales_end": [0.1, 1.0e-4, 1.0e-5]},
+    ),
+    "mapprop_async_cvar": (
+        "mapprop_async",
+        {"critic_variances": [0.03, 0.1, 0.1], "actor_lr_scales_end": [0.1, 1.0e-4, 1.0e-5]},
+    ),
     "a2c": ("a2c", {}),
     "ppo": ("ppo", {}),
 }
@@ -236,7 +249,8 @@ def report(results: Path, figures: Path) -> str:
             partial.extend(
                 f"{task} {algo} seed {r['seed']}: {len(r['returns'])} of {r.get('budget', EPISODES[task])} episodes, "
                 f"mean return {np.mean(r['returns']):.2f}, last 100 {np.mean(r['returns'][-100:]):.2f}, {r['steps']} steps"
-                for r in table.get((task, algo), []) if not r["complete"] and r["returns"]
+                for r in table.get((task, algo), [])
+                if not r["complete"] and r["returns"]
             )
             if not runs:
                 continue

@@ -21,7 +21,11 @@ CartPole-v1:
   critic_variances: [0.03, 0.1, 0.5]
   learning_rate: !!float 1e-2
   actor_lr_scales: [1.0, 1.0e-3, 1.0e-4]
-  actor_lr_scales_end: [0.1, 1.0e-4, 1.0e-5]
+  # Better setting, marked: the actor's output layer anneals to 1/100 (the reference code's CartPole end
+  # value), not to the tenth the paper's text gives every layer. With a tenth, 2 of 5 runs learned to 500
+  # and then collapsed to about 140 after episode 600 (docs/results.md: mapprop_async_tenth, 376.70 over
+  # 5 seeds); with 1/100 none did (421.54).
+  actor_lr_scales_end: [0.1, 1.0e-4, 1.0e-6]
   critic_lr_scales: [2.0, 2.0e-3, 2.0e-4]
   critic_lr_scales_end: [0.2, 2.0e-4, 2.0e-5]
   lr_anneal_steps: 50000
