@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from sb3_mapprop.kernel import _exp_nonpos, _softplus
+from sb3_mapprop.kernel import _exp_nonpos, _softplus, _transposed
 
 HEAD_CATEGORICAL = 0  # as sb3_mapprop.kernel's codes
 ACT_SOFTPLUS = 0
@@ -55,24 +55,6 @@ def _affine_row(src, a, W, b, pot, c):
         row = W[i]
         for j in range(fan_out):
             out[j] += v * row[j]
-
-
-@_jit
-def _transposed(Ws):
-    """C-contiguous transposes of the weights (the feedback products of eq. 9 read them; layer 1's is empty)."""
-    out = []
-    for layer in range(len(Ws)):
-        W = Ws[layer]
-        if layer == 0:
-            out.append(np.empty((0, 0), dtype=np.float32))
-        else:
-            fan_in, fan_out = W.shape
-            WT = np.empty((fan_out, fan_in), dtype=np.float32)
-            for i in range(fan_in):
-                for j in range(fan_out):
-                    WT[j, i] = W[i, j]
-            out.append(WT)
-    return out
 
 
 @_inline

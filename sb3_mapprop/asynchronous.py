@@ -9,7 +9,7 @@ env; the arithmetic of a phase is the backends' (:meth:`sb3_mapprop.backends.Bac
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -43,7 +43,7 @@ class UnitState:
     def zeros(cls, net: CoagentNetwork, n: int) -> UnitState:
         """Line 18: zero unit values, zero momentum, empty queues."""
         width = sum(net.hidden_sizes)
-        n_out = output_values(net)
+        n_out = output_units(net.head)  # one value per unit: a categorical choice as its index
         n_hidden = len(net.hidden_sizes)
         return cls(
             hidden=np.zeros((n, width), dtype=np.float32),
@@ -72,11 +72,6 @@ class UnitState:
                     self.queue_len[e, layer] = k + 1
 
 
-def output_values(net: CoagentNetwork) -> int:
-    """How many numbers the output's value takes: one per categorical group, one per other dimension."""
-    return output_units(net.head)
-
-
 @dataclass
 class AsyncRun:
     """
@@ -92,7 +87,7 @@ class AsyncRun:
     units: dict[str, UnitState]
     previous_mean: np.ndarray
     pending: np.ndarray
-    reward: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.float32))
+    reward: np.ndarray
 
     @classmethod
     def zeros(cls, networks: dict[str, CoagentNetwork], n: int) -> AsyncRun:

@@ -205,11 +205,11 @@ class MAPProp(OnPolicyAlgorithm):
     rollout_buffer: MAPPropRolloutBuffer
     # the forward sample of the next observation: Algorithm 2 takes the next step with it
     _pending: tuple[VecEnvObs, PolicySample] | None
-    # the asynchronous mode's units and its statistics since the last train()
+    # the asynchronous mode's units
     _async_run: AsyncRun | None
-    _async_sums_: dict[str, float] | None
-    # the online mode's statistics of the updates made since the last train()
-    _online_sums: dict[str, float] | None
+    # statistics of the updates made in the rollout since the last train() (online and async modes)
+    _online_sums: dict[str, float]
+    _async_sums: dict[str, float]
 
     def __init__(
         self,
@@ -347,6 +347,7 @@ class MAPProp(OnPolicyAlgorithm):
             max(defaults.EXPLAINED_VARIANCE_WINDOW, self.n_steps * self.n_envs)
         )
         self._restore_run_state()
+        self._online_sums, self._async_sums = self._new_sums(), self._new_async_sums()
 
     def _restore_run_state(self) -> None:
         """Traces, the sampler's state and the pending forward sample: loaded with a saved model (so
@@ -545,7 +546,7 @@ class MAPProp(OnPolicyAlgorithm):
             "_group_scales",
             "_train_log",
             "_residual_sums",
-            "_async_sums_",
+            "_async_sums",
             "_online_sums",
         ]
 
@@ -709,7 +710,8 @@ class MAPProp(OnPolicyAlgorithm):
         phase("critic", True)
         run.previous_mean = mean
         self._async_optimize(events)
-        return self.policy.output_actions(run.units["actor"].output), mean, self._async_log_probs(actor_potential)
+        outputs = run.units["actor"].output
+        return self.policy.output_actions(outputs), mean, self._async_log_probs(outputs, actor_potential)
 
     def _async_end_step(self, rewards: np.ndarray, dones: np.ndarray) -> None:
         """After the env step: keep the reward for the next TD error; where an episode ended, its last TD
@@ -732,10 +734,9 @@ class MAPProp(OnPolicyAlgorithm):
         run.reset(dones)
         self.traces.reset(np.flatnonzero(dones))
 
-    def _async_log_probs(self, potential: np.ndarray) -> np.ndarray:
+    def _async_log_probs(self, values: np.ndarray, potential: np.ndarray) -> np.ndarray:
+        """``log pi_L(A | H^{L-1})`` of the actor's output values at its output potential."""
         head = self.policy.actor.head
-        values = self._async_run.units["actor"].output if self._async_run is not None else None
-        assert values is not None
         if isinstance(head, GaussianHead):
             return np.asarray(gaussian_log_prob(values, potential, head.variance), dtype=np.float32)  # type: ignore[arg-type]
         if isinstance(head, CategoricalHead):
@@ -782,14 +783,9 @@ class MAPProp(OnPolicyAlgorithm):
         self._async_sums["mean_advantage"] += float(deltas.sum())
         self._async_sums["n_deltas"] += deltas.size
 
-    @property
-    def _async_sums(self) -> dict[str, float]:
-        sums: dict[str, float] | None = getattr(self, "_async_sums_", None)
-        if sums is None:
-            sums = self._async_sums_ = dict.fromkeys(
-                ("actor_update_norm", "critic_update_norm", "n_updates", "mean_advantage", "n_deltas"), 0.0
-            )
-        return sums
+    @staticmethod
+    def _new_async_sums() -> dict[str, float]:
+        return dict.fromkeys(("actor_update_norm", "critic_update_norm", "n_updates", "mean_advantage", "n_deltas"), 0.0)
 
     def _train_async(self) -> None:
         """The asynchronous mode learned while acting; what is left is its statistics."""
@@ -800,7 +796,7 @@ class MAPProp(OnPolicyAlgorithm):
         log["train/mean_advantage"] = sums["mean_advantage"] / max(sums["n_deltas"], 1)
         log["train/explained_variance"] = self._explained_variance.value
         self._train_log = log
-        self._async_sums_ = None
+        self._async_sums = self._new_async_sums()
 
     # ------------------------------------------------------------------- train
     def _update_batches(self) -> Iterator[UpdateBatch]:
@@ -902,11 +898,8 @@ class MAPProp(OnPolicyAlgorithm):
         # the rates SB3's learn loop would set before a train() after this step
         self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
         self._update_learning_rate()
-        sums: dict[str, float] | None = getattr(self, "_online_sums", None)
-        if sums is None:
-            sums = self._online_sums = self._new_sums()
         with th.no_grad():
-            self._apply_update(batch, *tools, sums)
+            self._apply_update(batch, *tools, self._online_sums)
 
     def train(self) -> None:
         """GAE: one update per minibatch and epoch of :meth:`_update_batches`. Online, the rollout
@@ -916,8 +909,7 @@ class MAPProp(OnPolicyAlgorithm):
             self._train_async()
             return
         if self.mode == "online":
-            sums = getattr(self, "_online_sums", None) or self._new_sums()
-            self._online_sums = None
+            sums, self._online_sums = self._online_sums, self._new_sums()
         else:
             self.policy.set_training_mode(True)
             self._update_learning_rate()

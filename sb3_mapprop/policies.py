@@ -370,7 +370,8 @@ class MAPPropPolicy(BasePolicy):
                     f"state must be the hidden values {[(n, w) for w in self.actor.hidden_sizes]} that predict returned "
                     f"(one array per hidden layer), got shapes {[np.shape(h) for h in state]}"
                 )
-            units.hidden[:] = np.concatenate(state, axis=1) if state else units.hidden
+            if state:
+                units.hidden[:] = np.concatenate(state, axis=1)
         if episode_start is not None:
             units.reset(np.flatnonzero(np.asarray(episode_start, dtype=bool).reshape(-1)[:n]))
         # draws from a generator seeded by torch's, so predicting never moves the training's noise stream
