@@ -18,7 +18,7 @@ from stable_baselines3.common.env_util import make_vec_env
 
 from benchmarks.common import mapprop_kwargs
 from sb3_mapprop import MAPProp
-from sb3_mapprop.coagent import critic_coefficients
+from sb3_mapprop.backends import OnlineBatch
 
 
 def make_model(env_id: str, seed: int, n_steps: int = 1) -> MAPProp:
@@ -56,16 +56,11 @@ def plain_loop(model: MAPProp, env: gym.Env, steps: int, seed: int) -> None:
             model._update_learning_rate()
             x = backend.features(obs)
             decay = (decay_rate * (1.0 - start)).astype(np.float32)
-            actor = backend.settle(
-                "actor", x, sample.actor_hidden, sample.actions, model.n_settle_steps, step_sizes["actor"], 0.0
+            batch = OnlineBatch(
+                sample.actions, sample.actor_hidden, sample.critic_hidden, sample.critic_output, sample.values, delta, decay
             )
-            critic = backend.settle(
-                "critic", x, sample.critic_hidden, sample.critic_output, model.n_settle_steps, step_sizes["critic"], 0.0
-            )
-            coef = critic_coefficients(model.critic_rule, sample.critic_output, sample.values, critic.output_mean)
-            backend.write_gradients("actor", x, actor, np.ones(1, dtype=np.float32), delta, traces, decay)
-            backend.write_gradients("critic", x, critic, coef.astype(np.float32), delta, traces, decay)
-            if not np.isfinite(backend.squared_norms()).all():
+            result = backend.online_update(x, batch, model.n_settle_steps, step_sizes, model.critic_rule, traces)
+            if not np.isfinite(result.squares).all():
                 raise FloatingPointError("non-finite update")
             if guard.step(optimizer.step_unhooked) >= 0:
                 raise FloatingPointError("an update would make weights non-finite")

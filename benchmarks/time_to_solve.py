@@ -28,7 +28,12 @@ RESULTS = ROOT / "benchmarks" / "results" / "time_to_solve"
 TASKS = {"CartPole-v1": (475.0, 300_000), "Acrobot-v1": (-100.0, 300_000)}  # threshold, step cap
 ALGOS = ("mapprop", "ppo", "a2c")
 # variants: name -> (zoo algo, hyperparameter overrides); not run by default
-VARIANTS = {"mapprop_8envs": ("mapprop", {"n_envs": 8})}
+VARIANTS = {
+    "mapprop_8envs": ("mapprop", {"n_envs": 8}),
+    "mapprop_4envs": ("mapprop", {"n_envs": 4}),
+    "mapprop_2envs": ("mapprop", {"n_envs": 2}),
+    "mapprop_nsteps1": ("mapprop", {"n_steps": 1}),
+}
 WINDOW = 20
 
 

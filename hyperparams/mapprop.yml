@@ -1,5 +1,8 @@
 # MAPProp hyperparameters, RL-Zoo format. Taken from the paper (Table 3) and the authors' reference
-# code (../shared/paper/NOTES.md): gamma 0.98, N 20, batch 1 (n_envs 1, n_steps 1, online traces).
+# code (../shared/paper/NOTES.md): gamma 0.98, N 20, batch 1 (n_envs 1, online traces).
+# The online mode learns from every env step as it is taken (Algorithm 2), whatever n_steps is: n_steps 64
+# only sets how often the rollout callbacks and the logs run (the weights are those of n_steps 1, bit for
+# bit), and pays SB3's per-rollout cost once per 64 steps instead of every step.
 # Per-layer learning rates are learning_rate * *_lr_scales, annealed linearly to *_lr_scales_end
 # over lr_anneal_steps env steps (the reference's end_t), then constant.
 # n_timesteps is an upper bound; benchmarks/reproduce.py stops at the paper's episode budgets.
@@ -8,7 +11,7 @@ CartPole-v1:
   n_timesteps: !!float 5e5
   policy: 'MlpPolicy'
   n_envs: 1
-  n_steps: 1
+  n_steps: 64
   gamma: 0.98
   gae_lambda: 0.95
   n_settle_steps: 20
@@ -27,7 +30,7 @@ Acrobot-v1:
   n_timesteps: !!float 2.5e5
   policy: 'MlpPolicy'
   n_envs: 1
-  n_steps: 1
+  n_steps: 64
   gamma: 0.98
   gae_lambda: 0.97
   n_settle_steps: 20
@@ -46,7 +49,7 @@ LunarLander-v3:
   n_timesteps: !!float 2.5e6
   policy: 'MlpPolicy'
   n_envs: 1
-  n_steps: 1
+  n_steps: 64
   gamma: 0.98
   gae_lambda: 0.97
   n_settle_steps: 20
@@ -62,7 +65,7 @@ MountainCarContinuous-v0:
   n_timesteps: !!float 5e5
   policy: 'MlpPolicy'
   n_envs: 1
-  n_steps: 1
+  n_steps: 64
   gamma: 0.98
   gae_lambda: 0.97
   n_settle_steps: 20
@@ -90,7 +93,7 @@ Pendulum-v1:
   n_timesteps: !!float 2e5
   policy: 'MlpPolicy'
   n_envs: 1
-  n_steps: 1
+  n_steps: 64
   actor_variances: [0.03, 0.1, 0.5]
   critic_variances: [0.003, 0.01, 0.05]
   learning_rate: !!float 1e-2

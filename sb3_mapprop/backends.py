@@ -12,7 +12,7 @@ from __future__ import annotations
 import itertools
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 import torch as th
@@ -27,6 +27,7 @@ from sb3_mapprop.coagent import (
     CoagentNetwork,
     GaussianHead,
     MultiCategoricalHead,
+    critic_coefficients,
     gaussian_log_prob,
     output_change,
     per_sample_weight_gradients,
@@ -70,6 +71,31 @@ class SettledBatch:
     state: Any
     output_mean: np.ndarray
     residual: float
+
+
+class OnlineBatch(NamedTuple):
+    """
+    What Algorithm 2's update of one env step learns from (one row per env).
+
+    :param delta: the TD error ``delta_t``
+    :param decay: the traces' decay, ``gamma * lambda`` or 0 where an episode started
+    """
+
+    actions: np.ndarray
+    actor_hidden: np.ndarray
+    critic_hidden: np.ndarray
+    critic_output: np.ndarray
+    values: np.ndarray
+    delta: np.ndarray
+    decay: np.ndarray
+
+
+class OnlineResult(NamedTuple):
+    """What an online update reports: the settle residuals (batch means) and the gradients' squared norms."""
+
+    actor_residual: float
+    critic_residual: float
+    squares: np.ndarray
 
 
 def concat(hiddens: list[th.Tensor], n: int) -> np.ndarray:
@@ -253,6 +279,35 @@ class Backend(ABC):
         :param coef: per-sample factor on the local gradient (1 for the actor; the critic rule's factor)
         :param signal: per-sample reinforcement: TD error, advantage, or the critic's target error
         """
+
+    def online_update(
+        self,
+        x: Any,
+        batch: OnlineBatch,
+        n_steps: int,
+        step_sizes: dict[str, list[float]],
+        critic_rule: str,
+        traces: EligibilityTraces,
+        noise_std: float = 0.0,
+    ) -> OnlineResult:
+        """
+        Algorithm 2's update of one env step for every env (lines 12-19): settle actor and critic with
+        their outputs clamped, write every layer's gradient through the traces, and the squared norms.
+
+        :param x: the networks' input at the step (:meth:`features`)
+        :param batch: the step's forward sample and TD error
+        :param n_steps: N, the settling steps
+        :param step_sizes: alpha_h per hidden layer of each network
+        :param critic_rule: the critic's factor (:func:`sb3_mapprop.coagent.critic_coefficients`)
+        :param traces: the eligibility traces
+        :param noise_std: the settle noise's std (``settle_noise``)
+        """
+        actor = self.settle("actor", x, batch.actor_hidden, batch.actions, n_steps, step_sizes["actor"], noise_std)
+        critic = self.settle("critic", x, batch.critic_hidden, batch.critic_output, n_steps, step_sizes["critic"], noise_std)
+        coef = critic_coefficients(critic_rule, batch.critic_output, batch.values, critic.output_mean)
+        self.write_gradients("actor", x, actor, np.ones_like(batch.delta), batch.delta, traces, batch.decay)
+        self.write_gradients("critic", x, critic, coef.astype(np.float32), batch.delta, traces, batch.decay)
+        return OnlineResult(actor.residual, critic.residual, self.squared_norms())
 
     def zero_gradients(self) -> None:
         """Zero every parameter's gradient (the asynchronous mode adds its TD-error updates into them)."""
@@ -464,6 +519,40 @@ class KernelBackend(Backend):
 
     def squared_norms(self) -> np.ndarray:
         return kernel.squared_norms(self._flat_grads)
+
+    def online_update(
+        self,
+        x: Any,
+        batch: OnlineBatch,
+        n_steps: int,
+        step_sizes: dict[str, list[float]],
+        critic_rule: str,
+        traces: EligibilityTraces,
+        noise_std: float = 0.0,
+    ) -> OnlineResult:
+        """:meth:`Backend.online_update` as one compiled call (:func:`sb3_mapprop.kernel.online_update`)."""
+        if noise_std > 0:  # the settle noise is drawn in Python
+            return super().online_update(x, batch, n_steps, step_sizes, critic_rule, traces, noise_std)
+        a, c = self.kernels["actor"], self.kernels["critic"]
+        assert c.head == kernel.HEAD_GAUSSIAN, "the critic's head is a Gaussian value"
+        n = x.shape[0]
+        # settled in place: copies, the buffer keeps the sample
+        a_h = np.array(batch.actor_hidden, dtype=np.float32, order="C")
+        c_h = np.array(batch.critic_hidden, dtype=np.float32, order="C")
+        a_idx, a_val = a.clamped(batch.actions, n)
+        a_zw, a_zb = traces.numpy_views("actor")
+        c_zw, c_zb = traces.numpy_views("critic")
+        a_gw, a_gb = self._layer_grads["actor"]
+        c_gw, c_gb = self._layer_grads["critic"]
+        a_res, c_res, squares = kernel.online_update(
+            x, batch.delta, batch.decay, n_steps, critic_rule == "reference", np.float32(1e-6), a._no_noise,
+            self._flat_grads,
+            a.Ws, a.bs, a_h, a.offs, a.uoffs, a.variances, a.step_array(step_sizes["actor"]), a.act, a.head, a_idx,
+            a_val, a.temperature, a.out_var, a_zw, a_zb, a_gw, a_gb,
+            c.Ws, c.bs, c_h, c.offs, c.uoffs, c.variances, c.step_array(step_sizes["critic"]), c.act,
+            np.asarray(batch.critic_output, dtype=np.float32).reshape(n), batch.values, c.out_var, c_zw, c_zb, c_gw, c_gb,
+        )  # fmt: skip
+        return OnlineResult(a_res, c_res, squares)
 
     def zero_gradients(self) -> None:
         for g in self._flat_grads:

@@ -8,6 +8,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from numba import njit
 from stable_baselines3.common.buffers import DictRolloutBuffer, RolloutBuffer
 from stable_baselines3.common.vec_env import VecNormalize
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs
@@ -15,6 +16,15 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs
 # what SB3's RolloutBuffer.get flattens, and the hidden values added here
 _ARRAYS = ("actions", "values", "log_probs", "advantages", "returns")
 _EXTRA = ("actor_hidden", "critic_hidden", "critic_output")
+
+
+@njit(cache=True)
+def _td_errors(rewards, values, next_values, next_dones, gamma, out):
+    """``out = rewards + gamma * next_values * (1 - next_dones) - values`` in numpy's float32 order, plus 0
+    as there (-0.0 becomes 0.0); one compiled call costs a fifth of numpy's five at one env."""
+    for e in range(out.size):
+        next_non_terminal = np.float32(1.0) - np.float32(next_dones[e])
+        out[e] = (rewards[e] + gamma * next_values[e] * next_non_terminal - values[e]) + np.float32(0.0)
 
 
 class MAPPropRolloutBufferSamples(NamedTuple):
@@ -128,12 +138,10 @@ class MAPPropRolloutBuffer(RolloutBuffer):
         :param next_values: the critic's values of the observations after it, ``(n_envs,)``
         :param next_dones: whether that step ended each env's episode
         """
-        next_non_terminal = 1.0 - next_dones.astype(np.float32)
         if not isinstance(next_values, np.ndarray) or next_values.dtype != np.float32 or next_values.ndim != 1:
             next_values = np.asarray(next_values, dtype=np.float32).reshape(-1)
-        delta = self.rewards[step] + self.gamma * next_values * next_non_terminal - self.values[step]
         out = self.advantages[step]
-        np.add(delta, 0.0, out=out)  # + 0 * last_gae_lam, as there: -0.0 becomes 0.0
+        _td_errors(self.rewards[step], self.values[step], next_values, next_dones, np.float32(self.gamma), out)
         return out
 
     def returns_from_td_errors(self) -> None:

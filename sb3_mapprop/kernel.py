@@ -1425,6 +1425,60 @@ def trace_step(x, h, offs, uoffs, sig, coef, decay, delta, Zw, Zb, Gw, Gb):
                         gw[i, j] += w * z
 
 
+
+@_kernel
+def online_update(
+    x, delta, decay, n_steps, reference_rule, eps, noise, flat_grads,
+    a_Ws, a_bs, a_h, a_offs, a_uoffs, a_var, a_steps, a_act, a_head, a_idx, a_val, a_temp, a_out_var,
+    a_Zw, a_Zb, a_Gw, a_Gb,
+    c_Ws, c_bs, c_h, c_offs, c_uoffs, c_var, c_steps, c_act, c_out, c_before, c_out_var,
+    c_Zw, c_Zb, c_Gw, c_Gb,
+):  # fmt: skip
+    """
+    One online update (Algorithm 2, lines 12-19) of actor and critic in one call, for the per-step
+    algorithm, where Python's glue between the calls costs as much as a settle: :func:`settle` of
+    both (``a_h``/``c_h`` in place, outputs clamped), the critic's factor
+    (:func:`sb3_mapprop.coagent.critic_coefficients`, same arithmetic), :func:`trace_step` of both,
+    and the gradients' :func:`squared_norms`. The critic has a Gaussian head with one output.
+
+    :param reference_rule: the critic's ``"reference"`` factor (else ``"paper"``'s ``A - A_bar``)
+    :return: ``(actor residual, critic residual, squared norms)``: the residuals are batch means
+    """
+    n = x.shape[0]
+    _, a_sig, a_res = settle(
+        x, a_Ws, a_bs, a_h, a_offs, a_uoffs, a_var, a_steps, a_act, a_head, a_idx, a_val, a_temp, a_out_var, n_steps,
+        noise,
+    )  # fmt: skip
+    c_idx = np.zeros(n, dtype=np.int64)  # unread: a Gaussian head
+    c_val = np.empty((n, 1), dtype=np.float32)
+    for e in range(n):
+        c_val[e, 0] = c_out[e]
+    c_pot, c_sig, c_res = settle(
+        x, c_Ws, c_bs, c_h, c_offs, c_uoffs, c_var, c_steps, c_act, HEAD_GAUSSIAN, c_idx, c_val, _F1, c_out_var,
+        n_steps, noise,
+    )  # fmt: skip
+    coef = np.empty(n, dtype=np.float32)
+    out_col = c_uoffs[len(c_Ws) - 1]
+    for e in range(n):
+        if reference_rule:
+            diff = c_out[e] - c_pot[e, out_col]
+            size = abs(diff)
+            if size < eps:
+                size = size + (eps - size)  # numpy's float32 arithmetic there
+            sign = 1.0 if diff >= _F0 else -1.0
+            coef[e] = np.float32(1.0 / (sign * np.float64(size)))  # numpy's int * float32 promotes to float64
+        else:
+            coef[e] = c_out[e] - c_before[e]
+    ones = np.ones(n, dtype=np.float32)
+    trace_step(x, a_h, a_offs, a_uoffs, a_sig, ones, decay, delta, a_Zw, a_Zb, a_Gw, a_Gb)
+    trace_step(x, c_h, c_offs, c_uoffs, c_sig, coef, decay, delta, c_Zw, c_Zb, c_Gw, c_Gb)
+    a_mean = 0.0
+    c_mean = 0.0
+    for e in range(n):
+        a_mean += np.float64(a_res[e])
+        c_mean += np.float64(c_res[e])
+    return a_mean / n, c_mean / n, squared_norms(flat_grads)
+
 class KernelNetwork:
     """
     Numpy views of a :class:`~sb3_mapprop.coagent.CoagentNetwork`'s parameters, and the calls above.
@@ -1506,6 +1560,22 @@ class KernelNetwork:
             deterministic,
         )
 
+    def clamped(self, output, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`settle`'s ``(action_idx, action_val)`` for a clamped ``output`` of ``n`` samples (the one
+        the head does not read is a placeholder)."""
+        if self.head == HEAD_CATEGORICAL:
+            return np.asarray(output, dtype=np.int64).reshape(n), self._dummy_val
+        if n not in self._dummy_idx:
+            self._dummy_idx[n] = np.zeros(n, dtype=np.int64)
+        return self._dummy_idx[n], np.asarray(output, dtype=np.float32).reshape(n, -1)
+
+    def step_array(self, step_sizes) -> np.ndarray:
+        """The settle step sizes as float32, converted only when they changed."""
+        key = tuple(step_sizes)
+        if key != self._steps_key:
+            self._steps_key, self._steps = key, np.asarray(step_sizes, dtype=np.float32)
+        return self._steps
+
     def settle(self, obs, h, output, n_steps: int, step_sizes, noise_std: float = 0.0, rng=None):
         """
         Settle ``h`` in place with ``output`` clamped (action indices for a softmax head, values otherwise).
@@ -1513,20 +1583,12 @@ class KernelNetwork:
         :return: ``(pot, sig, residual)`` as in :func:`settle`
         """
         n = obs.shape[0]
-        if self.head == HEAD_CATEGORICAL:
-            idx, val = np.asarray(output, dtype=np.int64).reshape(n), self._dummy_val  # val unread
-        else:
-            if n not in self._dummy_idx:
-                self._dummy_idx[n] = np.zeros(n, dtype=np.int64)  # unread
-            idx = self._dummy_idx[n]
-            val = np.asarray(output, dtype=np.float32).reshape(n, -1)
+        idx, val = self.clamped(output, n)
         if noise_std > 0:
             noise = (noise_std * rng.standard_normal((n_steps, n, int(self.offs[-1])))).astype(np.float32)
         else:
             noise = self._no_noise
-        key = tuple(step_sizes)
-        if key != self._steps_key:
-            self._steps_key, self._steps = key, np.asarray(step_sizes, dtype=np.float32)
+        steps = self.step_array(step_sizes)
         return settle(
             obs,
             self.Ws,
@@ -1535,7 +1597,7 @@ class KernelNetwork:
             self.offs,
             self.uoffs,
             self.variances,
-            self._steps,
+            steps,
             self.act,
             self.head,
             idx,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 import warnings
 from collections.abc import Callable, Iterator, Sequence
@@ -20,7 +21,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs
 
 from sb3_mapprop import defaults
 from sb3_mapprop.asynchronous import AsyncRun
-from sb3_mapprop.backends import NETWORKS, PolicySample
+from sb3_mapprop.backends import NETWORKS, KernelBackend, OnlineBatch, PolicySample
 from sb3_mapprop.buffers import MAPPropDictRolloutBuffer, MAPPropRolloutBuffer
 from sb3_mapprop.coagent import (
     SCHEDULES,
@@ -98,7 +99,7 @@ class UpdateBatch(NamedTuple):
     :param decay: per env, the traces' decay (online); None for a batch update without traces
     """
 
-    observations: np.ndarray
+    observations: VecEnvObs  # as the VecEnv (online) or the rollout buffer (gae) gives them
     actions: np.ndarray
     actor_hidden: np.ndarray
     critic_hidden: np.ndarray
@@ -348,6 +349,8 @@ class MAPProp(OnPolicyAlgorithm):
         )
         self._restore_run_state()
         self._online_sums, self._async_sums = self._new_sums(), self._new_async_sums()
+        self._settle_sizes = {name: self.settle_step_sizes(name) for name in NETWORKS}
+        self._no_grad: contextlib.AbstractContextManager = th.no_grad()
 
     def _restore_run_state(self) -> None:
         """Traces, the sampler's state and the pending forward sample: loaded with a saved model (so
@@ -455,6 +458,12 @@ class MAPProp(OnPolicyAlgorithm):
 
     def _setup_learn(self, *args: Any, **kwargs: Any) -> tuple[int, BaseCallback]:
         total_timesteps, callback = super()._setup_learn(*args, **kwargs)
+        self.traces.follow({name: getattr(self.policy, name) for name in NETWORKS})  # the policy may have been moved
+        # constant within a learn() call; computed per rollout they cost more than a settle at n_steps 1
+        self._settle_sizes = {name: self.settle_step_sizes(name) for name in NETWORKS}
+        # the compiled backend's update is numpy only; torch's grad-mode switch costs as much as a sample per step
+        kernel_path = isinstance(self.policy.backend, KernelBackend)
+        self._no_grad = contextlib.nullcontext() if kernel_path else th.no_grad()
         if self._last_obs is not None:
             check_env_output(self._last_obs, np.zeros(1, dtype=np.float32))  # the first observation, from reset
         return total_timesteps, callback
@@ -529,14 +538,13 @@ class MAPProp(OnPolicyAlgorithm):
             start = {name: getattr(self, f"{name}_lr_scales") for name in NETWORKS}
             end = {name: getattr(self, f"{name}_lr_scales_end") or start[name] for name in NETWORKS}
             self._group_scales = (
-                np.array([start[g["network"]][g["layer"]] for g in groups], dtype=np.float64),
-                np.array([end[g["network"]][g["layer"]] for g in groups], dtype=np.float64),
+                [float(start[g["network"]][g["layer"]]) for g in groups],
+                [float(end[g["network"]][g["layer"]]) for g in groups],
             )
         self._rates_key = (base, frac, scales)
-        first, last = self._group_scales
-        # layer_learning_rates' float64 arithmetic, every group at once
-        for group, rate in zip(groups, (base * (first + (last - first) * frac)).tolist(), strict=True):
-            group["lr"] = rate
+        # layer_learning_rates' float64 arithmetic (Python floats: a dozen of them cost less than numpy's calls)
+        for group, first, last in zip(groups, *self._group_scales, strict=True):
+            group["lr"] = base * (first + (last - first) * frac)
 
     def _excluded_save_params(self) -> list[str]:
         return [
@@ -548,6 +556,8 @@ class MAPProp(OnPolicyAlgorithm):
             "_residual_sums",
             "_async_sums",
             "_online_sums",
+            "_settle_sizes",
+            "_no_grad",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
@@ -565,7 +575,6 @@ class MAPProp(OnPolicyAlgorithm):
     ) -> bool:
         assert self._last_obs is not None and self._last_episode_starts is not None, "No previous observation was provided"
         assert isinstance(rollout_buffer, MAPPropRolloutBuffer)
-        self.traces.follow({name: getattr(self.policy, name) for name in NETWORKS})  # the policy may have been moved
         if self.mode == "async":
             return self._collect_async(env, callback, rollout_buffer, n_rollout_steps)
         obs: VecEnvObs = self._last_obs
@@ -607,7 +616,7 @@ class MAPProp(OnPolicyAlgorithm):
                 # the forward sample at S_{t+1}, drawn before the update with delta_t (and reused to act there)
                 next_sample = self.policy.sample(new_obs)
                 self._pending = (new_obs, next_sample)
-                self._online_update(rollout_buffer, next_sample.values, dones, tools)
+                self._online_update(rollout_buffer, obs, sample, next_sample.values, dones, tools)
             obs, episode_starts = new_obs, dones
             self._last_obs, self._last_episode_starts = self.policy.check_obs(new_obs), dones
         if online:
@@ -827,7 +836,7 @@ class MAPProp(OnPolicyAlgorithm):
         optimizer = self.policy.optimizer
         unhooked = isinstance(optimizer, KernelAdam) and not optimizer.has_step_hooks()
         step = optimizer.step_unhooked if isinstance(optimizer, KernelAdam) and unhooked else optimizer.step
-        return step, {name: self.settle_step_sizes(name) for name in NETWORKS}
+        return step, self._settle_sizes
 
     def _apply_update(
         self,
@@ -838,21 +847,7 @@ class MAPProp(OnPolicyAlgorithm):
     ) -> None:
         """One update: settle actor and critic with their outputs clamped, write every layer's local
         gradient (through the traces online), check, step; its statistics are added to ``sums``."""
-        backend = self.policy.backend
-        x = backend.features(batch.observations)
-        actor = backend.settle(
-            "actor", x, batch.actor_hidden, batch.actions, self.n_settle_steps, step_sizes["actor"], self.settle_noise
-        )
-        critic = backend.settle(
-            "critic", x, batch.critic_hidden, batch.critic_output, self.n_settle_steps, step_sizes["critic"],
-            self.settle_noise,
-        )  # fmt: skip
-        critic_coef = critic_coefficients(self.critic_rule, batch.critic_output, batch.values, critic.output_mean)
-        traces = None if batch.decay is None else self.traces
-        ones = np.ones_like(batch.actor_signal)
-        backend.write_gradients("actor", x, actor, ones, batch.actor_signal, traces, batch.decay)
-        backend.write_gradients("critic", x, critic, critic_coef.astype(np.float32), batch.critic_signal, traces, batch.decay)
-        squares = backend.squared_norms()
+        actor_residual, critic_residual, squares = self._write_update(batch, step_sizes)
         listed = squares.tolist()  # a dozen floats: Python's sums beat numpy's per-call cost
         if not math.isfinite(sum(listed)) and not np.isfinite(squares).all():
             self._refuse(int(np.flatnonzero(~np.isfinite(squares))[0]), "update")
@@ -862,10 +857,37 @@ class MAPProp(OnPolicyAlgorithm):
         n_actor = 2 * self.policy.actor.n_layers
         sums["actor_update_norm"] += math.sqrt(sum(listed[:n_actor]))
         sums["critic_update_norm"] += math.sqrt(sum(listed[n_actor:]))
-        sums["settle_residual_actor"] += actor.residual
-        sums["settle_residual_critic"] += critic.residual
+        sums["settle_residual_actor"] += actor_residual
+        sums["settle_residual_critic"] += critic_residual
         sums["advantage"] += float(batch.actor_signal.sum()) / batch.actor_signal.size
         sums["n_updates"] += 1
+
+    def _write_update(self, batch: UpdateBatch, step_sizes: dict[str, list[float]]) -> tuple[float, float, np.ndarray]:
+        """Settle actor and critic with their outputs clamped and write every layer's local gradient
+        (through the traces online); :return: the settle residuals and the gradients' squared norms."""
+        backend = self.policy.backend
+        x = backend.features(batch.observations)
+        if batch.decay is not None:  # online: one backend call (one compiled call on the CPU kernels)
+            online = OnlineBatch(
+                batch.actions, batch.actor_hidden, batch.critic_hidden, batch.critic_output, batch.values,
+                batch.actor_signal, batch.decay,
+            )  # fmt: skip
+            result = backend.online_update(
+                x, online, self.n_settle_steps, step_sizes, self.critic_rule, self.traces, self.settle_noise
+            )
+            return result.actor_residual, result.critic_residual, result.squares
+        actor = backend.settle(
+            "actor", x, batch.actor_hidden, batch.actions, self.n_settle_steps, step_sizes["actor"], self.settle_noise
+        )
+        critic = backend.settle(
+            "critic", x, batch.critic_hidden, batch.critic_output, self.n_settle_steps, step_sizes["critic"],
+            self.settle_noise,
+        )  # fmt: skip
+        critic_coef = critic_coefficients(self.critic_rule, batch.critic_output, batch.values, critic.output_mean)
+        ones = np.ones_like(batch.actor_signal)
+        backend.write_gradients("actor", x, actor, ones, batch.actor_signal)
+        backend.write_gradients("critic", x, critic, critic_coef.astype(np.float32), batch.critic_signal)
+        return actor.residual, critic.residual, backend.squared_norms()
 
     @staticmethod
     def _new_sums() -> dict[str, float]:
@@ -875,30 +897,27 @@ class MAPProp(OnPolicyAlgorithm):
     def _online_update(
         self,
         buf: MAPPropRolloutBuffer,
+        obs: VecEnvObs,
+        sample: PolicySample,
         next_values: np.ndarray,
         next_dones: np.ndarray,
         tools: tuple[Callable[[], Any], dict[str, list[float]]],
     ) -> None:
-        """Algorithm 2's update with the TD error of the step just stored: settle it with its action and
-        critic output clamped, accumulate the traces (decay 0 where an episode started), step."""
+        """Algorithm 2's update with the TD error of the step just stored (taken at ``obs`` with ``sample``):
+        settle it with its action and critic output clamped, accumulate the traces (decay 0 where an
+        episode started), step."""
         t = buf.pos - 1
         delta = buf.td_error(t, next_values, next_dones)
         decay = (self.gamma * self.gae_lambda * (1.0 - buf.episode_starts[t])).astype(np.float32)
+        # the sample itself, not its copy in the buffer (the same values; the buffer's actions are floats)
         batch = UpdateBatch(
-            buf.observations_at(t),
-            buf.actions[t],
-            buf.actor_hidden[t],
-            buf.critic_hidden[t],
-            buf.critic_output[t],
-            buf.values[t],
-            delta,
-            delta,
-            decay,
-        )
+            obs, sample.actions, sample.actor_hidden, sample.critic_hidden, sample.critic_output, sample.values,
+            delta, delta, decay,
+        )  # fmt: skip
         # the rates SB3's learn loop would set before a train() after this step
         self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
         self._update_learning_rate()
-        with th.no_grad():
+        with self._no_grad:
             self._apply_update(batch, *tools, self._online_sums)
 
     def train(self) -> None:
@@ -908,23 +927,40 @@ class MAPProp(OnPolicyAlgorithm):
         if self.mode == "async":
             self._train_async()
             return
-        if self.mode == "online":
-            sums, self._online_sums = self._online_sums, self._new_sums()
-        else:
-            self.policy.set_training_mode(True)
-            self._update_learning_rate()
-            tools = self._update_tools()
-            sums = self._new_sums()
-            with th.no_grad():
-                for batch in self._update_batches():
-                    self._apply_update(batch, *tools, sums)
-        n_updates = int(sums.pop("n_updates"))
-        self._n_updates += n_updates
-        advantages = sums.pop("advantage")
         buf = self.rollout_buffer
-        # recorded when the logs are dumped (dump_logs): a logger.record per key and step costs more than a settle
+        if self.mode == "online":
+            # one update per stored step; the statistics are folded into the log when it is dumped (or every
+            # RESIDUAL_WINDOW updates): per rollout of one step, folding them costs as much as the env step
+            self._n_updates += buf.buffer_size
+            self._explained_variance.update(buf.values, buf.returns)
+            if self._online_sums["n_updates"] >= RESIDUAL_WINDOW:
+                self._fold_online_sums()
+            return
+        self.policy.set_training_mode(True)
+        self._update_learning_rate()
+        tools = self._update_tools()
+        sums = self._new_sums()
+        with th.no_grad():
+            for batch in self._update_batches():
+                self._apply_update(batch, *tools, sums)
+        self._n_updates += int(sums["n_updates"])
+        self._explained_variance.update(buf.values, buf.returns)
+        self._fold_sums(sums)
+
+    def _fold_online_sums(self) -> None:
+        """The online updates' statistics since the last fold into the train log."""
+        if self._online_sums["n_updates"] > 0:
+            sums, self._online_sums = self._online_sums, self._new_sums()
+            self._fold_sums(sums)
+
+    def _fold_sums(self, sums: dict[str, float]) -> None:
+        """Means of the updates summed in ``sums`` as the train log (recorded when the logs are dumped:
+        a logger.record per key and step costs more than a settle)."""
+        sums = dict(sums)
+        n_updates = int(sums.pop("n_updates"))
+        advantages = sums.pop("advantage")
         self._train_log = {f"train/{key}": value / max(n_updates, 1) for key, value in sums.items()}
-        self._train_log["train/explained_variance"] = self._explained_variance.update(buf.values, buf.returns)
+        self._train_log["train/explained_variance"] = self._explained_variance.value
         self._train_log["train/mean_advantage"] = advantages / max(n_updates, 1)
         self._watch_residual(sums["settle_residual_actor"], sums["settle_residual_critic"], n_updates)
 
@@ -958,6 +994,8 @@ class MAPProp(OnPolicyAlgorithm):
         super().dump_logs(iteration)
 
     def _record_train_log(self) -> None:
+        if self.mode == "online":
+            self._fold_online_sums()
         for key, value in getattr(self, "_train_log", {}).items():
             self.logger.record(key, value)
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")

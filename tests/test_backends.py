@@ -11,7 +11,7 @@ from gymnasium import spaces
 from stable_baselines3.common.logger import Logger
 
 from sb3_mapprop import MAPProp
-from sb3_mapprop.backends import KernelBackend, TorchBackend, make_backend
+from sb3_mapprop.backends import Backend, KernelBackend, OnlineBatch, PolicySample, TorchBackend, make_backend
 from sb3_mapprop.coagent import critic_coefficients
 from sb3_mapprop.policies import MAPPropPolicy
 from sb3_mapprop.traces import EligibilityTraces
@@ -122,6 +122,41 @@ def test_same_settling_traces_and_gradients(head, batch, settle_noise, net_arch,
     np.testing.assert_allclose(kn, tn, rtol=1e-3)
 
 
+@pytest.mark.parametrize("head", sorted(ACTION_SPACES))
+@pytest.mark.parametrize("batch", [1, 3])
+@pytest.mark.parametrize("rule", ["paper", "reference"])
+@pytest.mark.parametrize("net_arch", [(6, 5), (7,)])
+def test_fused_online_update_equals_its_steps(head, batch, rule, net_arch):
+    """The kernel's one-call online update (settle both, the critic's factor, both trace steps, norms) is
+    the sequence of separate calls it replaces, bit for bit, over steps that carry the traces on."""
+    policy = make_policy(ACTION_SPACES[head], net_arch)
+    results = []
+    for fused in (True, False):
+        policy.reseed(3)
+        kb = KernelBackend(policy)
+        traces = EligibilityTraces({"actor": policy.actor, "critic": policy.critic}, batch)
+        sizes = {"actor": [0.025, 0.05][: len(net_arch)], "critic": [0.01, 0.04][: len(net_arch)]}
+        seen = []
+        for step in range(3):
+            obs = np.random.default_rng(step).uniform(-2, 2, (batch, 4)).astype(np.float32)
+            s = kb.sample(obs)
+            delta = np.random.default_rng(10 + step).standard_normal(batch).astype(np.float32)
+            decay = np.full(batch, 0.0 if step == 0 else 0.9, dtype=np.float32)
+            online = OnlineBatch(s.actions, s.actor_hidden, s.critic_hidden, s.critic_output, s.values, delta, decay)
+            update = kb.online_update if fused else lambda *args: Backend.online_update(kb, *args)  # noqa: B023
+            result = update(kb.features(obs), online, 10, sizes, rule, traces)
+            seen.append((result, grads(policy), [z.clone() for zs in traces.weights.values() for z in zs]))
+        results.append(seen)
+    for (fused, grads_f, traces_f), (steps, grads_s, traces_s) in zip(*results, strict=True):
+        assert fused.actor_residual == pytest.approx(steps.actor_residual, rel=1e-6)
+        assert fused.critic_residual == pytest.approx(steps.critic_residual, rel=1e-6)
+        np.testing.assert_array_equal(fused.squares, steps.squares)
+        for a, b in zip(grads_f, grads_s, strict=True):
+            np.testing.assert_array_equal(a, b)
+        for a, b in zip(traces_f, traces_s, strict=True):
+            assert th.equal(a, b)
+
+
 def test_squared_norms_flag_non_finite_gradients():
     policy = make_policy(ACTION_SPACES["discrete"])
     for backend in both(policy):
@@ -179,7 +214,10 @@ def test_torch_path_and_kernel_path_give_the_same_update(mode):
             last = t + 1 == buf.buffer_size
             next_values = fast._pending[1].values if last else buf.values[t + 1]
             next_dones = fast._last_episode_starts if last else buf.episode_starts[t + 1]
-            slow._online_update(buf, next_values, next_dones, tools)
+            taken = PolicySample(
+                buf.actions[t], buf.values[t], buf.log_probs[t], buf.actor_hidden[t], buf.critic_hidden[t], buf.critic_output[t]
+            )
+            slow._online_update(buf, buf.observations[t], taken, next_values, next_dones, tools)
     for a, b, s in zip(params_of(fast), params_of(slow), start, strict=True):
         assert not th.equal(a, s)
         assert th.allclose(a, b, atol=1e-6)

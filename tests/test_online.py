@@ -57,7 +57,7 @@ def fill_buffer(model, episode_starts, learn=False):
             s.critic_output,
         )
         if learn:
-            model._online_update(buf, np.zeros(1, dtype=np.float32), np.zeros(1, dtype=bool), tools)
+            model._online_update(buf, obs, s, np.zeros(1, dtype=np.float32), np.zeros(1, dtype=bool), tools)
     buf.compute_returns_and_advantage(torch.zeros(1), np.zeros(1))
 
 

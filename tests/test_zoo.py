@@ -132,10 +132,10 @@ def test_sampler_in_a_real_study_draws_the_declared_space_and_converts_like_tria
 def test_train_with_zoo_flags_then_tensorboard_enjoy_and_plot(tmp_path):
     out = run(
         ["--env", "CartPole-v1", "-n", "600", "--seed", "3", "-f", "logs", "--tensorboard-log", "tb",
-         "--eval-freq", "300", "--eval-episodes", "2", "--save-freq", "300", "-P", "--log-interval", "100",
+         "--eval-freq", "300", "--eval-episodes", "2", "--save-freq", "300", "-P", "--log-interval", "2",
          "-params", "n_settle_steps:5", "--env-kwargs", "sutton_barto_reward:False"],
         tmp_path,
-    )  # fmt: skip  (--log-interval 100: the default, about every 2,000 steps, would log nothing in 600 steps)
+    )  # fmt: skip  (--log-interval 2: every 2 rollouts of the YAML's 64 steps; the default would log nothing in 600 steps)
     assert "n_settle_steps" in out
     run_dir = tmp_path / "logs" / "mapprop" / "CartPole-v1_1"
     assert (run_dir / "CartPole-v1.zip").exists() and (run_dir / "evaluations.npz").exists()
