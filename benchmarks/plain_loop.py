@@ -31,7 +31,7 @@ def make_model(env_id: str, seed: int, n_steps: int = 1) -> MAPProp:
 
 def plain_loop(model: MAPProp, env: gym.Env, steps: int, seed: int) -> None:
     """Algorithm 2 on ``model``'s networks, ``steps`` env steps (``model`` must be freshly built)."""
-    backend, optimizer, traces, guard = model.policy.backend, model.policy.optimizer, model.traces, model.policy.step_guard
+    backend, optimizer, traces = model.policy.backend, model.policy.optimizer, model.traces
     box = isinstance(env.action_space, gym.spaces.Box)
     gamma, decay_rate = model.gamma, np.float32(model.gamma * model.gae_lambda)
     step_sizes = {name: model.settle_step_sizes(name) for name in ("actor", "critic")}
@@ -59,11 +59,11 @@ def plain_loop(model: MAPProp, env: gym.Env, steps: int, seed: int) -> None:
             batch = OnlineBatch(
                 sample.actions, sample.actor_hidden, sample.critic_hidden, sample.critic_output, sample.values, delta, decay
             )
-            result = backend.online_update(x, batch, model.n_settle_steps, step_sizes, model.critic_rule, traces)
-            if not np.isfinite(result.squares).all():
+            _, bad = backend.online_step(
+                x, batch, model.n_settle_steps, step_sizes, model.critic_rule, traces, optimizer.step_arguments()
+            )
+            if bad != -1:
                 raise FloatingPointError("non-finite update")
-            if guard.step(optimizer.step_unhooked) >= 0:
-                raise FloatingPointError("an update would make weights non-finite")
             obs, sample, start = next_obs[None], next_sample, dones
 
 

@@ -36,7 +36,7 @@ from sb3_mapprop.coagent import (
     unit_momentum,
     weight_gradients,
 )
-from sb3_mapprop.optim import flat_zeros_like
+from sb3_mapprop.optim import flat_zeros_like, online_update_step
 from sb3_mapprop.traces import EligibilityTraces
 
 if TYPE_CHECKING:
@@ -533,6 +533,38 @@ class KernelBackend(Backend):
         """:meth:`Backend.online_update` as one compiled call (:func:`sb3_mapprop.kernel.online_update`)."""
         if noise_std > 0:  # the settle noise is drawn in Python
             return super().online_update(x, batch, n_steps, step_sizes, critic_rule, traces, noise_std)
+        return OnlineResult(*kernel.online_update(*self._online_args(x, batch, n_steps, step_sizes, critic_rule, traces)))
+
+    def online_step(
+        self,
+        x: np.ndarray,
+        batch: OnlineBatch,
+        n_steps: int,
+        step_sizes: dict[str, list[float]],
+        critic_rule: str,
+        traces: EligibilityTraces,
+        adam_args: tuple,
+    ) -> tuple[OnlineResult, int]:
+        """:meth:`online_update` and the checked Adam step in one compiled call (:func:`sb3_mapprop.optim.online_update_step`).
+
+        :param adam_args: :meth:`sb3_mapprop.optim.KernelAdam.step_arguments`
+        :return: the update's result, and -1 when the step was taken, -2 when a gradient was not finite
+            (no step), else the index of the first parameter the step would have made non-finite (no step)
+        """
+        online_args = self._online_args(x, batch, n_steps, step_sizes, critic_rule, traces)
+        a_res, c_res, squares, bad = online_update_step(online_args, adam_args)
+        return OnlineResult(a_res, c_res, squares), int(bad)
+
+    def _online_args(
+        self,
+        x: np.ndarray,
+        batch: OnlineBatch,
+        n_steps: int,
+        step_sizes: dict[str, list[float]],
+        critic_rule: str,
+        traces: EligibilityTraces,
+    ) -> tuple:
+        """:func:`sb3_mapprop.kernel.online_update`'s arguments."""
         a, c = self.kernels["actor"], self.kernels["critic"]
         assert c.head == kernel.HEAD_GAUSSIAN, "the critic's head is a Gaussian value"
         n = x.shape[0]
@@ -544,7 +576,7 @@ class KernelBackend(Backend):
         c_zw, c_zb = traces.numpy_views("critic")
         a_gw, a_gb = self._layer_grads["actor"]
         c_gw, c_gb = self._layer_grads["critic"]
-        a_res, c_res, squares = kernel.online_update(
+        return (
             x, batch.delta, batch.decay, n_steps, critic_rule == "reference", np.float32(1e-6), a._no_noise,
             self._flat_grads,
             a.Ws, a.bs, a_h, a.offs, a.uoffs, a.variances, a.step_array(step_sizes["actor"]), a.act, a.head, a_idx,
@@ -552,7 +584,6 @@ class KernelBackend(Backend):
             c.Ws, c.bs, c_h, c.offs, c.uoffs, c.variances, c.step_array(step_sizes["critic"]), c.act,
             np.asarray(batch.critic_output, dtype=np.float32).reshape(n), batch.values, c.out_var, c_zw, c_zb, c_gw, c_gb,
         )  # fmt: skip
-        return OnlineResult(a_res, c_res, squares)
 
     def zero_gradients(self) -> None:
         for g in self._flat_grads:

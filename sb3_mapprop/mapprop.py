@@ -21,7 +21,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs
 
 from sb3_mapprop import defaults
 from sb3_mapprop.asynchronous import AsyncRun
-from sb3_mapprop.backends import NETWORKS, KernelBackend, OnlineBatch, PolicySample
+from sb3_mapprop.backends import NETWORKS, KernelBackend, OnlineBatch, OnlineResult, PolicySample
 from sb3_mapprop.buffers import MAPPropDictRolloutBuffer, MAPPropRolloutBuffer
 from sb3_mapprop.coagent import (
     SCHEDULES,
@@ -847,11 +847,18 @@ class MAPProp(OnPolicyAlgorithm):
     ) -> None:
         """One update: settle actor and critic with their outputs clamped, write every layer's local
         gradient (through the traces online), check, step; its statistics are added to ``sums``."""
-        actor_residual, critic_residual, squares = self._write_update(batch, step_sizes)
-        listed = squares.tolist()  # a dozen floats: Python's sums beat numpy's per-call cost
-        if not math.isfinite(sum(listed)) and not np.isfinite(squares).all():
-            self._refuse(int(np.flatnonzero(~np.isfinite(squares))[0]), "update")
-        bad = self.policy.step_guard.step(step)
+        fused = self._fused_step(batch, step, step_sizes)
+        if fused is None:
+            actor_residual, critic_residual, squares = self._write_update(batch, step_sizes)
+            listed = squares.tolist()  # a dozen floats: Python's sums beat numpy's per-call cost
+            if not math.isfinite(sum(listed)) and not np.isfinite(squares).all():
+                self._refuse(int(np.flatnonzero(~np.isfinite(squares))[0]), "update")
+            bad = self.policy.step_guard.step(step)
+        else:
+            (actor_residual, critic_residual, squares), bad = fused
+            listed = squares.tolist()
+            if bad == -2:
+                self._refuse(int(np.flatnonzero(~np.isfinite(squares))[0]), "update")
         if bad >= 0:
             self._refuse(bad, "weights")
         n_actor = 2 * self.policy.actor.n_layers
@@ -861,6 +868,27 @@ class MAPProp(OnPolicyAlgorithm):
         sums["settle_residual_critic"] += critic_residual
         sums["advantage"] += float(batch.actor_signal.sum()) / batch.actor_signal.size
         sums["n_updates"] += 1
+
+    def _fused_step(
+        self, batch: UpdateBatch, step: Callable[[], Any], step_sizes: dict[str, list[float]]
+    ) -> tuple[OnlineResult, int] | None:
+        """The online update and its checked Adam step as one compiled call, where that applies (CPU kernels,
+        :class:`KernelAdam` without step hooks, no settle noise); None elsewhere (:meth:`_apply_update`
+        then takes them one by one, with the same result)."""
+        backend, optimizer = self.policy.backend, self.policy.optimizer
+        if batch.decay is None or self.settle_noise > 0 or not isinstance(backend, KernelBackend):
+            return None
+        if not isinstance(optimizer, KernelAdam) or step != optimizer.step_unhooked:
+            return None
+        adam_args = optimizer.step_arguments()
+        if adam_args is None:
+            return None
+        online = OnlineBatch(
+            batch.actions, batch.actor_hidden, batch.critic_hidden, batch.critic_output, batch.values,
+            batch.actor_signal, batch.decay,
+        )  # fmt: skip
+        x = backend.features(batch.observations)
+        return backend.online_step(x, online, self.n_settle_steps, step_sizes, self.critic_rule, self.traces, adam_args)
 
     def _write_update(self, batch: UpdateBatch, step_sizes: dict[str, list[float]]) -> tuple[float, float, np.ndarray]:
         """Settle actor and critic with their outputs clamped and write every layer's local gradient

@@ -13,6 +13,8 @@ import torch as th
 from numba import njit
 from torch.optim import optimizer as torch_optimizer
 
+from sb3_mapprop import kernel
+
 
 # moments below this are flushed to zero: with zero gradients exp_avg decays by beta1 per step into
 # denormals within a few hundred steps (and exp_avg_sq more slowly), where every multiply takes a
@@ -163,6 +165,25 @@ def adam_step(params, g, m, v, steps, lrs, offs, beta1, beta2, eps, masters, che
         else:
             _adam_f32(params[a], g[lo:hi], m[lo:hi], v[lo:hi], beta1, beta2, step_size, bias2_sqrt, eps)
     return -1
+
+
+@njit(cache=True)
+def online_update_step(online_args, adam_args):
+    """:func:`sb3_mapprop.kernel.online_update` and, when every gradient it wrote is finite, the checked
+    :func:`adam_step`: the whole per-step update in one call (Python's glue between the two cost as much
+    as the Adam step itself).
+
+    :param online_args: the arguments of :func:`sb3_mapprop.kernel.online_update`, in order
+    :param adam_args: those of :func:`adam_step` without ``check``
+    :return: ``(actor residual, critic residual, squared norms, bad)``: ``bad`` is -1 when the step was
+        taken, -2 when a gradient was not finite (no step), else :func:`adam_step`'s refusal
+    """
+    a_res, c_res, squares = kernel.online_update(*online_args)
+    for value in squares:
+        if not np.isfinite(value):
+            return a_res, c_res, squares, -2
+    params, g, m, v, steps, lrs, offs, beta1, beta2, eps, masters = adam_args
+    return a_res, c_res, squares, adam_step(params, g, m, v, steps, lrs, offs, beta1, beta2, eps, masters, True)
 
 
 @njit(cache=True)
@@ -420,6 +441,23 @@ class KernelAdam(th.optim.Adam):
             self.step()
             return
         self._compiled_step(flat, check=False)
+
+    def step_arguments(self) -> tuple | None:
+        """The arguments of :func:`adam_step` for this step (``check`` aside), for a caller that takes the
+        step inside its own compiled call (:func:`online_update_step`); None where only :meth:`checked_step`
+        applies (no compiled path, or gradients that are not one flat buffer), and before the first step
+        (which makes the state: a step refused before it leaves the optimizer as it was)."""
+        if self._views is None:
+            return None
+        flat = self._compiled()
+        if flat is None or flat.gather is not None:
+            return None
+        group = self.param_groups[0]
+        beta1, beta2 = group["betas"]
+        return (
+            flat.params, flat.grads, flat.exp_avg, flat.exp_avg_sq, flat.steps, self._learning_rates(), flat.offs,
+            beta1, beta2, group["eps"], flat.masters,
+        )  # fmt: skip
 
     def checked_step(self) -> int:
         """

@@ -13,6 +13,7 @@ from stable_baselines3.common.logger import Logger
 from sb3_mapprop import MAPProp
 from sb3_mapprop.backends import Backend, KernelBackend, OnlineBatch, PolicySample, TorchBackend, make_backend
 from sb3_mapprop.coagent import critic_coefficients
+from sb3_mapprop.optim import KernelAdam
 from sb3_mapprop.policies import MAPPropPolicy
 from sb3_mapprop.traces import EligibilityTraces
 
@@ -157,6 +158,55 @@ def test_fused_online_update_equals_its_steps(head, batch, rule, net_arch):
             assert th.equal(a, b)
 
 
+@pytest.mark.parametrize("master_weights", [False, True])
+def test_fused_online_step_equals_the_update_then_the_checked_adam_step(master_weights):
+    """One call for the update and the optimizer step gives the parameters and Adam state of the two calls."""
+    results = []
+    for fused in (True, False):
+        policy = make_policy(ACTION_SPACES["discrete"])
+        policy.optimizer = KernelAdam(policy.optimizer.param_groups, master_weights=master_weights)
+        kb = KernelBackend(policy)
+        traces = EligibilityTraces({"actor": policy.actor, "critic": policy.critic}, 2)
+        sizes = {"actor": [0.025, 0.05], "critic": [0.01, 0.04]}
+        for step in range(4):
+            obs = np.random.default_rng(step).uniform(-2, 2, (2, 4)).astype(np.float32)
+            s = kb.sample(obs)
+            delta = np.random.default_rng(10 + step).standard_normal(2).astype(np.float32)
+            decay = np.full(2, 0.0 if step == 0 else 0.9, dtype=np.float32)
+            online = OnlineBatch(s.actions, s.actor_hidden, s.critic_hidden, s.critic_output, s.values, delta, decay)
+            args = policy.optimizer.step_arguments()  # None before the first step made the state
+            assert (args is None) == (step == 0)
+            if fused and args is not None:
+                _, bad = kb.online_step(kb.features(obs), online, 10, sizes, "reference", traces, args)
+            else:
+                kb.online_update(kb.features(obs), online, 10, sizes, "reference", traces)
+                bad = policy.optimizer.checked_step()
+            assert bad == -1
+        state = policy.optimizer.state_dict()["state"]
+        results.append(
+            ([p.detach().clone() for p in policy.parameters()], [t.clone() for v in state.values() for t in v.values()])
+        )
+    for a, b in zip(*(params + states for params, states in results), strict=True):
+        assert th.equal(a, b)
+
+
+def test_fused_online_step_takes_no_step_on_a_non_finite_gradient():
+    policy = make_policy(ACTION_SPACES["discrete"])
+    kb = KernelBackend(policy)
+    traces = EligibilityTraces({"actor": policy.actor, "critic": policy.critic}, 1)
+    obs = np.zeros((1, 4), dtype=np.float32)
+    s = kb.sample(obs)
+    delta = np.array([np.inf], dtype=np.float32)
+    online = OnlineBatch(s.actions, s.actor_hidden, s.critic_hidden, s.critic_output, s.values, delta, np.zeros(1, np.float32))
+    policy.optimizer.checked_step()  # the state exists once a step was taken
+    before = [p.detach().clone() for p in policy.parameters()]
+    sizes = {"actor": [0.025, 0.05], "critic": [0.01, 0.04]}
+    result, bad = kb.online_step(kb.features(obs), online, 5, sizes, "paper", traces, policy.optimizer.step_arguments())
+    assert bad == -2 and not np.isfinite(result.squares).all()
+    assert all(th.equal(a, b) for a, b in zip(before, policy.parameters(), strict=True))
+    assert all(float(v["step"]) == 1 for v in policy.optimizer.state_dict()["state"].values())
+
+
 def test_squared_norms_flag_non_finite_gradients():
     policy = make_policy(ACTION_SPACES["discrete"])
     for backend in both(policy):
@@ -215,7 +265,12 @@ def test_torch_path_and_kernel_path_give_the_same_update(mode):
             next_values = fast._pending[1].values if last else buf.values[t + 1]
             next_dones = fast._last_episode_starts if last else buf.episode_starts[t + 1]
             taken = PolicySample(
-                buf.actions[t], buf.values[t], buf.log_probs[t], buf.actor_hidden[t], buf.critic_hidden[t], buf.critic_output[t]
+                buf.actions[t],
+                buf.values[t],
+                buf.log_probs[t],
+                buf.actor_hidden[t],
+                buf.critic_hidden[t],
+                buf.critic_output[t],
             )
             slow._online_update(buf, buf.observations[t], taken, next_values, next_dones, tools)
     for a, b, s in zip(params_of(fast), params_of(slow), start, strict=True):
