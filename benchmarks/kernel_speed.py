@@ -225,7 +225,43 @@ def measure(batch: int, kmod, omod, min_time: float) -> list[tuple[str, float, f
     rows.append(("whole kernel step (sample, settle, trace, norms, checked Adam kernel)", t, None))
     t = timeit(lambda: s.full(wrapper=True), min_time)
     rows.append(("the same with KernelAdam.checked_step", t, None))
+    if kmod is kernel and hasattr(kernel, "online_update"):
+        t = timeit(fused_step(batch), min_time)
+        rows.append(("whole step as MAPProp takes it: sample, then update + checked Adam in one call", t, None))
     return rows
+
+
+def fused_step(batch: int):
+    """The online mode's two compiled calls per env step, through the backend (with their Python): the
+    forward sample at the next observation, then :meth:`KernelBackend.online_step`."""
+    from sb3_mapprop import MAPProp
+    from sb3_mapprop.backends import KernelBackend, OnlineBatch
+    from sb3_mapprop.traces import EligibilityTraces
+
+    model = MAPProp("MlpPolicy", "CartPole-v1", n_settle_steps=N_SETTLE, temperature=2.0, seed=0,
+                    actor_variances=[0.03, 0.1, 0.1], critic_variances=[0.03, 0.1, 0.1])  # fmt: skip
+    policy, backend = model.policy, model.policy.backend
+    assert isinstance(backend, KernelBackend)
+    for group in policy.optimizer.param_groups:
+        group["lr"] = 1e-7  # the timed steps repeat one update: keep the weights where they are
+    traces = EligibilityTraces({"actor": policy.actor, "critic": policy.critic}, batch)
+    rng = np.random.default_rng(0)
+    obs = rng.standard_normal((batch, 4)).astype(np.float32)
+    first = backend.sample(obs)
+    delta, decay = (rng.standard_normal(batch) * 0.1).astype(np.float32), np.full(batch, 0.93, np.float32)
+    sizes = {name: model.settle_step_sizes(name) for name in ("actor", "critic")}
+    online = OnlineBatch(
+        first.actions, first.actor_hidden, first.critic_hidden, first.critic_output, first.values, delta, decay
+    )
+    backend.online_update(backend.features(obs), online, N_SETTLE, sizes, model.critic_rule, traces)
+    policy.optimizer.checked_step()  # the first step makes the optimizer's flat state
+
+    def run() -> None:
+        backend.sample(obs)
+        backend.online_step(backend.features(obs), online, N_SETTLE, sizes, model.critic_rule, traces,
+                            policy.optimizer.step_arguments())  # fmt: skip
+
+    return run
 
 
 def main() -> None:

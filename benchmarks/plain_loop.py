@@ -59,9 +59,12 @@ def plain_loop(model: MAPProp, env: gym.Env, steps: int, seed: int) -> None:
             batch = OnlineBatch(
                 sample.actions, sample.actor_hidden, sample.critic_hidden, sample.critic_output, sample.values, delta, decay
             )
-            _, bad = backend.online_step(
-                x, batch, model.n_settle_steps, step_sizes, model.critic_rule, traces, optimizer.step_arguments()
-            )
+            args = optimizer.step_arguments()  # None before the first step made the optimizer's state
+            if args is None:
+                backend.online_update(x, batch, model.n_settle_steps, step_sizes, model.critic_rule, traces)
+                bad = optimizer.checked_step()
+            else:
+                _, bad = backend.online_step(x, batch, model.n_settle_steps, step_sizes, model.critic_rule, traces, args)
             if bad != -1:
                 raise FloatingPointError("non-finite update")
             obs, sample, start = next_obs[None], next_sample, dones

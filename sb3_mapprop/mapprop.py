@@ -351,6 +351,7 @@ class MAPProp(OnPolicyAlgorithm):
         self._online_sums, self._async_sums = self._new_sums(), self._new_async_sums()
         self._settle_sizes = {name: self.settle_step_sizes(name) for name in NETWORKS}
         self._no_grad: contextlib.AbstractContextManager = th.no_grad()
+        self._fusable = False  # set for each learn() call
 
     def _restore_run_state(self) -> None:
         """Traces, the sampler's state and the pending forward sample: loaded with a saved model (so
@@ -464,6 +465,8 @@ class MAPProp(OnPolicyAlgorithm):
         # the compiled backend's update is numpy only; torch's grad-mode switch costs as much as a sample per step
         kernel_path = isinstance(self.policy.backend, KernelBackend)
         self._no_grad = contextlib.nullcontext() if kernel_path else th.no_grad()
+        # the online update and its optimizer step can be one compiled call (:meth:`_fused_step`)
+        self._fusable = kernel_path and isinstance(self.policy.optimizer, KernelAdam) and self.settle_noise == 0
         if self._last_obs is not None:
             check_env_output(self._last_obs, np.zeros(1, dtype=np.float32))  # the first observation, from reset
         return total_timesteps, callback
@@ -558,6 +561,7 @@ class MAPProp(OnPolicyAlgorithm):
             "_online_sums",
             "_settle_sizes",
             "_no_grad",
+            "_fusable",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
@@ -866,7 +870,8 @@ class MAPProp(OnPolicyAlgorithm):
         sums["critic_update_norm"] += math.sqrt(sum(listed[n_actor:]))
         sums["settle_residual_actor"] += actor_residual
         sums["settle_residual_critic"] += critic_residual
-        sums["advantage"] += float(batch.actor_signal.sum()) / batch.actor_signal.size
+        signal = batch.actor_signal
+        sums["advantage"] += float(signal[0]) if signal.size == 1 else float(signal.sum()) / signal.size
         sums["n_updates"] += 1
 
     def _fused_step(
@@ -875,10 +880,11 @@ class MAPProp(OnPolicyAlgorithm):
         """The online update and its checked Adam step as one compiled call, where that applies (CPU kernels,
         :class:`KernelAdam` without step hooks, no settle noise); None elsewhere (:meth:`_apply_update`
         then takes them one by one, with the same result)."""
-        backend, optimizer = self.policy.backend, self.policy.optimizer
-        if batch.decay is None or self.settle_noise > 0 or not isinstance(backend, KernelBackend):
+        if batch.decay is None or not self._fusable:
             return None
-        if not isinstance(optimizer, KernelAdam) or step != optimizer.step_unhooked:
+        backend, optimizer = self.policy.backend, self.policy.optimizer
+        assert isinstance(backend, KernelBackend) and isinstance(optimizer, KernelAdam)
+        if step != optimizer.step_unhooked:  # a step hook is registered: the optimizer's own step
             return None
         adam_args = optimizer.step_arguments()
         if adam_args is None:
