@@ -40,6 +40,8 @@ def weights_hash(model: MAPProp) -> str:
 def run(env_id: str, n_envs: int, steps: int, extra: dict) -> tuple[list[float], str]:
     extra = dict(extra)
     kwargs = mapprop_kwargs("CartPole-v1") if extra.pop("yaml", True) and env_id == "CartPole-v1" else {}
+    if kwargs:  # the YAML's fingerprints were taken with one-step rollouts (the weights do not depend on it)
+        kwargs["n_steps"] = 1
     kwargs.update(extra)
     env = make_vec_env(env_id, n_envs=n_envs, seed=0)
     model = MAPProp("MlpPolicy", env, seed=0, **kwargs)

@@ -21,7 +21,7 @@ from sb3_mapprop import MAPProp
 def measure(env: str, warmup: int, steps: int, seed: int) -> list[tuple[str, float, float, float, float]]:
     """Per parameter: (name, learning rate, summed |intended step|, summed |applied change|, share of
     element steps that changed nothing)."""
-    hp = mapprop_kwargs(env)
+    hp = mapprop_kwargs(env) | {"n_steps": 1}  # learn(steps) runs whole rollouts: stop at exactly steps
     model = MAPProp("MlpPolicy", env, seed=seed, **hp).learn(warmup)
     opt = model.policy.optimizer
     groups = [g for g in opt.param_groups for _ in g["params"]]

@@ -192,7 +192,7 @@ def float64_everywhere():
 
 def record(env_id: str, steps: int, seed: int, master_weights: bool, sync: set[int], float64: bool = False):
     """Train MAPProp for ``steps`` env steps with the YAML's settings, recording everything."""
-    hp = mapprop_kwargs(env_id)
+    hp = mapprop_kwargs(env_id) | {"n_steps": 1}  # learn(steps) runs whole rollouts: stop at exactly steps
     if master_weights:
         hp["policy_kwargs"] = dict(optimizer_kwargs=dict(eps=1e-9, master_weights=True))
     if float64:

@@ -107,9 +107,12 @@ def run_one(task: str, algo: str, seed: int, results: str, episodes: int | None 
     with tempfile.TemporaryDirectory() as log_folder:
         args = argparse.Namespace(algo=zoo_algo, env=task, seed=seed)
         config = str(ROOT / "hyperparams" / f"{zoo_algo}.yml") if zoo_algo.startswith("mapprop") else None
+        # rollouts of one step: the checkpoint (taken at a rollout start) is then at the episode's end; the
+        # online mode's weights are those of any n_steps (the YAML's 64)
+        hyperparams = {"n_steps": 1, **overrides} if zoo_algo == "mapprop" else dict(overrides)
         manager = rl_zoo3.train.ExperimentManager(
             args, zoo_algo, task, log_folder, n_timesteps=0, eval_freq=-1, seed=seed, verbose=0, device="cpu",
-            config=config, hyperparams=dict(overrides), log_interval=-2,
+            config=config, hyperparams=hyperparams, log_interval=-2,
         )  # fmt: skip
         model, _ = manager.setup_experiment()
         if state is not None:

@@ -55,16 +55,18 @@ def test_log_interval_is_about_every_2000_env_steps(n_envs, n_steps, expected):
 
 
 def test_main_job_logs_every_2000_steps_with_progress_bar_and_summary(tmp_path):
-    out = run(["--env", "CartPole-v1", "-n", "4500", "--eval-freq", "1500", "--eval-episodes", "2", "-f", "logs",
+    out = run(["--env", "CartPole-v1", "-n", "4480", "--eval-freq", "1500", "--eval-episodes", "2", "-f", "logs",
                "--seed", "0", *SMALL], tmp_path)  # fmt: skip
-    # the log table at 2000 and 4000 steps (SB3's default, 100 rollouts of one step, would print 45), and the
-    # EvalCallback's own table after each evaluation
-    assert tables(out) == [1500, 2000, 3000, 4000, 4500]
-    assert "4,500/4,500" in out  # rich's progress bar, without -P
+    # the log table about every 2000 steps: every 31 rollouts of the YAML's 64 steps (SB3's default, 100
+    # rollouts, would print none), and the EvalCallback's own table after each evaluation
+    every = log_interval_for(1, 64) * 64
+    assert every == 1984
+    assert tables(out) == [1500, every, 3000, 2 * every]  # 4480 steps: 70 whole rollouts
+    assert "4,480/4,480" in out  # rich's progress bar, without -P
     summary = [line for line in out.splitlines() if line.startswith("Done: ")]
     assert len(summary) == 1, out[-2000:]
     match = re.fullmatch(
-        r"Done: (\d+) episodes, 4500 steps in \d+m\d\ds; evaluation return \(2 episodes\): final (-?[\d.]+), "
+        r"Done: (\d+) episodes, 4480 steps in \d+m\d\ds; evaluation return \(2 episodes\): final (-?[\d.]+), "
         r"best (-?[\d.]+); model saved to (\S+), best model to (\S+)",
         summary[0],
     )
@@ -80,8 +82,8 @@ def test_main_job_logs_every_2000_steps_with_progress_bar_and_summary(tmp_path):
 
 
 def test_user_log_interval_and_no_progress_override(tmp_path):
-    out = run(["--env", "CartPole-v1", "-n", "300", "--eval-freq", "-1", "--log-interval", "100", "--no-progress",
+    out = run(["--env", "CartPole-v1", "-n", "300", "--eval-freq", "-1", "--log-interval", "2", "--no-progress",
                "-f", "logs", *SMALL], tmp_path)  # fmt: skip
-    assert tables(out) == [100, 200, 300]
+    assert tables(out) == [128, 256]  # every 2 rollouts of 64 steps (SB3's log_interval counts rollouts)
     assert "300/300" not in out
     assert "no evaluation ran" in next(line for line in out.splitlines() if line.startswith("Done: "))
