@@ -57,6 +57,9 @@ ALGOS = {
         "mapprop_async",
         {"critic_variances": [0.03, 0.1, 0.1], "actor_lr_scales_end": [0.1, 1.0e-4, 1.0e-5]},
     ),
+    # the YAML's env counts on CartPole (4) and Acrobot (2), which solve these fastest in seconds
+    "mapprop_4envs": ("mapprop", {"n_envs": 4}),
+    "mapprop_2envs": ("mapprop", {"n_envs": 2}),
     "a2c": ("a2c", {}),
     "ppo": ("ppo", {}),
 }
@@ -107,9 +110,10 @@ def run_one(task: str, algo: str, seed: int, results: str, episodes: int | None 
     with tempfile.TemporaryDirectory() as log_folder:
         args = argparse.Namespace(algo=zoo_algo, env=task, seed=seed)
         config = str(ROOT / "hyperparams" / f"{zoo_algo}.yml") if zoo_algo.startswith("mapprop") else None
-        # rollouts of one step: the checkpoint (taken at a rollout start) is then at the episode's end; the
-        # online mode's weights are those of any n_steps (the YAML's 64)
-        hyperparams = {"n_steps": 1, **overrides} if zoo_algo == "mapprop" else dict(overrides)
+        # the paper's single env (the YAML runs more on CartPole and Acrobot, faster in seconds), in rollouts of
+        # one step: the checkpoint (taken at a rollout start) is then at the episode's end; the online mode's
+        # weights are those of any n_steps (the YAML's 64)
+        hyperparams = {"n_envs": 1, "n_steps": 1, **overrides} if zoo_algo == "mapprop" else dict(overrides)
         manager = rl_zoo3.train.ExperimentManager(
             args, zoo_algo, task, log_folder, n_timesteps=0, eval_freq=-1, seed=seed, verbose=0, device="cpu",
             config=config, hyperparams=hyperparams, log_interval=-2,

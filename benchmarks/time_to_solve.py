@@ -33,6 +33,7 @@ VARIANTS = {
     "mapprop_4envs": ("mapprop", {"n_envs": 4}),
     "mapprop_2envs": ("mapprop", {"n_envs": 2}),
     "mapprop_nsteps1": ("mapprop", {"n_steps": 1}),
+    "mapprop_1env": ("mapprop", {"n_envs": 1}),
 }
 WINDOW = 20
 

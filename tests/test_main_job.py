@@ -12,7 +12,7 @@ from sb3_mapprop.zoo import LOG_EVERY_STEPS, log_interval_for
 
 ROOT = Path(__file__).resolve().parent.parent
 TRAIN = [sys.executable, str(ROOT / "train.py")]
-SMALL = ["-params", "n_settle_steps:2", "policy_kwargs:dict(net_arch=[8])", "actor_variances:[0.03,0.1]",
+SMALL = ["-params", "n_envs:1", "n_settle_steps:2", "policy_kwargs:dict(net_arch=[8])", "actor_variances:[0.03,0.1]",
          "critic_variances:[0.03,0.1]", "actor_lr_scales:[1.0,0.001]", "actor_lr_scales_end:[0.1,0.0001]",
          "critic_lr_scales:[2.0,0.002]", "critic_lr_scales_end:[0.2,0.0002]"]  # fmt: skip
 
