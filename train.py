@@ -9,12 +9,14 @@
 
 Training shows a progress bar by default (``--no-progress`` turns it off; it needs tqdm and rich), MAPProp prints
 SB3's table about every 2,000 env steps (``--log-interval N`` overrides) and ends with a summary line.
+``--stochastic-eval`` makes evaluations, and the trials' objective when tuning, sample their actions.
 """
 
 import importlib.util
 import sys
 from pathlib import Path
 
+from sb3_mapprop import zoo
 from sb3_mapprop.zoo import ALGO_NAME, ALGO_NAMES, register
 
 HYPERPARAMS_DIR = Path(__file__).resolve().parent / "hyperparams"
@@ -35,6 +37,9 @@ def train_args(args: list[str]) -> list[str]:
     algo = args[args.index("--algo") + 1] if "--algo" in args else args[args.index("-a") + 1]
     if algo in ALGO_NAMES and "--conf-file" not in args and "-conf" not in args:
         args += ["--conf-file", str(HYPERPARAMS_DIR / f"{algo}.yml")]
+    if "--stochastic-eval" in args:  # not a zoo flag: evaluations (and tuning objectives) sample their actions
+        args = [a for a in args if a != "--stochastic-eval"]
+        zoo.STOCHASTIC_EVAL = True
     if "--no-progress" in args:
         args = [a for a in args if a != "--no-progress"]
     elif not {"-P", "--progress", "-optimize", "--optimize-hyperparameters"} & set(args) and _has_progress_bar():

@@ -65,6 +65,11 @@ HEARTBEAT_GRACE = int(os.environ.get("MAPPROP_OPTUNA_HEARTBEAT_GRACE", "30"))
 N_ENVS_CHOICES = [1, 2, 4]
 # about how many env steps between two of SB3's log tables in `train.py` (mapprop's default --log-interval)
 LOG_EVERY_STEPS = 2000
+# evaluations (the EvalCallback, and the trials' objective when tuning) sample their actions instead of
+# taking the mean: MAPProp's policy is a network of stochastic units, and on a task whose mean action is
+# a poor policy (MountainCarContinuous: the car stays still) a deterministic objective steers a study to it.
+# Set by train.py's ``--stochastic-eval``.
+STOCHASTIC_EVAL = False
 # the study system attribute that records that a stale trial was retried (at most one retry per trial)
 RETRY_CLAIM_PREFIX = "mapprop:retried:"
 
@@ -303,6 +308,8 @@ def make_experiment_manager_class() -> type[ExperimentManager]:  # noqa: C901 (t
                 self.args = argparse.Namespace(**redact(vars(self.args)))
             self.episode_counter: EpisodeCounterCallback | None = None
             self.train_seconds = 0.0
+            if STOCHASTIC_EVAL:
+                self.deterministic_eval = False
             if self.optimize_hyperparameters and self.storage is None:
                 os.makedirs(self.log_folder, exist_ok=True)
                 self.storage = f"sqlite:///{os.path.abspath(os.path.join(self.log_folder, 'optuna.db'))}"

@@ -48,6 +48,26 @@ def test_progress_bar_by_default_and_user_flags_override():
     assert "--conf-file" not in args and "--algo" not in args
 
 
+def test_stochastic_eval_flag_reaches_the_experiment_manager(monkeypatch, tmp_path):
+    import argparse
+
+    import rl_zoo3.train
+
+    from sb3_mapprop import zoo
+
+    train = _train_module()
+    monkeypatch.setattr(zoo, "STOCHASTIC_EVAL", False)
+    args = train.train_args(["--env", "MountainCarContinuous-v0", "--stochastic-eval"])
+    assert "--stochastic-eval" not in args and zoo.STOCHASTIC_EVAL
+    zoo.register()
+    namespace = argparse.Namespace(algo="mapprop", env="MountainCarContinuous-v0", seed=0)
+    manager = rl_zoo3.train.ExperimentManager(namespace, "mapprop", "MountainCarContinuous-v0", str(tmp_path), n_timesteps=10)
+    assert manager.deterministic_eval is False
+    monkeypatch.setattr(zoo, "STOCHASTIC_EVAL", False)
+    manager = rl_zoo3.train.ExperimentManager(namespace, "mapprop", "MountainCarContinuous-v0", str(tmp_path), n_timesteps=10)
+    assert manager.deterministic_eval is True
+
+
 @pytest.mark.parametrize(("n_envs", "n_steps", "expected"), [(1, 1, 2000), (2, 1, 1000), (4, 8, 62), (1, 4096, 1)])
 def test_log_interval_is_about_every_2000_env_steps(n_envs, n_steps, expected):
     assert LOG_EVERY_STEPS == 2000
