@@ -60,6 +60,22 @@ ALGOS = {
     # the YAML's env counts on CartPole (4) and Acrobot (2), which solve these fastest in seconds
     "mapprop_4envs": ("mapprop", {"n_envs": 4}),
     "mapprop_2envs": ("mapprop", {"n_envs": 2}),
+    # MountainCarContinuous-v0: the best of 30 trials of MAPProp's own sampler (60k steps per trial,
+    # stochastic evaluation, study mapprop-mc-60k-stochastic in benchmarks/results/tuning/mc/optuna.db)
+    "mapprop_tuned_mc": (
+        "mapprop",
+        {
+            "n_envs": 4,
+            "n_settle_steps": 10,
+            "gamma": 0.995,
+            "gae_lambda": 0.95,
+            "learning_rate": 0.00714,
+            "actor_variances": [0.0186, 0.0810, 0.0810],
+            "critic_variances": [0.0820, 0.238, 0.238],
+            "actor_lr_scales": [1.0, 1.26e-4, 1.59e-8],
+            "critic_lr_scales": [1.55, 1.95e-4, 2.46e-8],
+        },
+    ),
     "a2c": ("a2c", {}),
     "ppo": ("ppo", {}),
 }
