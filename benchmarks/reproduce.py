@@ -76,6 +76,36 @@ ALGOS = {
             "critic_lr_scales": [1.55, 1.95e-4, 2.46e-8],
         },
     ),
+    # the best trials of MAPProp's sampler (stochastic evaluation; benchmarks/results/tuning/*/optuna.db),
+    # over the YAML's entry (its lr_scales_end and lr_anneal_steps stay): Acrobot trial 20 of 30 (40k steps
+    # per trial), CartPole trials 0 and 9 of 30 (60k steps per trial; the two first of the ties at 500)
+    "mapprop_tuned_acrobot": (
+        "mapprop",
+        {
+            "n_envs": 2, "n_steps": 8, "n_settle_steps": 40, "temperature": 0.996, "gae_lambda": 0.9, "gamma": 0.99,
+            "learning_rate": 0.00551, "actor_variances": [0.0044, 0.0436, 0.0436],
+            "critic_variances": [0.00276, 0.0195, 0.0195], "actor_lr_scales": [1.0, 0.0381, 0.00145],
+            "critic_lr_scales": [0.943, 0.036, 0.00137],
+        },
+    ),
+    "mapprop_tuned_cartpole_t0": (
+        "mapprop",
+        {
+            "n_envs": 1, "n_steps": 2, "n_settle_steps": 5, "temperature": 0.919, "gae_lambda": 0.8, "gamma": 0.98,
+            "learning_rate": 0.0253, "actor_variances": [0.124, 0.125, 0.125],
+            "critic_variances": [0.002, 0.00937, 0.00937], "actor_lr_scales": [1.0, 0.000257, 6.61e-08],
+            "critic_lr_scales": [1.65, 0.000425, 1.09e-07],
+        },
+    ),
+    "mapprop_tuned_cartpole_t9": (
+        "mapprop",
+        {
+            "n_envs": 2, "n_steps": 8, "n_settle_steps": 10, "temperature": 1.46, "gae_lambda": 0.97, "gamma": 0.98,
+            "learning_rate": 0.00502, "actor_variances": [0.00427, 0.0322, 0.0322],
+            "critic_variances": [0.012, 0.0642, 0.0642], "actor_lr_scales": [1.0, 0.000374, 1.4e-07],
+            "critic_lr_scales": [2.17, 0.000811, 3.03e-07],
+        },
+    ),
     "a2c": ("a2c", {}),
     "ppo": ("ppo", {}),
 }

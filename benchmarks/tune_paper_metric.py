@@ -1,0 +1,107 @@
+"""Tune MAPProp on the paper's metric itself: each trial trains the task's full episode budget (as
+``benchmarks.reproduce``: the zoo's ExperimentManager over ``hyperparams/mapprop.yml``, the trial's values
+overriding the YAML's) on a few seeds, and scores the mean over them of the mean return over all episodes.
+
+The zoo's own tuner (``train.py -optimize``) scores a trial by an evaluation at the end of a shorter
+budget; on these tasks that picked settings that learn fast once and fail on other seeds
+(docs/results.md, "Tuning with MAPProp's own sampler"). Here the values come from the same sampler
+(:func:`sb3_mapprop.zoo.sample_mapprop_params`) and Optuna's TPE sampler and median pruner (a trial is
+pruned after a seed whose metric is below the median of the other trials' at that seed). The study lives
+in an sqlite file: run the command again, or in a second process, and it goes on / shares the work.
+
+    python -m benchmarks.tune_paper_metric --task Acrobot-v1 --trials 30 --seeds 100 101
+    python -m benchmarks.tune_paper_metric --task Acrobot-v1 --report
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import optuna
+
+from benchmarks import reproduce
+
+ROOT = Path(__file__).resolve().parent.parent
+RESULTS = ROOT / "benchmarks" / "results" / "tuning"
+
+
+def trial_overrides(trial: optuna.Trial) -> dict:
+    """MAPProp's sampler's values for ``trial``, as hyperparameter overrides of the YAML (n_envs included)."""
+    from sb3_mapprop.zoo import sample_mapprop_params
+
+    params = sample_mapprop_params(trial, n_actions=0, n_envs=1, additional_args={})
+    params["n_envs"] = trial.params["n_envs"]
+    return params
+
+
+def objective(task: str, seeds: list[int], episodes: int | None = None):
+    def run(trial: optuna.Trial) -> float:
+        overrides = trial_overrides(trial)
+        name = f"tune_trial{trial.number}"
+        reproduce.ALGOS[name] = ("mapprop", overrides)
+        metrics = []
+        with tempfile.TemporaryDirectory() as results:
+            for step, seed in enumerate(seeds):
+                try:
+                    reproduce.run_one(task, name, seed, results, episodes=episodes)
+                except FloatingPointError as e:  # a refused update: the setting diverges
+                    trial.set_user_attr("diverged", str(e)[:300])
+                    raise optuna.TrialPruned() from e
+                result = json.loads(reproduce.result_path(Path(results), task, name, seed).read_text())
+                metrics.append(float(np.mean(result["returns"])))
+                trial.report(float(np.mean(metrics)), step)
+                if trial.should_prune():
+                    raise optuna.TrialPruned()
+        trial.set_user_attr("per_seed", metrics)
+        trial.set_user_attr("overrides", json.dumps(overrides))
+        return float(np.mean(metrics))
+
+    return run
+
+
+def study_for(task: str, results: Path = RESULTS) -> optuna.Study:
+    path = results / task / "paper_metric.db"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return optuna.create_study(
+        study_name=f"mapprop-{task}-paper-metric",
+        storage=f"sqlite:///{path}",
+        direction="maximize",
+        sampler=optuna.samplers.TPESampler(n_startup_trials=8),
+        pruner=optuna.pruners.MedianPruner(n_startup_trials=5),
+        load_if_exists=True,
+    )
+
+
+def report(study: optuna.Study, top: int) -> None:
+    done = sorted((t for t in study.trials if t.value is not None), key=lambda t: -t.value)
+    states = [t.state.name for t in study.trials]
+    print(f"{len(states)} trials: {states.count('COMPLETE')} complete, {states.count('PRUNED')} pruned")
+    print("| trial | metric (mean over seeds) | per seed | overrides |")
+    print("|---|---|---|---|")
+    for t in done[:top]:
+        print(f"| {t.number} | {t.value:.2f} | {', '.join(f'{v:.1f}' for v in t.user_attrs['per_seed'])} | "
+              f"`{t.user_attrs['overrides']}` |")  # fmt: skip
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--task", required=True, choices=list(reproduce.EPISODES))
+    parser.add_argument("--trials", type=int, default=30, help="trials to run in this process")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[100, 101], help="seeds of every trial")
+    parser.add_argument("--report", action="store_true", help="print the best trials, run nothing")
+    parser.add_argument("--top", type=int, default=5)
+    parser.add_argument("--episodes", type=int, help="episodes per run (default: the paper's budget)")
+    parser.add_argument("--results", type=Path, default=RESULTS, help="where the study's sqlite file goes")
+    args = parser.parse_args()
+    study = study_for(args.task, args.results)
+    if not args.report:
+        study.optimize(objective(args.task, args.seeds, args.episodes), n_trials=args.trials)
+    report(study, args.top)
+
+
+if __name__ == "__main__":
+    main()
