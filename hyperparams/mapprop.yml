@@ -3,9 +3,10 @@
 # The online mode learns from every env step as it is taken (Algorithm 2), whatever n_steps is: n_steps 64
 # only sets how often the rollout callbacks and the logs run (the weights are those of n_steps 1, bit for
 # bit), and pays SB3's per-rollout cost once per 64 steps instead of every step.
-# n_envs: the paper ran one env. CartPole (4 envs) and Acrobot (2 envs) solve fastest in seconds with
-# more (docs/results.md, wall-clock time to solve); every env steps once per update, and lr_anneal_steps
-# counts steps per env. benchmarks/reproduce.py runs the paper's single env.
+# n_envs: the paper ran one env. CartPole solves fastest in seconds with 4 (docs/results.md, wall-clock
+# time to solve); every env steps once per update, and lr_anneal_steps counts steps per env. Acrobot's
+# 2 envs were not reliably faster and learn less per episode: it keeps one. benchmarks/reproduce.py
+# runs the paper's single env.
 # Per-layer learning rates are learning_rate * *_lr_scales, annealed linearly to *_lr_scales_end
 # over lr_anneal_steps steps per env (the reference's end_t), then constant.
 # n_timesteps is an upper bound; benchmarks/reproduce.py stops at the paper's episode budgets.
@@ -32,7 +33,7 @@ CartPole-v1:
 Acrobot-v1:
   n_timesteps: !!float 2.5e5
   policy: 'MlpPolicy'
-  n_envs: 2
+  n_envs: 1
   n_steps: 64
   gamma: 0.98
   gae_lambda: 0.97
