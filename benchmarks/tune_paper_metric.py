@@ -9,7 +9,7 @@ budget; on these tasks that picked settings that learn fast once and fail on oth
 pruned after a seed whose metric is below the median of the other trials' at that seed). The study lives
 in an sqlite file: run the command again, or in a second process, and it goes on / shares the work.
 
-    python -m benchmarks.tune_paper_metric --task Acrobot-v1 --trials 30 --seeds 100 101
+    python -m benchmarks.tune_paper_metric --task Acrobot-v1 --trials 30 --seeds 100 101 --enqueue-yaml
     python -m benchmarks.tune_paper_metric --task Acrobot-v1 --report
 """
 
@@ -63,11 +63,29 @@ def objective(task: str, seeds: list[int], episodes: int | None = None):
     return run
 
 
-def study_for(task: str, results: Path = RESULTS) -> optuna.Study:
+def yaml_trial(task: str) -> dict:
+    """``hyperparams/mapprop.yml``'s entry for ``task`` in the sampler's parameters (to enqueue as a trial:
+    the study then scores the YAML on its own seeds)."""
+    import yaml
+
+    hp = yaml.safe_load((ROOT / "hyperparams" / "mapprop.yml").read_text())[task]
+    actor, critic = hp["actor_variances"], hp["critic_variances"]
+    scales, critic_scales = hp["actor_lr_scales"], hp["critic_lr_scales"]
+    return {
+        "var1": actor[0], "var_ratio": actor[1] / actor[0],
+        "critic_var1": critic[0], "critic_var_ratio": critic[1] / critic[0],
+        "lr": hp["learning_rate"], "lr_decay": scales[1] / scales[0], "lr_decay_out": scales[2] / scales[1],
+        "critic_lr_mult": critic_scales[0] / scales[0],
+        "n_settle_steps": hp["n_settle_steps"], "temperature": hp.get("temperature", 1.0),
+        "gae_lambda": hp["gae_lambda"], "gamma": hp["gamma"], "n_steps": 1, "n_envs": hp["n_envs"],
+    }  # fmt: skip
+
+
+def study_for(task: str, results: Path = RESULTS, name: str | None = None) -> optuna.Study:
     path = results / task / "paper_metric.db"
     path.parent.mkdir(parents=True, exist_ok=True)
     return optuna.create_study(
-        study_name=f"mapprop-{task}-paper-metric",
+        study_name=name or f"mapprop-{task}-paper-metric-2",
         storage=f"sqlite:///{path}",
         direction="maximize",
         sampler=optuna.samplers.TPESampler(n_startup_trials=8),
@@ -96,8 +114,12 @@ def main() -> None:
     parser.add_argument("--top", type=int, default=5)
     parser.add_argument("--episodes", type=int, help="episodes per run (default: the paper's budget)")
     parser.add_argument("--results", type=Path, default=RESULTS, help="where the study's sqlite file goes")
+    parser.add_argument("--study-name", help="default mapprop-TASK-paper-metric-2 (the sampler with lr_decay_out)")
+    parser.add_argument("--enqueue-yaml", action="store_true", help="first a trial of the YAML's own settings")
     args = parser.parse_args()
-    study = study_for(args.task, args.results)
+    study = study_for(args.task, args.results, args.study_name)
+    if args.enqueue_yaml:
+        study.enqueue_trial(yaml_trial(args.task), skip_if_exists=True)
     if not args.report:
         study.optimize(objective(args.task, args.seeds, args.episodes), n_trials=args.trials)
     report(study, args.top)

@@ -152,7 +152,8 @@ def sample_mapprop_params(trial: optuna.Trial, n_actions: int, n_envs: int, addi
     """
     Sample what matters for MAP propagation: per-layer variances and learning rates, N, T, lambda,
     gamma, n_steps and n_envs. Variances grow and rates shrink with depth (the paper's finding), so
-    both are sampled as a first-layer value and a ratio per layer.
+    both are sampled as a first-layer value and ratios between layers (the rates: one to the second
+    layer, one from it to the output layer).
     """
     var1 = trial.suggest_float("var1", 1e-3, 0.3, log=True)
     var_ratio = trial.suggest_float("var_ratio", 1.0, 10.0, log=True)
@@ -160,6 +161,8 @@ def sample_mapprop_params(trial: optuna.Trial, n_actions: int, n_envs: int, addi
     critic_var_ratio = trial.suggest_float("critic_var_ratio", 1.0, 10.0, log=True)
     lr = trial.suggest_float("lr", 1e-3, 5e-2, log=True)
     lr_decay = trial.suggest_float("lr_decay", 1e-4, 1e-1, log=True)
+    # the output layer's rate relative to the second layer's (the YAML's [1, 1e-3, 1e-4] has 0.1 there)
+    lr_decay_out = trial.suggest_float("lr_decay_out", 1e-4, 1.0, log=True)
     critic_lr_mult = trial.suggest_float("critic_lr_mult", 0.5, 4.0, log=True)
     return convert_mapprop_params(
         {
@@ -169,6 +172,7 @@ def sample_mapprop_params(trial: optuna.Trial, n_actions: int, n_envs: int, addi
             "critic_var_ratio": critic_var_ratio,
             "lr": lr,
             "lr_decay": lr_decay,
+            "lr_decay_out": lr_decay_out,
             "critic_lr_mult": critic_lr_mult,
             "n_settle_steps": trial.suggest_categorical("n_settle_steps", [5, 10, 20, 40]),
             "temperature": trial.suggest_float("temperature", 0.5, 8.0, log=True),
@@ -186,13 +190,14 @@ def convert_mapprop_params(sampled_params: dict[str, Any]) -> dict[str, Any]:
     var1, ratio = params.pop("var1"), params.pop("var_ratio")
     cvar1, cratio = params.pop("critic_var1"), params.pop("critic_var_ratio")
     lr, decay, critic_mult = params.pop("lr"), params.pop("lr_decay"), params.pop("critic_lr_mult")
+    decay_out = params.pop("lr_decay_out", decay)  # studies made before it existed: the output layer by lr_decay
     params.pop("n_envs", None)  # n_envs is read by the zoo from the hyperparameters, not by MAPProp
     params.update(
         learning_rate=lr,
         actor_variances=[var1, var1 * ratio, var1 * ratio],
         critic_variances=[cvar1, cvar1 * cratio, cvar1 * cratio],
-        actor_lr_scales=[1.0, decay, decay**2],
-        critic_lr_scales=[critic_mult, critic_mult * decay, critic_mult * decay**2],
+        actor_lr_scales=[1.0, decay, decay * decay_out],
+        critic_lr_scales=[critic_mult, critic_mult * decay, critic_mult * decay * decay_out],
     )
     return params
 

@@ -50,6 +50,7 @@ SEARCH_SPACE = {
     "critic_var_ratio": FloatDistribution(1.0, 10.0, log=True),
     "lr": FloatDistribution(1e-3, 5e-2, log=True),
     "lr_decay": FloatDistribution(1e-4, 1e-1, log=True),
+    "lr_decay_out": FloatDistribution(1e-4, 1.0, log=True),
     "critic_lr_mult": FloatDistribution(0.5, 4.0, log=True),
     "n_settle_steps": CategoricalDistribution([5, 10, 20, 40]),
     "temperature": FloatDistribution(0.5, 8.0, log=True),
@@ -63,15 +64,16 @@ PASSED_THROUGH = ("n_settle_steps", "temperature", "gae_lambda", "gamma", "n_ste
 
 def expected_kwargs(p):
     """What MAPProp must get for the sampled values ``p``, written out: variances grow by the ratio past
-    the first layer, rates shrink by lr_decay per layer, the critic's rates are the actor's times the multiplier."""
+    the first layer, rates shrink by lr_decay to the second layer and by lr_decay_out from it to the output, the
+    critic's rates are the actor's times the multiplier."""
     v, r, cv, cr = p["var1"], p["var_ratio"], p["critic_var1"], p["critic_var_ratio"]
-    d, m = p["lr_decay"], p["critic_lr_mult"]
+    d, o, m = p["lr_decay"], p["lr_decay_out"], p["critic_lr_mult"]
     return {
         "learning_rate": p["lr"],
         "actor_variances": [v, v * r, v * r],
         "critic_variances": [cv, cv * cr, cv * cr],
-        "actor_lr_scales": [1.0, d, d * d],
-        "critic_lr_scales": [m, m * d, m * d * d],
+        "actor_lr_scales": [1.0, d, d * o],
+        "critic_lr_scales": [m, m * d, m * d * o],
         **{key: p[key] for key in PASSED_THROUGH},
     }
 
@@ -79,21 +81,21 @@ def expected_kwargs(p):
 @pytest.mark.filterwarnings("error")  # FixedTrial warns about a value outside its declared range
 def test_sampler_kwargs_follow_the_sampled_values():
     values = {"var1": 0.02, "var_ratio": 3.0, "critic_var1": 0.005, "critic_var_ratio": 7.0, "lr": 0.01,
-              "lr_decay": 0.05, "critic_lr_mult": 2.5, "n_settle_steps": 10, "temperature": 2.0, "gae_lambda": 0.9,
-              "gamma": 0.98, "n_steps": 4, "n_envs": 2}  # fmt: skip
+              "lr_decay": 0.05, "lr_decay_out": 0.2, "critic_lr_mult": 2.5, "n_settle_steps": 10, "temperature": 2.0,
+              "gae_lambda": 0.9, "gamma": 0.98, "n_steps": 4, "n_envs": 2}  # fmt: skip
     kwargs = sample_mapprop_params(FixedTrial(values), n_actions=2, n_envs=1, additional_args={})
     assert set(kwargs) == set(expected_kwargs(values))  # the raw draws and n_envs (read by the zoo) do not reach MAPProp
     assert kwargs["actor_variances"] == pytest.approx([0.02, 0.06, 0.06])
     assert kwargs["critic_variances"] == pytest.approx([0.005, 0.035, 0.035])
-    assert kwargs["actor_lr_scales"] == pytest.approx([1.0, 0.05, 0.0025])
-    assert kwargs["critic_lr_scales"] == pytest.approx([2.5, 0.125, 0.00625])
+    assert kwargs["actor_lr_scales"] == pytest.approx([1.0, 0.05, 0.01])
+    assert kwargs["critic_lr_scales"] == pytest.approx([2.5, 0.125, 0.025])
     assert kwargs["learning_rate"] == 0.01
     assert {k: kwargs[k] for k in PASSED_THROUGH} == {k: values[k] for k in PASSED_THROUGH}
 
     # the kwargs build a MAPProp that uses them: per-layer rates, settle steps (half the variance), head
     model = MAPProp("MlpPolicy", "CartPole-v1", **kwargs)
-    assert model.layer_learning_rates("actor") == pytest.approx([0.01, 5e-4, 2.5e-5])
-    assert model.layer_learning_rates("critic") == pytest.approx([0.025, 1.25e-3, 6.25e-5])
+    assert model.layer_learning_rates("actor") == pytest.approx([0.01, 5e-4, 1e-4])
+    assert model.layer_learning_rates("critic") == pytest.approx([0.025, 1.25e-3, 2.5e-4])
     assert model.policy.actor.hidden_variances == pytest.approx([0.02, 0.06])
     assert model.policy.critic.hidden_variances == pytest.approx([0.005, 0.035])
     assert model.policy.critic.head.variance == pytest.approx(0.035)
