@@ -106,6 +106,16 @@ ALGOS = {
             "critic_lr_scales": [2.17, 0.000811, 3.03e-07],
         },
     ),
+    # Acrobot-v1: the best of 20 trials of benchmarks/tune_paper_metric.py (the paper's metric on seeds 100
+    # and 101; study mapprop-Acrobot-v1-paper-metric-2, whose first trial was the YAML: -107.58 there)
+    "mapprop_tuned_acrobot_pm": (
+        "mapprop",
+        {
+            "n_settle_steps": 20, "temperature": 2.99, "gae_lambda": 0.97, "gamma": 0.995, "learning_rate": 0.016,
+            "actor_variances": [0.0957, 0.324, 0.324], "critic_variances": [0.0776, 0.331, 0.331],
+            "actor_lr_scales": [1.0, 0.00762, 0.000643], "critic_lr_scales": [1.36, 0.0103, 0.000873],
+        },
+    ),
     "a2c": ("a2c", {}),
     "ppo": ("ppo", {}),
 }
