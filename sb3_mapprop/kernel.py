@@ -1425,7 +1425,6 @@ def trace_step(x, h, offs, uoffs, sig, coef, decay, delta, Zw, Zb, Gw, Gb):
                         gw[i, j] += w * z
 
 
-
 @_kernel
 def online_update(
     x, delta, decay, n_steps, reference_rule, eps, noise, flat_grads,
@@ -1478,6 +1477,7 @@ def online_update(
         a_mean += np.float64(a_res[e])
         c_mean += np.float64(c_res[e])
     return a_mean / n, c_mean / n, squared_norms(flat_grads)
+
 
 class KernelNetwork:
     """

@@ -889,12 +889,18 @@ class MAPProp(OnPolicyAlgorithm):
         adam_args = optimizer.step_arguments()
         if adam_args is None:
             return None
-        online = OnlineBatch(
+        x = backend.features(batch.observations)
+        online = self._online_batch(batch)
+        return backend.online_step(x, online, self.n_settle_steps, step_sizes, self.critic_rule, self.traces, adam_args)
+
+    @staticmethod
+    def _online_batch(batch: UpdateBatch) -> OnlineBatch:
+        """An online step's :class:`UpdateBatch` as the backend's :class:`OnlineBatch` (one TD error for actor and critic)."""
+        assert batch.decay is not None
+        return OnlineBatch(
             batch.actions, batch.actor_hidden, batch.critic_hidden, batch.critic_output, batch.values,
             batch.actor_signal, batch.decay,
         )  # fmt: skip
-        x = backend.features(batch.observations)
-        return backend.online_step(x, online, self.n_settle_steps, step_sizes, self.critic_rule, self.traces, adam_args)
 
     def _write_update(self, batch: UpdateBatch, step_sizes: dict[str, list[float]]) -> tuple[float, float, np.ndarray]:
         """Settle actor and critic with their outputs clamped and write every layer's local gradient
@@ -902,12 +908,8 @@ class MAPProp(OnPolicyAlgorithm):
         backend = self.policy.backend
         x = backend.features(batch.observations)
         if batch.decay is not None:  # online: one backend call (one compiled call on the CPU kernels)
-            online = OnlineBatch(
-                batch.actions, batch.actor_hidden, batch.critic_hidden, batch.critic_output, batch.values,
-                batch.actor_signal, batch.decay,
-            )  # fmt: skip
             result = backend.online_update(
-                x, online, self.n_settle_steps, step_sizes, self.critic_rule, self.traces, self.settle_noise
+                x, self._online_batch(batch), self.n_settle_steps, step_sizes, self.critic_rule, self.traces, self.settle_noise
             )
             return result.actor_residual, result.critic_residual, result.squares
         actor = backend.settle(
