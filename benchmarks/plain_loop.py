@@ -15,18 +15,21 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import DummyVecEnv
 
 from benchmarks.common import mapprop_kwargs
-from sb3_mapprop import MAPProp
+from sb3_mapprop import LeanDummyVecEnv, MAPProp
 from sb3_mapprop.backends import OnlineBatch
 
 
-def make_model(env_id: str, seed: int, n_steps: int = 1) -> MAPProp:
+def make_model(env_id: str, seed: int, n_steps: int = 1, vec_env_cls: type[DummyVecEnv] = LeanDummyVecEnv) -> MAPProp:
     """MAPProp with the YAML settings, one env (what the plain loop reproduces: online, any ``n_steps``
-    is the same per-step algorithm; the rollout length only sets when callbacks and logs see it)."""
+    is the same per-step algorithm; the rollout length only sets when callbacks and logs see it), in
+    the VecEnv ``MAPProp("MlpPolicy", env)`` builds (or SB3's ``DummyVecEnv``)."""
     kwargs = mapprop_kwargs(env_id) if env_id in ("CartPole-v1", "Acrobot-v1") else {}
     kwargs.update(n_steps=n_steps)
-    return MAPProp("MlpPolicy", make_vec_env(env_id, n_envs=1, seed=seed), seed=seed, **kwargs)
+    env = make_vec_env(env_id, n_envs=1, seed=seed, vec_env_cls=vec_env_cls)
+    return MAPProp("MlpPolicy", env, seed=seed, **kwargs)
 
 
 def plain_loop(model: MAPProp, env: gym.Env, steps: int, seed: int) -> None:

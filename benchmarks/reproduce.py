@@ -57,6 +57,9 @@ ALGOS = {
         "mapprop_async",
         {"critic_variances": [0.03, 0.1, 0.1], "actor_lr_scales_end": [0.1, 1.0e-4, 1.0e-5]},
     ),
+    # LunarLander-v3: the reference code's temperature for this task (8; Table 3 and 4 print 2), with
+    # which the synchronous mode runs (hyperparams/mapprop.yml)
+    "mapprop_async_t8": ("mapprop_async", {"temperature": 8.0}),
     # the YAML's env counts on CartPole (4) and Acrobot (2), which solve these fastest in seconds
     "mapprop_4envs": ("mapprop", {"n_envs": 4}),
     "mapprop_2envs": ("mapprop", {"n_envs": 2}),

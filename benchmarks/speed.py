@@ -17,15 +17,17 @@ from __future__ import annotations
 import argparse
 import math
 import time
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import torch as th
 from stable_baselines3 import A2C
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import DummyVecEnv
 
 from benchmarks.plain_loop import make_model, plain_loop
-from sb3_mapprop import MAPProp
+from sb3_mapprop import LeanDummyVecEnv, MAPProp
 
 TORCH = {"use_fast_kernel": False}
 CASES = [
@@ -75,31 +77,34 @@ def versus_a2c(env_id: str, seconds: float, repeats: int, n_steps_online: list[i
 
 
 def versus_plain_loop(env_id: str, steps: int, repeats: int, n_steps_online: list[int]) -> None:
-    """MAPProp.learn (online, 1 env, the YAML settings, rollouts of each n_steps) against the plain loop,
-    fresh models each repeat, interleaved; every n_steps must end on the plain loop's weights."""
+    """MAPProp.learn (online, 1 env, the YAML settings, rollouts of each n_steps; in the VecEnv MAPProp
+    builds and in SB3's DummyVecEnv) against the plain loop, fresh models each repeat, interleaved; every
+    run must end on the plain loop's weights."""
     all_steps = [1, *n_steps_online]
     steps = -(-steps // math.lcm(*all_steps)) * math.lcm(*all_steps)  # whole rollouts for every n_steps
+    cases = [(n, cls) for n in all_steps for cls in (LeanDummyVecEnv, DummyVecEnv)]
     print(f"\n{steps} steps per run, 1 env, online, the YAML settings")
-    print("\n| env | n_steps | MAPProp.learn us/step | plain loop us/step | MAPProp / plain loop | identical weights |")
-    print("|---|---|---|---|---|---|")
-    times: dict[int | str, list[float]] = {key: [] for key in (*all_steps, "plain")}
-    same = dict.fromkeys(all_steps, True)
+    header = "| env | n_steps | VecEnv | MAPProp.learn us/step | plain loop us/step | MAPProp / plain loop | same weights |"
+    print(f"\n{header}")
+    print("|---|---|---|---|---|---|---|")
+    times: dict[Any, list[float]] = {key: [] for key in (*cases, "plain")}
+    same = dict.fromkeys(cases, True)
     for _ in range(repeats + 1):  # the first round warms up
         plain = make_model(env_id, 0)
         start = time.perf_counter()
         plain_loop(plain, gym.make(env_id), steps, 0)
         times["plain"].append(time.perf_counter() - start)
-        for n in all_steps:
-            sb3 = make_model(env_id, 0, n_steps=n)
+        for case in cases:
+            sb3 = make_model(env_id, 0, n_steps=case[0], vec_env_cls=case[1])
             start = time.perf_counter()
             sb3.learn(steps)
-            times[n].append(time.perf_counter() - start)
-            same[n] &= all(th.equal(a, b) for a, b in zip(sb3.policy.parameters(), plain.policy.parameters(), strict=True))
+            times[case].append(time.perf_counter() - start)
+            same[case] &= all(th.equal(a, b) for a, b in zip(sb3.policy.parameters(), plain.policy.parameters(), strict=True))
     plain_s = np.median(times["plain"][1:])
-    for n in all_steps:
-        sb3_s = np.median(times[n][1:])
+    for case in cases:
+        sb3_s = np.median(times[case][1:])
         us = f"{1e6 * sb3_s / steps:.0f} | {1e6 * plain_s / steps:.0f}"
-        print(f"| {env_id} | {n} | {us} | {plain_s / sb3_s:.2f} | {same[n]} |", flush=True)
+        print(f"| {env_id} | {case[0]} | {case[1].__name__} | {us} | {plain_s / sb3_s:.2f} | {same[case]} |", flush=True)
 
 
 def main() -> None:

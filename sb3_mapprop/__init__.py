@@ -3,9 +3,10 @@
 from sb3_mapprop.envs import register_envs
 from sb3_mapprop.mapprop import MAPProp, NonFiniteUpdateError
 from sb3_mapprop.policies import MAPPropPolicy, MlpPolicy
+from sb3_mapprop.vec_env import LeanDummyVecEnv
 
 __version__ = "0.1.0"
 
 register_envs()
 
-__all__ = ["MAPProp", "MAPPropPolicy", "MlpPolicy", "NonFiniteUpdateError", "__version__"]
+__all__ = ["LeanDummyVecEnv", "MAPProp", "MAPPropPolicy", "MlpPolicy", "NonFiniteUpdateError", "__version__"]

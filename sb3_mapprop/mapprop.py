@@ -35,6 +35,7 @@ from sb3_mapprop.coagent import (
 from sb3_mapprop.optim import KernelAdam
 from sb3_mapprop.policies import SUPPORTED_ACTION_SPACES, CnnPolicy, MAPPropPolicy, MultiInputPolicy
 from sb3_mapprop.traces import EligibilityTraces
+from sb3_mapprop.vec_env import wrap_env
 from sb3_mapprop.utils import WindowedExplainedVariance, check_integer, check_positive_list, check_real, refuse_unsupported
 
 SelfMAPProp = TypeVar("SelfMAPProp", bound="MAPProp")
@@ -301,6 +302,12 @@ class MAPProp(OnPolicyAlgorithm):
             self._setup_model()
 
     # ------------------------------------------------------------------ setup
+    @staticmethod
+    def _wrap_env(env: GymEnv, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:
+        """SB3's wrapping, with a :class:`~sb3_mapprop.vec_env.LeanDummyVecEnv` for an env that is not a
+        VecEnv (the same steps with cheaper per-step copies; a VecEnv passed in is kept as it is)."""
+        return OnPolicyAlgorithm._wrap_env(wrap_env(env, verbose, monitor_wrapper), verbose, monitor_wrapper)
+
     def _setup_model(self) -> None:
         self._validate_hyperparameters()
         self._setup_lr_schedule()
