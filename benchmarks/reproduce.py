@@ -60,6 +60,11 @@ ALGOS = {
     # LunarLander-v3: the reference code's temperature for this task (8; Table 3 and 4 print 2), with
     # which the synchronous mode runs (hyperparams/mapprop.yml)
     "mapprop_async_t8": ("mapprop_async", {"temperature": 8.0}),
+    # MountainCarContinuous-v0: the actor's output variance of the synchronous settings (0.5; Table 4: 1)
+    "mapprop_async_var05": ("mapprop_async", {"actor_variances": [0.06, 0.2, 0.5]}),
+    # observations normalised by the zoo's VecNormalize (MountainCar's velocity is within +-0.07)
+    "mapprop_norm": ("mapprop", {"normalize": "dict(norm_obs=True, norm_reward=False)"}),
+    "mapprop_async_norm": ("mapprop_async", {"normalize": "dict(norm_obs=True, norm_reward=False)"}),
     # the YAML's env counts on CartPole (4) and Acrobot (2), which solve these fastest in seconds
     "mapprop_4envs": ("mapprop", {"n_envs": 4}),
     "mapprop_2envs": ("mapprop", {"n_envs": 2}),

@@ -11,6 +11,8 @@ in an sqlite file: run the command again, or in a second process, and it goes on
 
     python -m benchmarks.tune_paper_metric --task Acrobot-v1 --trials 30 --seeds 100 101 --enqueue-yaml
     python -m benchmarks.tune_paper_metric --task Acrobot-v1 --report
+    python -m benchmarks.tune_paper_metric --task MountainCarContinuous-v0 --normalize --output-variance \\
+        --study-name mapprop-mc-norm --seeds 100 101 102 --enqueue-yaml
 """
 
 from __future__ import annotations
@@ -29,18 +31,30 @@ ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results" / "tuning"
 
 
-def trial_overrides(trial: optuna.Trial) -> dict:
-    """MAPProp's sampler's values for ``trial``, as hyperparameter overrides of the YAML (n_envs included)."""
+NORMALIZE = "dict(norm_obs=True, norm_reward=False)"  # the zoo's VecNormalize of the observations only
+
+
+def trial_overrides(trial: optuna.Trial, normalize: bool = False, output_variance: bool = False) -> dict:
+    """MAPProp's sampler's values for ``trial``, as hyperparameter overrides of the YAML (n_envs included).
+
+    :param normalize: every trial with the zoo's observation normalisation
+    :param output_variance: also sample the actor's output variance (a Gaussian head's exploration noise;
+        the sampler ties it to the second layer's)
+    """
     from sb3_mapprop.zoo import sample_mapprop_params
 
     params = sample_mapprop_params(trial, n_actions=0, n_envs=1, additional_args={})
     params["n_envs"] = trial.params["n_envs"]
+    if output_variance:
+        params["actor_variances"] = [*params["actor_variances"][:-1], trial.suggest_float("var_out", 0.05, 2.0, log=True)]
+    if normalize:
+        params["normalize"] = NORMALIZE
     return params
 
 
-def objective(task: str, seeds: list[int], episodes: int | None = None):
+def objective(task: str, seeds: list[int], episodes: int | None = None, **sampling: bool):
     def run(trial: optuna.Trial) -> float:
-        overrides = trial_overrides(trial)
+        overrides = trial_overrides(trial, **sampling)
         name = f"tune_trial{trial.number}"
         reproduce.ALGOS[name] = ("mapprop", overrides)
         metrics = []
@@ -63,7 +77,7 @@ def objective(task: str, seeds: list[int], episodes: int | None = None):
     return run
 
 
-def yaml_trial(task: str) -> dict:
+def yaml_trial(task: str, output_variance: bool = False) -> dict:
     """``hyperparams/mapprop.yml``'s entry for ``task`` in the sampler's parameters (to enqueue as a trial:
     the study then scores the YAML on its own seeds)."""
     import yaml
@@ -71,7 +85,7 @@ def yaml_trial(task: str) -> dict:
     hp = yaml.safe_load((ROOT / "hyperparams" / "mapprop.yml").read_text())[task]
     actor, critic = hp["actor_variances"], hp["critic_variances"]
     scales, critic_scales = hp["actor_lr_scales"], hp["critic_lr_scales"]
-    return {
+    return ({"var_out": actor[-1]} if output_variance else {}) | {
         "var1": actor[0], "var_ratio": actor[1] / actor[0],
         "critic_var1": critic[0], "critic_var_ratio": critic[1] / critic[0],
         "lr": hp["learning_rate"], "lr_decay": scales[1] / scales[0], "lr_decay_out": scales[2] / scales[1],
@@ -116,12 +130,15 @@ def main() -> None:
     parser.add_argument("--results", type=Path, default=RESULTS, help="where the study's sqlite file goes")
     parser.add_argument("--study-name", help="default mapprop-TASK-paper-metric-2 (the sampler with lr_decay_out)")
     parser.add_argument("--enqueue-yaml", action="store_true", help="first a trial of the YAML's own settings")
+    parser.add_argument("--normalize", action="store_true", help="every trial with observation normalisation")
+    parser.add_argument("--output-variance", action="store_true", help="also sample the actor's output variance")
     args = parser.parse_args()
     study = study_for(args.task, args.results, args.study_name)
     if args.enqueue_yaml:
-        study.enqueue_trial(yaml_trial(args.task), skip_if_exists=True)
+        study.enqueue_trial(yaml_trial(args.task, args.output_variance), skip_if_exists=True)
     if not args.report:
-        study.optimize(objective(args.task, args.seeds, args.episodes), n_trials=args.trials)
+        sampling = {"normalize": args.normalize, "output_variance": args.output_variance}
+        study.optimize(objective(args.task, args.seeds, args.episodes, **sampling), n_trials=args.trials)
     report(study, args.top)
 
 
