@@ -281,7 +281,7 @@ def async_phase(
     f_alpha, f_eps, f_decay = np.float32(alpha), np.float32(eps), np.float32(decay)
     f_inv_t, f_inv_var, f_std = np.float32(inv_t), np.float32(inv_out_var), np.float32(out_std)
     gaussian = head != HEAD_CATEGORICAL
-    WTs = _transposed(Ws)
+    WTs = _transposed(Ws, True)
     pot = np.zeros(p0 + n_pot, dtype=np.float32)
     sig = np.zeros(p0 + n_pot, dtype=np.float32)
     mean = np.zeros(max(n_h, 1), dtype=np.float32)

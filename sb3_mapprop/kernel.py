@@ -1100,13 +1100,14 @@ def _affine(src, src_col, W, WT, b, out, col):
 
 
 @_kernel
-def _transposed(Ws):
-    """C-contiguous transposes of the weights: the feedback products and a narrow (< 8 units) layer's
-    potential read them (layer 1's is left empty unless it is narrow: it feeds nothing back)."""
+def _transposed(Ws, feedback):
+    """C-contiguous transposes of the weights: the feedback products (``feedback``: settling) and a narrow
+    (< 8 units) layer's potential read them; the others are left empty (layer 1's unless it is narrow: it
+    feeds nothing back; every wide layer's for a forward pass alone)."""
     out = []
     for layer in range(len(Ws)):
         W = Ws[layer]
-        if layer == 0 and W.shape[1] >= 8:  # only a narrow first layer would read its transpose
+        if W.shape[1] >= 8 and (layer == 0 or not feedback):  # nothing would read this transpose
             out.append(np.empty((0, 0), dtype=np.float32))
         else:
             fan_in, fan_out = W.shape
@@ -1223,7 +1224,7 @@ def settle(
     sig = np.zeros((n_batch, n_units), dtype=np.float32)
     probs = np.empty((n_batch, n_units - n_h), dtype=np.float32)
     grad = np.empty((n_batch, n_h), dtype=np.float32)
-    WTs = _transposed(Ws)
+    WTs = _transposed(Ws, True)
     _affine(x, 0, Ws[0], WTs[0], bs[0], pot, 0)
     _activate(pot, mean, slope, 0, offs[1], act)
     _signals(
@@ -1335,7 +1336,7 @@ def sample(x, Ws, bs, offs, uoffs, stds, act, head, temperature, out_std, normal
     mean = np.zeros((n_batch, n_h), dtype=np.float32)
     slope = np.zeros((n_batch, n_h), dtype=np.float32)
     h = np.empty((n_batch, n_h), dtype=np.float32)
-    WTs = _transposed(Ws)
+    WTs = _transposed(Ws, False)
     for layer in range(n_hidden):
         if layer == 0:
             _affine(x, 0, Ws[0], WTs[0], bs[0], pot, uoffs[0])
