@@ -65,6 +65,23 @@ ALGOS = {
     # observations normalised by the zoo's VecNormalize (MountainCar's velocity is within +-0.07)
     "mapprop_norm": ("mapprop", {"normalize": "dict(norm_obs=True, norm_reward=False)"}),
     "mapprop_async_norm": ("mapprop_async", {"normalize": "dict(norm_obs=True, norm_reward=False)"}),
+    # MountainCarContinuous-v0: the observations rescaled to [-1, 1] from the space's bounds (a fixed map,
+    # no running statistics), after the YAML's reward clipping and action map
+    "mapprop_rescale": (
+        "mapprop",
+        {
+            "env_wrapper": [
+                {"gymnasium.wrappers.ClipReward": {"min_reward": -5.0, "max_reward": 5.0}},
+                {"gymnasium.wrappers.RescaleAction": {"min_action": -1.0, "max_action": 0.0}},
+                {"gymnasium.wrappers.RescaleObservation": {"min_obs": -1.0, "max_obs": 1.0}},
+            ]
+        },
+    ),
+    # the same for a task whose YAML entry has no wrappers (Acrobot-v1, LunarLander-v3)
+    "mapprop_obs_rescale": (
+        "mapprop",
+        {"env_wrapper": [{"gymnasium.wrappers.RescaleObservation": {"min_obs": -1.0, "max_obs": 1.0}}]},
+    ),
     # the YAML's env counts on CartPole (4) and Acrobot (2), which solve these fastest in seconds
     "mapprop_4envs": ("mapprop", {"n_envs": 4}),
     "mapprop_2envs": ("mapprop", {"n_envs": 2}),

@@ -11,8 +11,8 @@ in an sqlite file: run the command again, or in a second process, and it goes on
 
     python -m benchmarks.tune_paper_metric --task Acrobot-v1 --trials 30 --seeds 100 101 --enqueue-yaml
     python -m benchmarks.tune_paper_metric --task Acrobot-v1 --report
-    python -m benchmarks.tune_paper_metric --task MountainCarContinuous-v0 --normalize --output-variance \\
-        --study-name mapprop-mc-norm --seeds 100 101 102 --enqueue-yaml
+    python -m benchmarks.tune_paper_metric --task MountainCarContinuous-v0 --rescale-obs --output-variance \\
+        --study-name mapprop-mc-rescale --seeds 100 101 102 --enqueue-yaml
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ import argparse
 import json
 import tempfile
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import optuna
@@ -34,12 +35,27 @@ RESULTS = ROOT / "benchmarks" / "results" / "tuning"
 NORMALIZE = "dict(norm_obs=True, norm_reward=False)"  # the zoo's VecNormalize of the observations only
 
 
-def trial_overrides(trial: optuna.Trial, normalize: bool = False, output_variance: bool = False) -> dict:
+RESCALE_OBS = {"gymnasium.wrappers.RescaleObservation": {"min_obs": -1.0, "max_obs": 1.0}}
+
+
+def rescaled_wrappers(task: str) -> list:
+    """The YAML's env wrappers for ``task`` followed by a rescaling of the observations to [-1, 1] from the
+    observation space's bounds (a fixed map)."""
+    import yaml
+
+    hp = yaml.safe_load((ROOT / "hyperparams" / "mapprop.yml").read_text())[task]
+    return [*hp.get("env_wrapper", []), RESCALE_OBS]
+
+
+def trial_overrides(
+    trial: optuna.Trial, normalize: bool = False, output_variance: bool = False, rescale_task: str | None = None
+) -> dict:
     """MAPProp's sampler's values for ``trial``, as hyperparameter overrides of the YAML (n_envs included).
 
     :param normalize: every trial with the zoo's observation normalisation
     :param output_variance: also sample the actor's output variance (a Gaussian head's exploration noise;
         the sampler ties it to the second layer's)
+    :param rescale_task: every trial with this task's observations rescaled (:func:`rescaled_wrappers`)
     """
     from sb3_mapprop.zoo import sample_mapprop_params
 
@@ -49,10 +65,12 @@ def trial_overrides(trial: optuna.Trial, normalize: bool = False, output_varianc
         params["actor_variances"] = [*params["actor_variances"][:-1], trial.suggest_float("var_out", 0.05, 2.0, log=True)]
     if normalize:
         params["normalize"] = NORMALIZE
+    if rescale_task is not None:
+        params["env_wrapper"] = rescaled_wrappers(rescale_task)
     return params
 
 
-def objective(task: str, seeds: list[int], episodes: int | None = None, **sampling: bool):
+def objective(task: str, seeds: list[int], episodes: int | None = None, **sampling: Any):
     def run(trial: optuna.Trial) -> float:
         overrides = trial_overrides(trial, **sampling)
         name = f"tune_trial{trial.number}"
@@ -132,12 +150,17 @@ def main() -> None:
     parser.add_argument("--enqueue-yaml", action="store_true", help="first a trial of the YAML's own settings")
     parser.add_argument("--normalize", action="store_true", help="every trial with observation normalisation")
     parser.add_argument("--output-variance", action="store_true", help="also sample the actor's output variance")
+    parser.add_argument("--rescale-obs", action="store_true", help="every trial with observations rescaled to [-1, 1]")
     args = parser.parse_args()
     study = study_for(args.task, args.results, args.study_name)
     if args.enqueue_yaml:
         study.enqueue_trial(yaml_trial(args.task, args.output_variance), skip_if_exists=True)
     if not args.report:
-        sampling = {"normalize": args.normalize, "output_variance": args.output_variance}
+        sampling = {
+            "normalize": args.normalize,
+            "output_variance": args.output_variance,
+            "rescale_task": args.task if args.rescale_obs else None,
+        }
         study.optimize(objective(args.task, args.seeds, args.episodes, **sampling), n_trials=args.trials)
     report(study, args.top)
 
