@@ -2,6 +2,7 @@
 
     python train.py --env CartPole-v1                      # MAPProp, defaults from hyperparams/mapprop.yml
     python train.py --algo mapprop_async --env CartPole-v1 # asynchronous MAPProp, hyperparams/mapprop_async.yml
+    python train.py --algo mapprop_tuned --env MountainCarContinuous-v0  # hyperparams/mapprop_tuned.yml
     python train.py --algo ppo --env CartPole-v1           # the zoo's baselines, from the same script
     python train.py --env CartPole-v1 -optimize -n 20000 --n-trials 10 --n-jobs 2 --sampler tpe --pruner median
     python train.py enjoy --env CartPole-v1 -f logs/ --no-render -n 1000       # rl_zoo3.enjoy

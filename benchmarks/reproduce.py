@@ -25,6 +25,13 @@ from benchmarks.common import EpisodeBudget, paper_metric, write_json_atomic
 
 ROOT = Path(__file__).resolve().parent.parent
 EPISODES = {"CartPole-v1": 1000, "Acrobot-v1": 500, "LunarLander-v3": 2500, "MountainCarContinuous-v0": 500}
+# MountainCarContinuous-v0's wrappers in both YAMLs (reward clipping, the reference's action map), then the
+# observations rescaled to [-1, 1] from the space's bounds (a fixed map, no running statistics)
+MC_RESCALED = [
+    {"gymnasium.wrappers.ClipReward": {"min_reward": -5.0, "max_reward": 5.0}},
+    {"gymnasium.wrappers.RescaleAction": {"min_action": -1.0, "max_action": 0.0}},
+    {"gymnasium.wrappers.RescaleObservation": {"min_obs": -1.0, "max_obs": 1.0}},
+]
 ALGOS = {
     # name: (zoo algo, hyperparameter overrides)
     "mapprop": ("mapprop", {}),
@@ -67,16 +74,11 @@ ALGOS = {
     "mapprop_async_norm": ("mapprop_async", {"normalize": "dict(norm_obs=True, norm_reward=False)"}),
     # MountainCarContinuous-v0: the observations rescaled to [-1, 1] from the space's bounds (a fixed map,
     # no running statistics), after the YAML's reward clipping and action map
-    "mapprop_rescale": (
-        "mapprop",
-        {
-            "env_wrapper": [
-                {"gymnasium.wrappers.ClipReward": {"min_reward": -5.0, "max_reward": 5.0}},
-                {"gymnasium.wrappers.RescaleAction": {"min_action": -1.0, "max_action": 0.0}},
-                {"gymnasium.wrappers.RescaleObservation": {"min_obs": -1.0, "max_obs": 1.0}},
-            ]
-        },
-    ),
+    "mapprop_rescale": ("mapprop", {"env_wrapper": MC_RESCALED}),
+    # the same in the asynchronous mode (hyperparams/mapprop_async.yml's wrappers are the same), with Table 4's
+    # output variance and with the synchronous one
+    "mapprop_async_rescale": ("mapprop_async", {"env_wrapper": MC_RESCALED}),
+    "mapprop_async_var05_rescale": ("mapprop_async", {"env_wrapper": MC_RESCALED, "actor_variances": [0.06, 0.2, 0.5]}),
     # the same for a task whose YAML entry has no wrappers (Acrobot-v1, LunarLander-v3)
     "mapprop_obs_rescale": (
         "mapprop",
@@ -141,6 +143,8 @@ ALGOS = {
             "actor_lr_scales": [1.0, 0.00762, 0.000643], "critic_lr_scales": [1.36, 0.0103, 0.000873],
         },
     ),
+    # hyperparams/mapprop_tuned.yml: settings found here to beat the paper's
+    "mapprop_tuned": ("mapprop_tuned", {}),
     "a2c": ("a2c", {}),
     "ppo": ("ppo", {}),
 }

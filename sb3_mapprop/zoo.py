@@ -57,7 +57,9 @@ if TYPE_CHECKING:
 ALGO_NAME = "mapprop"
 # the asynchronous variant (MAPProp with mode: async), its own hyperparameter file hyperparams/mapprop_async.yml
 ASYNC_ALGO_NAME = "mapprop_async"
-ALGO_NAMES = (ALGO_NAME, ASYNC_ALGO_NAME)
+# settings found here to beat the paper's (hyperparams/mapprop_tuned.yml), each entry marked with its measurement
+TUNED_ALGO_NAME = "mapprop_tuned"
+ALGO_NAMES = (ALGO_NAME, ASYNC_ALGO_NAME, TUNED_ALGO_NAME)
 # Seconds; a killed worker's trial is marked failed once its heartbeat is older than the grace period.
 # The environment variables exist so tests need not wait long.
 HEARTBEAT_INTERVAL = int(os.environ.get("MAPPROP_OPTUNA_HEARTBEAT_INTERVAL", "10"))

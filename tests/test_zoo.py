@@ -185,6 +185,16 @@ def test_the_asynchronous_variant_trains_evaluates_and_enjoys_through_the_zoo(tm
     assert "Traceback" not in out
 
 
+def test_the_tuned_settings_train_through_the_zoo(tmp_path):
+    """``--algo mapprop_tuned``: hyperparams/mapprop_tuned.yml, its wrappers applied (observations rescaled)."""
+    run(["--algo", "mapprop_tuned", "--env", "MountainCarContinuous-v0", "-n", "256", "-f", "logs", "--eval-freq", "-1"],
+        tmp_path)  # fmt: skip
+    run_dir = tmp_path / "logs" / "mapprop_tuned" / "MountainCarContinuous-v0_1"
+    assert "RescaleObservation" in (run_dir / "MountainCarContinuous-v0" / "config.yml").read_text()
+    model = MAPProp.load(run_dir / "MountainCarContinuous-v0.zip")
+    assert model.num_timesteps == 256 and model.critic_rule == "reference"
+
+
 def test_zoo_baseline_from_the_same_script(tmp_path):
     run(["--algo", "a2c", "--env", "CartPole-v1", "-n", "400", "-f", "logs", "--eval-freq", "-1"], tmp_path)
     assert (tmp_path / "logs" / "a2c" / "CartPole-v1_1" / "CartPole-v1.zip").exists()
