@@ -67,18 +67,21 @@ ALGOS = {
     # LunarLander-v3: the reference code's temperature for this task (8; Table 3 and 4 print 2), with
     # which the synchronous mode runs (hyperparams/mapprop.yml)
     "mapprop_async_t8": ("mapprop_async", {"temperature": 8.0}),
-    # MountainCarContinuous-v0: the actor's output variance of the synchronous settings (0.5; Table 4: 1)
-    "mapprop_async_var05": ("mapprop_async", {"actor_variances": [0.06, 0.2, 0.5]}),
+    # the traces' decay per tick chosen so that per env step (2 N' = 40 updates) they decay as the synchronous
+    # mode's do: lambda^40 = 0.97 (Table 4's 0.997 per tick gives 0.887 per step)
+    "mapprop_async_lam": ("mapprop_async", {"gae_lambda": 0.999239}),
+    # MountainCarContinuous-v0: Table 4's output variance for the actor (1; the YAML has Table 3's 0.5)
+    "mapprop_async_table4var": ("mapprop_async", {"actor_variances": [0.06, 0.2, 1.0]}),
     # observations normalised by the zoo's VecNormalize (MountainCar's velocity is within +-0.07)
     "mapprop_norm": ("mapprop", {"normalize": "dict(norm_obs=True, norm_reward=False)"}),
     "mapprop_async_norm": ("mapprop_async", {"normalize": "dict(norm_obs=True, norm_reward=False)"}),
     # MountainCarContinuous-v0: the observations rescaled to [-1, 1] from the space's bounds (a fixed map,
     # no running statistics), after the YAML's reward clipping and action map
     "mapprop_rescale": ("mapprop", {"env_wrapper": MC_RESCALED}),
-    # the same in the asynchronous mode (hyperparams/mapprop_async.yml's wrappers are the same), with Table 4's
-    # output variance and with the synchronous one
+    # the same in the asynchronous mode (hyperparams/mapprop_async.yml's wrappers are the same), with the YAML's
+    # output variance and with Table 4's
     "mapprop_async_rescale": ("mapprop_async", {"env_wrapper": MC_RESCALED}),
-    "mapprop_async_var05_rescale": ("mapprop_async", {"env_wrapper": MC_RESCALED, "actor_variances": [0.06, 0.2, 0.5]}),
+    "mapprop_async_table4var_rescale": ("mapprop_async", {"env_wrapper": MC_RESCALED, "actor_variances": [0.06, 0.2, 1.0]}),
     # the same for a task whose YAML entry has no wrappers (Acrobot-v1, LunarLander-v3)
     "mapprop_obs_rescale": (
         "mapprop",

@@ -74,7 +74,10 @@ MountainCarContinuous-v0:
   gamma: 0.98
   gae_lambda: 0.997
   n_settle_steps: 20
-  actor_variances: [0.06, 0.2, 1.0]
+  # Better setting, marked: the actor's output variance 0.5 (Table 3's, the synchronous settings), not
+  # Table 4's 1. With 1, two runs of ten reached the goal early and then seldom for hundreds of episodes:
+  # 30.92 over 10 seeds against 48.87 with 0.5 (docs/results.md, mapprop_async_table4var).
+  actor_variances: [0.06, 0.2, 0.5]
   critic_variances: [0.003, 0.01, 0.05]
   learning_rate: !!float 1e-2
   actor_lr_scales: [0.2, 2.0e-4, 2.0e-5]
