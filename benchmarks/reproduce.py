@@ -74,7 +74,10 @@ ALGOS = {
     "mapprop_async_table4var": ("mapprop_async", {"actor_variances": [0.06, 0.2, 1.0]}),
     # observations normalised by the zoo's VecNormalize (MountainCar's velocity is within +-0.07)
     "mapprop_norm": ("mapprop", {"normalize": "dict(norm_obs=True, norm_reward=False)"}),
-    "mapprop_async_norm": ("mapprop_async", {"normalize": "dict(norm_obs=True, norm_reward=False)"}),
+    "mapprop_async_table4var_norm": (
+        "mapprop_async",
+        {"normalize": "dict(norm_obs=True, norm_reward=False)", "actor_variances": [0.06, 0.2, 1.0]},
+    ),
     # MountainCarContinuous-v0: the observations rescaled to [-1, 1] from the space's bounds (a fixed map,
     # no running statistics), after the YAML's reward clipping and action map
     "mapprop_rescale": ("mapprop", {"env_wrapper": MC_RESCALED}),
@@ -144,6 +147,16 @@ ALGOS = {
             "n_settle_steps": 20, "temperature": 2.99, "gae_lambda": 0.97, "gamma": 0.995, "learning_rate": 0.016,
             "actor_variances": [0.0957, 0.324, 0.324], "critic_variances": [0.0776, 0.331, 0.331],
             "actor_lr_scales": [1.0, 0.00762, 0.000643], "critic_lr_scales": [1.36, 0.0103, 0.000873],
+        },
+    ),
+    # MountainCarContinuous-v0, observations rescaled: trial 5 of benchmarks/tune_paper_metric.py's study
+    # mapprop-mc-rescale (seeds 100-102: 89.31), values rounded to 3 digits
+    "mapprop_tuned_mc_rescale": (
+        "mapprop",
+        {
+            "env_wrapper": MC_RESCALED, "n_settle_steps": 20, "gae_lambda": 0.99, "gamma": 0.995,
+            "learning_rate": 0.00931, "actor_variances": [0.273, 0.481, 1.51], "critic_variances": [0.0185, 0.0562, 0.0562],
+            "actor_lr_scales": [1.0, 0.000165, 4.27e-05], "critic_lr_scales": [1.18, 0.000195, 5.06e-05],
         },
     ),
     # hyperparams/mapprop_tuned.yml: settings found here to beat the paper's
