@@ -65,11 +65,11 @@ ALGOS = {
         {"critic_variances": [0.03, 0.1, 0.1], "actor_lr_scales_end": [0.1, 1.0e-4, 1.0e-5]},
     ),
     # LunarLander-v3: the reference code's temperature for this task (8; Table 3 and 4 print 2), with
-    # which the synchronous mode runs (hyperparams/mapprop.yml)
-    "mapprop_async_t8": ("mapprop_async", {"temperature": 8.0}),
-    # the traces' decay per tick chosen so that per env step (2 N' = 40 updates) they decay as the synchronous
-    # mode's do: lambda^40 = 0.97 (Table 4's 0.997 per tick gives 0.887 per step)
-    "mapprop_async_lam": ("mapprop_async", {"gae_lambda": 0.999239}),
+    # which the synchronous mode runs (hyperparams/mapprop.yml), and Table 4's lambda
+    "mapprop_async_table4lam_t8": ("mapprop_async", {"temperature": 8.0, "gae_lambda": 0.997}),
+    # Table 4's lambda, 0.997 per tick (the YAML's is 0.999239: per env step of 2 N' = 40 updates the traces
+    # then decay as the synchronous mode's do, 0.97; 0.997 gives 0.887)
+    "mapprop_async_table4lam": ("mapprop_async", {"gae_lambda": 0.997}),
     # MountainCarContinuous-v0: Table 4's output variance for the actor (1; the YAML has Table 3's 0.5)
     "mapprop_async_table4var": ("mapprop_async", {"actor_variances": [0.06, 0.2, 1.0]}),
     # observations normalised by the zoo's VecNormalize (MountainCar's velocity is within +-0.07)

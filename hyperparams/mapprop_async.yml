@@ -6,6 +6,8 @@
 # them linearly to a tenth over 50k (CartPole) and 100k (Acrobot) steps and not on LunarLander and
 # MountainCar. Hidden layers [64, 32] (the default). Select with `--algo mapprop_async`.
 # n_timesteps is an upper bound; benchmarks/reproduce.py stops at the paper's episode budgets.
+# Marked changes from Table 4 (better settings, each with its measurement): CartPole's output-layer anneal,
+# LunarLander's lambda, MountainCar's output variance.
 
 CartPole-v1:
   n_timesteps: !!float 5e5
@@ -56,7 +58,10 @@ LunarLander-v3:
   n_envs: 1
   n_steps: 1
   gamma: 0.98
-  gae_lambda: 0.997
+  # Better setting, marked: lambda per tick such that the traces decay per env step (2 N' = 40 updates)
+  # as the synchronous mode's do, 0.999239^40 = 0.97 (Table 4's 0.997 per tick gives 0.887 per step).
+  # 5 seeds: 76.27 against -13.79 with 0.997 (docs/results.md, mapprop_async_table4lam).
+  gae_lambda: 0.999239
   n_settle_steps: 20
   temperature: 2.0
   actor_variances: [0.06, 0.2, 0.2]
