@@ -60,7 +60,7 @@ LunarLander-v3:
   gamma: 0.98
   # Better setting, marked: lambda per tick such that the traces decay per env step (2 N' = 40 updates)
   # as the synchronous mode's do, 0.999239^40 = 0.97 (Table 4's 0.997 per tick gives 0.887 per step).
-  # 7 seeds: 86.62 (seeds 0-4: 76.27 against -13.79 with 0.997; docs/results.md, mapprop_async_table4lam).
+  # 10 seeds: 85.22 (seeds 0-4: 76.27 against -13.79 with 0.997; docs/results.md, mapprop_async_table4lam).
   gae_lambda: 0.999239
   n_settle_steps: 20
   temperature: 2.0
