@@ -70,6 +70,9 @@ ALGOS = {
     # Table 4's lambda, 0.997 per tick (the YAML's is 0.999239: per env step of 2 N' = 40 updates the traces
     # then decay as the synchronous mode's do, 0.97; 0.997 gives 0.887)
     "mapprop_async_table4lam": ("mapprop_async", {"gae_lambda": 0.997}),
+    # CartPole-v1 and Acrobot-v1 with LunarLander's marked lambda (0.999239 per tick: 0.97 per env step, the
+    # synchronous mode's credit horizon; their YAML entries keep Table 4's 0.997)
+    "mapprop_async_steplam": ("mapprop_async", {"gae_lambda": 0.999239}),
     # MountainCarContinuous-v0: Table 4's output variance for the actor (1; the YAML has Table 3's 0.5)
     "mapprop_async_table4var": ("mapprop_async", {"actor_variances": [0.06, 0.2, 1.0]}),
     # observations normalised by the zoo's VecNormalize (MountainCar's velocity is within +-0.07)

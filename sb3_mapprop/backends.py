@@ -28,7 +28,6 @@ from sb3_mapprop.coagent import (
     GaussianHead,
     MultiCategoricalHead,
     critic_coefficients,
-    gaussian_log_prob,
     output_change,
     per_sample_weight_gradients,
     potential_scale,
@@ -341,6 +340,7 @@ class KernelBackend(Backend):
         self._async_consts: dict[tuple, tuple] = {}
         self._empty3 = np.zeros((0, 0, 0), dtype=np.float32)
         self._empty_len = np.zeros((0, 0), dtype=np.int64)
+        self._draw_buffers: dict[int, tuple[np.ndarray, ...]] = {}
 
     @staticmethod
     def supports(policy: MAPPropPolicy) -> bool:
@@ -351,16 +351,35 @@ class KernelBackend(Backend):
 
     def sample(self, obs: VecEnvObs) -> PolicySample:
         x = self.features(obs)
-        actor, critic = self.kernels["actor"], self.kernels["critic"]
-        a_h, a_pot, a_idx, a_val = actor.sample(x, self.rng)
-        c_h, c_pot, _, c_val = critic.sample(x, self.rng)
-        if actor.head == kernel.HEAD_CATEGORICAL:  # a_val holds the softmax probabilities
+        a, c = self.kernels["actor"], self.kernels["critic"]
+        a_normal, a_uniform, c_normal, c_uniform = self._sample_draws(x.shape[0])
+        a_h, _, a_idx, a_val, log_probs, c_h, values, critic_output = kernel.sample_pair(
+            x, a.Ws, a.bs, a.offs, a.uoffs, a.stds, a.act, a.head, a.temperature, a._out_std, a.out_var, a_normal,
+            a_uniform, c.Ws, c.bs, c.offs, c.uoffs, c.stds, c.act, c._out_std, c_normal, c_uniform,
+        )  # fmt: skip
+        if a.head == kernel.HEAD_CATEGORICAL:
             actions = a_idx
-            log_probs = np.log(a_val[np.arange(len(a_idx)), a_idx] + 1e-30)
         else:
             actions = a_val.reshape((-1, *self.policy.action_space.shape))  # type: ignore[misc]
-            log_probs = gaussian_log_prob(a_val, a_pot, actor.out_var)  # type: ignore[arg-type]
-        return PolicySample(actions, c_pot[:, 0].copy(), log_probs.astype(np.float32), a_h, c_h, c_val[:, 0].copy())
+        return PolicySample(actions, values, log_probs, a_h, c_h, critic_output)
+
+    def _sample_draws(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """A forward sample's noise, drawn in :meth:`kernel.KernelNetwork.sample`'s order (actor normal and
+        uniform, then the critic's) into buffers kept per batch size (the kernel only reads them).
+        Positional arguments: numpy's generators parse keywords slowly (a microsecond a call)."""
+        buffers = self._draw_buffers.get(n)
+        if buffers is None:
+            a, c = self.kernels["actor"], self.kernels["critic"]
+            buffers = tuple(
+                np.empty(shape, dtype=np.float32) for shape in ((n, int(a.uoffs[-1])), (n,), (n, int(c.uoffs[-1])), (n,))
+            )
+            self._draw_buffers[n] = buffers
+        rng, f32 = self.rng, np.float32
+        rng.standard_normal(None, f32, buffers[0])
+        rng.random(None, f32, buffers[1])
+        rng.standard_normal(None, f32, buffers[2])
+        rng.random(None, f32, buffers[3])
+        return buffers  # type: ignore[return-value]
 
     def settle(
         self,

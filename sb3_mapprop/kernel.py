@@ -1480,6 +1480,50 @@ def online_update(
     return a_mean / n, c_mean / n, squared_norms(flat_grads)
 
 
+@_kernel
+def sample_pair(
+    x, a_Ws, a_bs, a_offs, a_uoffs, a_stds, a_act, a_head, a_temperature, a_out_std, a_out_var, a_normal, a_uniform,
+    c_Ws, c_bs, c_offs, c_uoffs, c_stds, c_act, c_out_std, c_normal, c_uniform,
+):  # fmt: skip
+    """
+    The forward samples of actor and critic (:func:`sample`) as one call, with what the rollouts store
+    from them: ``log pi(A | H^{L-1})`` of the sampled action and the critic's output potential (the value).
+    One call instead of two, and no numpy reductions on one-sample arrays, per env step.
+
+    :param a_out_var: the actor's output variance (a Gaussian head's; unused by a softmax head)
+    :param c_out_std: the critic's output standard deviation
+    :param c_uniform: the critic's uniform draws (drawn for the generator's order, unused: its head is Gaussian)
+    :return: ``(actor h, actor output potential, action indices, action values, log-probabilities,
+        critic h, values, critic output)``
+    """
+    a_h, a_pot, a_idx, a_val = sample(
+        x, a_Ws, a_bs, a_offs, a_uoffs, a_stds, a_act, a_head, a_temperature, a_out_std, a_normal, a_uniform, False
+    )
+    c_h, c_pot, _, c_val = sample(
+        x, c_Ws, c_bs, c_offs, c_uoffs, c_stds, c_act, HEAD_GAUSSIAN, _F1, c_out_std, c_normal, c_uniform, False
+    )
+    n_batch = x.shape[0]
+    log_probs = np.empty(n_batch, dtype=np.float32)
+    if a_head == HEAD_CATEGORICAL:  # a_val holds the softmax probabilities
+        for n in range(n_batch):
+            log_probs[n] = np.log(a_val[n, a_idx[n]] + np.float32(1e-30))
+    else:  # coagent.gaussian_log_prob's float32 arithmetic
+        var = np.float32(a_out_var)
+        norm = np.float32(0.5 * np.log(2.0 * np.pi * a_out_var))
+        for n in range(n_batch):
+            total = _F0
+            for k in range(a_val.shape[1]):
+                d = a_val[n, k] - a_pot[n, k]
+                total += (-_HALF * (d * d)) / var - norm
+            log_probs[n] = total
+    values = np.empty(n_batch, dtype=np.float32)
+    critic_output = np.empty(n_batch, dtype=np.float32)
+    for n in range(n_batch):
+        values[n] = c_pot[n, 0]
+        critic_output[n] = c_val[n, 0]
+    return a_h, a_pot, a_idx, a_val, log_probs, c_h, values, critic_output
+
+
 class KernelNetwork:
     """
     Numpy views of a :class:`~sb3_mapprop.coagent.CoagentNetwork`'s parameters, and the calls above.

@@ -70,6 +70,14 @@ UNSUPPORTED = {
 }
 
 
+def _equal_lists(a: list[Any], b: list[Any]) -> bool:
+    """``a == b`` for lists of per-layer scales, False where an element is an array (whose ``==`` has no truth value)."""
+    try:
+        return bool(a == b)
+    except ValueError:
+        return False
+
+
 def check_env_output(obs: VecEnvObs, rewards: np.ndarray) -> None:
     """Refuse non-finite observations or rewards before anything is stored or learned from them."""
     # one sum per array: NaN or inf anywhere makes it non-finite (cheaper than isfinite().all() per step)
@@ -537,21 +545,22 @@ class MAPProp(OnPolicyAlgorithm):
     def _update_learning_rate(self, optimizers: Any = None) -> None:
         base = self.lr_schedule(self._current_progress_remaining)
         frac = self._anneal_fraction()
-        scales = tuple(
-            None if s is None else tuple(s)
-            for s in (self.actor_lr_scales, self.actor_lr_scales_end, self.critic_lr_scales, self.critic_lr_scales_end)
-        )
-        if (base, frac, scales) == getattr(self, "_rates_key", None):
+        # the scale lists compared as they are (list == list runs in C) against copies, so a list changed in
+        # place is seen too
+        scales = [self.actor_lr_scales, self.actor_lr_scales_end, self.critic_lr_scales, self.critic_lr_scales_end]
+        key = getattr(self, "_rates_key", None)
+        same_scales = key is not None and _equal_lists(scales, key[2])
+        if same_scales and base == key[0] and frac == key[1]:  # type: ignore[index]
             return  # the per-step default: nothing changed since the last update
         groups = self.policy.optimizer.param_groups
-        if scales != getattr(self, "_rates_key", (None, None, None))[2]:
+        if not same_scales:
             start = {name: getattr(self, f"{name}_lr_scales") for name in NETWORKS}
             end = {name: getattr(self, f"{name}_lr_scales_end") or start[name] for name in NETWORKS}
             self._group_scales = (
                 [float(start[g["network"]][g["layer"]]) for g in groups],
                 [float(end[g["network"]][g["layer"]]) for g in groups],
             )
-        self._rates_key = (base, frac, scales)
+        self._rates_key = (base, frac, [None if s is None else [float(v) for v in s] for s in scales])
         # layer_learning_rates' float64 arithmetic (Python floats: a dozen of them cost less than numpy's calls)
         for group, first, last in zip(groups, *self._group_scales, strict=True):
             group["lr"] = base * (first + (last - first) * frac)
