@@ -73,8 +73,7 @@ def main() -> None:
             times[name].append(1e6 * (time.perf_counter() - start) / args.steps)
             models[name] = model
     same = all(
-        th.equal(a, b)
-        for a, b in zip(models["baseline"].policy.parameters(), models["this"].policy.parameters(), strict=True)
+        th.equal(a, b) for a, b in zip(models["baseline"].policy.parameters(), models["this"].policy.parameters(), strict=True)
     )
     print(f"{args.env}, {args.steps} steps, n_steps {args.n_steps}, {args.repeats} alternating repeats")
     print("| code | best us/step | median us/step |")

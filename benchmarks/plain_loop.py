@@ -41,6 +41,7 @@ def plain_loop(model: MAPProp, env: gym.Env, steps: int, seed: int) -> None:
     obs = env.reset(seed=seed)[0][None]
     start = np.ones(1, dtype=np.float32)
     sample = backend.sample(obs)
+    stepper = backend.online_stepper(model.n_settle_steps, step_sizes, model.critic_rule, traces)
     with th.no_grad():
         for t in range(steps):
             action = np.clip(sample.actions, env.action_space.low, env.action_space.high)[0] if box else sample.actions[0]
@@ -59,15 +60,16 @@ def plain_loop(model: MAPProp, env: gym.Env, steps: int, seed: int) -> None:
             model._update_learning_rate()
             x = backend.features(obs)
             decay = (decay_rate * (1.0 - start)).astype(np.float32)
-            batch = OnlineBatch(
-                sample.actions, sample.actor_hidden, sample.critic_hidden, sample.critic_output, sample.values, delta, decay
-            )
             args = optimizer.step_arguments()  # None before the first step made the optimizer's state
             if args is None:
+                batch = OnlineBatch(
+                    sample.actions, sample.actor_hidden, sample.critic_hidden, sample.critic_output, sample.values, delta,
+                    decay,
+                )  # fmt: skip
                 backend.online_update(x, batch, model.n_settle_steps, step_sizes, model.critic_rule, traces)
                 bad = optimizer.checked_step()
             else:
-                _, bad = backend.online_step(x, batch, model.n_settle_steps, step_sizes, model.critic_rule, traces, args)
+                _, bad = stepper.step(x, sample, delta, decay, args)
             if bad != -1:
                 raise FloatingPointError("non-finite update")
             obs, sample, start = next_obs[None], next_sample, dones

@@ -162,6 +162,33 @@ ALGOS = {
             "actor_lr_scales": [1.0, 0.000165, 4.27e-05], "critic_lr_scales": [1.18, 0.000195, 5.06e-05],
         },
     ),
+    # the same study's three best trials after 31 trials (24, 16, 19: 89.67, 89.57, 89.45 on seeds 100-102),
+    # values rounded to 3 digits (temperature and n_steps left out: a Gaussian head has no temperature, and the
+    # online mode's n_steps does not change its updates)
+    "mapprop_tuned_mc_t24": (
+        "mapprop",
+        {
+            "env_wrapper": MC_RESCALED, "n_settle_steps": 20, "gae_lambda": 0.99, "gamma": 0.995,
+            "learning_rate": 0.00702, "actor_variances": [0.0736, 0.1, 1.11], "critic_variances": [0.0128, 0.0268, 0.0268],
+            "actor_lr_scales": [1.0, 0.000154, 2.57e-05], "critic_lr_scales": [0.722, 0.000111, 1.85e-05],
+        },
+    ),
+    "mapprop_tuned_mc_t16": (
+        "mapprop",
+        {
+            "env_wrapper": MC_RESCALED, "n_settle_steps": 20, "gae_lambda": 0.99, "gamma": 0.995,
+            "learning_rate": 0.00575, "actor_variances": [0.143, 0.203, 0.851], "critic_variances": [0.00809, 0.0128, 0.0128],
+            "actor_lr_scales": [1.0, 0.000237, 2.08e-05], "critic_lr_scales": [1.23, 0.000293, 2.56e-05],
+        },
+    ),
+    "mapprop_tuned_mc_t19": (
+        "mapprop",
+        {
+            "env_wrapper": MC_RESCALED, "n_settle_steps": 20, "gae_lambda": 0.9, "gamma": 0.995,
+            "learning_rate": 0.0186, "actor_variances": [0.235, 0.292, 1.17], "critic_variances": [0.0041, 0.00638, 0.00638],
+            "actor_lr_scales": [1.0, 0.000137, 6.67e-06], "critic_lr_scales": [1.26, 0.000172, 8.38e-06],
+        },
+    ),
     # hyperparams/mapprop_tuned.yml: settings found here to beat the paper's
     "mapprop_tuned": ("mapprop_tuned", {}),
     "a2c": ("a2c", {}),

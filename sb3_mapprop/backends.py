@@ -35,7 +35,7 @@ from sb3_mapprop.coagent import (
     unit_momentum,
     weight_gradients,
 )
-from sb3_mapprop.optim import flat_zeros_like, online_update_step
+from sb3_mapprop.optim import flat_zeros_like, online_update_step, online_update_step_logged
 from sb3_mapprop.traces import EligibilityTraces
 
 if TYPE_CHECKING:
@@ -574,6 +574,12 @@ class KernelBackend(Backend):
         a_res, c_res, squares, bad = online_update_step(online_args, adam_args)
         return OnlineResult(a_res, c_res, squares), int(bad)
 
+    def online_stepper(
+        self, n_steps: int, step_sizes: dict[str, list[float]], critic_rule: str, traces: EligibilityTraces
+    ) -> OnlineStepper:
+        """An :class:`OnlineStepper` over the current parameters, traces and gradients (for one rollout)."""
+        return OnlineStepper(self, n_steps, step_sizes, critic_rule, traces)
+
     def _online_args(
         self,
         x: np.ndarray,
@@ -607,6 +613,69 @@ class KernelBackend(Backend):
     def zero_gradients(self) -> None:
         for g in self._flat_grads:
             g.fill(0.0)
+
+
+class OnlineStepper:
+    """
+    The online update of one env step and its checked Adam step as one compiled call, with the arguments
+    that stay the same within a rollout (weights, traces, gradients, layouts, settle step sizes) gathered
+    once: per step only the sample, the TD error and the traces' decay are new. The update's statistics
+    accumulate in :attr:`stats` (:func:`sb3_mapprop.optim.online_update_step_logged`'s order).
+
+    Made by :meth:`KernelBackend.online_stepper` for one rollout; the same arithmetic as
+    :meth:`KernelBackend.online_step`.
+    """
+
+    def __init__(
+        self,
+        backend: KernelBackend,
+        n_steps: int,
+        step_sizes: dict[str, list[float]],
+        critic_rule: str,
+        traces: EligibilityTraces,
+    ) -> None:
+        a, c = backend.kernels["actor"], backend.kernels["critic"]
+        assert c.head == kernel.HEAD_GAUSSIAN, "the critic's head is a Gaussian value"
+        self._actor, self._critic = a, c
+        a_zw, a_zb = traces.numpy_views("actor")
+        c_zw, c_zb = traces.numpy_views("critic")
+        a_gw, a_gb = backend._layer_grads["actor"]
+        c_gw, c_gb = backend._layer_grads["critic"]
+        self._head = (n_steps, critic_rule == "reference", np.float32(1e-6), a._no_noise, backend._flat_grads)
+        a_steps, c_steps = a.step_array(step_sizes["actor"]), c.step_array(step_sizes["critic"])
+        self._actor_static = (a.Ws, a.bs)
+        self._actor_layout = (a.offs, a.uoffs, a.variances, a_steps, a.act, a.head)
+        self._actor_tail = (a.temperature, a.out_var, a_zw, a_zb, a_gw, a_gb)
+        self._critic_static = (c.Ws, c.bs)
+        self._critic_layout = (c.offs, c.uoffs, c.variances, c_steps, c.act)
+        self._critic_tail = (c.out_var, c_zw, c_zb, c_gw, c_gb)
+        self._categorical = a.head == kernel.HEAD_CATEGORICAL
+        self._dummy_idx = np.zeros(1, dtype=np.int64)
+        self.n_actor = 2 * len(a.Ws)
+        self.stats = np.zeros(6, dtype=np.float64)
+
+    def step(
+        self, x: np.ndarray, sample: PolicySample, delta: np.ndarray, decay: np.ndarray, adam_args: tuple
+    ) -> tuple[np.ndarray, int]:
+        """One update from ``sample`` (taken at ``x``) with TD error ``delta``.
+
+        :return: the gradients' squared norms and :meth:`KernelBackend.online_step`'s ``bad``
+        """
+        n = x.shape[0]
+        if self._categorical:
+            a_idx, a_val = sample.actions.reshape(n), self._actor._dummy_val
+        else:
+            if self._dummy_idx.shape[0] != n:
+                self._dummy_idx = np.zeros(n, dtype=np.int64)
+            a_idx, a_val = self._dummy_idx, np.asarray(sample.actions, dtype=np.float32).reshape(n, -1)
+        online_args = (
+            x, delta, decay, *self._head,
+            *self._actor_static, sample.actor_hidden.copy(), *self._actor_layout, a_idx, a_val, *self._actor_tail,
+            *self._critic_static, sample.critic_hidden.copy(), *self._critic_layout, sample.critic_output, sample.values,
+            *self._critic_tail,
+        )  # fmt: skip
+        squares, bad = online_update_step_logged(online_args, adam_args, self.stats, self.n_actor)
+        return squares, int(bad)
 
 
 class TorchBackend(Backend):

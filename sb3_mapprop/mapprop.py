@@ -21,7 +21,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs
 
 from sb3_mapprop import defaults
 from sb3_mapprop.asynchronous import AsyncRun
-from sb3_mapprop.backends import NETWORKS, KernelBackend, OnlineBatch, OnlineResult, PolicySample
+from sb3_mapprop.backends import NETWORKS, KernelBackend, OnlineBatch, OnlineResult, OnlineStepper, PolicySample
 from sb3_mapprop.buffers import MAPPropDictRolloutBuffer, MAPPropRolloutBuffer
 from sb3_mapprop.coagent import (
     SCHEDULES,
@@ -609,6 +609,7 @@ class MAPProp(OnPolicyAlgorithm):
         # error (Algorithm 2 for any n_steps: the rollout's length only sets when callbacks and logs see it)
         online = self.mode == "online"
         tools = self._update_tools() if online else None
+        stepper = self._online_stepper(tools) if tools is not None else None
         while n_steps < n_rollout_steps:
             sample = self._sample_for(obs)
             actions = sample.actions
@@ -617,6 +618,7 @@ class MAPProp(OnPolicyAlgorithm):
             self.num_timesteps += env.num_envs
             callback.update_locals(locals())
             if not callback.on_step():
+                self._add_stepper_stats(stepper)
                 return False
             self._update_info_buffer(infos, dones)
             n_steps += 1
@@ -636,10 +638,11 @@ class MAPProp(OnPolicyAlgorithm):
                 # the forward sample at S_{t+1}, drawn before the update with delta_t (and reused to act there)
                 next_sample = self.policy.sample(new_obs)
                 self._pending = (new_obs, next_sample)
-                self._online_update(rollout_buffer, obs, sample, next_sample.values, dones, tools)
+                self._online_update(rollout_buffer, obs, sample, next_sample.values, dones, tools, stepper)
             obs, episode_starts = new_obs, dones
             self._last_obs, self._last_episode_starts = self.policy.check_obs(new_obs), dones
         if online:
+            self._add_stepper_stats(stepper)
             # every step's TD error is in the buffer already (lambda 0: its advantage)
             rollout_buffer.returns_from_td_errors()
         else:
@@ -946,6 +949,23 @@ class MAPProp(OnPolicyAlgorithm):
         keys = ("actor_update_norm", "critic_update_norm", "settle_residual_actor", "settle_residual_critic")
         return dict.fromkeys((*keys, "advantage", "n_updates"), 0.0)
 
+    def _online_stepper(self, tools: tuple[Callable[[], Any], dict[str, list[float]]]) -> OnlineStepper | None:
+        """The compiled per-step update with this rollout's constant arguments gathered (:class:`OnlineStepper`),
+        where the update and its step can be one call (:meth:`_fused_step`'s conditions); else None."""
+        optimizer = self.policy.optimizer
+        if not self._fusable or tools[0] != getattr(optimizer, "step_unhooked", None):
+            return None
+        backend = self.policy.backend
+        assert isinstance(backend, KernelBackend)
+        return backend.online_stepper(self.n_settle_steps, tools[1], self.critic_rule, self.traces)
+
+    def _add_stepper_stats(self, stepper: OnlineStepper | None) -> None:
+        """The statistics a rollout's :class:`OnlineStepper` summed, added to the online updates' sums."""
+        if stepper is not None:
+            for key, value in zip(self._new_sums(), stepper.stats.tolist(), strict=True):
+                self._online_sums[key] += value
+            stepper.stats.fill(0.0)
+
     def _online_update(
         self,
         buf: MAPPropRolloutBuffer,
@@ -954,6 +974,7 @@ class MAPProp(OnPolicyAlgorithm):
         next_values: np.ndarray,
         next_dones: np.ndarray,
         tools: tuple[Callable[[], Any], dict[str, list[float]]],
+        stepper: OnlineStepper | None = None,
     ) -> None:
         """Algorithm 2's update with the TD error of the step just stored (taken at ``obs`` with ``sample``):
         settle it with its action and critic output clamped, accumulate the traces (decay 0 where an
@@ -961,14 +982,23 @@ class MAPProp(OnPolicyAlgorithm):
         t = buf.pos - 1
         delta = buf.td_error(t, next_values, next_dones)
         decay = (self.gamma * self.gae_lambda * (1.0 - buf.episode_starts[t])).astype(np.float32)
+        # the rates SB3's learn loop would set before a train() after this step
+        self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
+        self._update_learning_rate()
+        if stepper is not None:
+            adam_args = self.policy.optimizer.step_arguments()  # type: ignore[attr-defined]
+            if adam_args is not None:
+                squares, bad = stepper.step(self.policy.backend.features(obs), sample, delta, decay, adam_args)
+                if bad == -2:
+                    self._refuse(int(np.flatnonzero(~np.isfinite(squares))[0]), "update")
+                elif bad >= 0:
+                    self._refuse(bad, "weights")
+                return
         # the sample itself, not its copy in the buffer (the same values; the buffer's actions are floats)
         batch = UpdateBatch(
             obs, sample.actions, sample.actor_hidden, sample.critic_hidden, sample.critic_output, sample.values,
             delta, delta, decay,
         )  # fmt: skip
-        # the rates SB3's learn loop would set before a train() after this step
-        self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
-        self._update_learning_rate()
         with self._no_grad:
             self._apply_update(batch, *tools, self._online_sums)
 

@@ -187,6 +187,36 @@ def online_update_step(online_args, adam_args):
 
 
 @njit(cache=True)
+def online_update_step_logged(online_args, adam_args, stats, n_actor):
+    """:func:`online_update_step`, with the update's statistics added to ``stats`` when its step was taken:
+    the actor's and the critic's gradient norms (``sqrt`` of the sums of the first ``n_actor`` squared norms
+    and of the rest), the two settle residuals, the mean TD error and the count, in that order (what
+    :meth:`sb3_mapprop.MAPProp._apply_update` sums in Python for the other paths).
+
+    :return: ``(squared norms, bad)`` as :func:`online_update_step`'s
+    """
+    a_res, c_res, squares, bad = online_update_step(online_args, adam_args)
+    if bad == -1:
+        a_sq = 0.0
+        c_sq = 0.0
+        for i in range(n_actor):
+            a_sq += squares[i]
+        for i in range(n_actor, len(squares)):
+            c_sq += squares[i]
+        delta = online_args[1]
+        mean = 0.0
+        for e in range(delta.size):
+            mean += np.float64(delta[e])
+        stats[0] += np.sqrt(a_sq)
+        stats[1] += np.sqrt(c_sq)
+        stats[2] += a_res
+        stats[3] += c_res
+        stats[4] += mean / delta.size
+        stats[5] += 1.0
+    return squares, bad
+
+
+@njit(cache=True)
 def _gather(arrays, out):
     """``arrays`` back to back into ``out``."""
     k = 0

@@ -190,6 +190,49 @@ def test_fused_online_step_equals_the_update_then_the_checked_adam_step(master_w
         assert th.equal(a, b)
 
 
+@pytest.mark.parametrize("head", sorted(ACTION_SPACES))
+@pytest.mark.parametrize("batch", [1, 3])
+def test_online_stepper_is_the_fused_online_step_with_its_statistics(head, batch):
+    """The per-rollout stepper gives the parameters and Adam state of :meth:`KernelBackend.online_step`, bit for
+    bit, and sums the statistics MAPProp logs from each step's result."""
+    results = []
+    for stepper_path in (True, False):
+        policy = make_policy(ACTION_SPACES[head])
+        kb = KernelBackend(policy)
+        traces = EligibilityTraces({"actor": policy.actor, "critic": policy.critic}, batch)
+        sizes = {"actor": [0.025, 0.05], "critic": [0.01, 0.04]}
+        stepper = kb.online_stepper(10, sizes, "reference", traces)
+        expected = np.zeros(6)
+        for step in range(4):
+            obs = np.random.default_rng(step).uniform(-2, 2, (batch, 4)).astype(np.float32)
+            s = kb.sample(obs)
+            delta = np.random.default_rng(10 + step).standard_normal(batch).astype(np.float32)
+            decay = np.full(batch, 0.0 if step == 0 else 0.9, dtype=np.float32)
+            args = policy.optimizer.step_arguments()
+            if args is None:  # the first step makes the optimizer's state
+                policy.optimizer.checked_step()
+                continue
+            if stepper_path:
+                squares, bad = stepper.step(kb.features(obs), s, delta, decay, args)
+            else:
+                online = OnlineBatch(s.actions, s.actor_hidden, s.critic_hidden, s.critic_output, s.values, delta, decay)
+                result, bad = kb.online_step(kb.features(obs), online, 10, sizes, "reference", traces, args)
+                squares = result.squares
+                n_actor = 2 * policy.actor.n_layers
+                expected += [
+                    np.sqrt(squares[:n_actor].sum()), np.sqrt(squares[n_actor:].sum()), result.actor_residual,
+                    result.critic_residual, delta.astype(np.float64).mean(), 1.0,
+                ]  # fmt: skip
+            assert bad == -1
+        state = policy.optimizer.state_dict()["state"]
+        params = [p.detach().clone() for p in policy.parameters()]
+        results.append((params + [t.clone() for v in state.values() for t in v.values()], stepper.stats, expected))
+    (tensors_a, stats, _), (tensors_b, _, expected) = results
+    assert all(th.equal(a, b) for a, b in zip(tensors_a, tensors_b, strict=True))
+    assert expected[5] == 3
+    np.testing.assert_allclose(stats, expected, rtol=1e-12)
+
+
 def test_fused_online_step_takes_no_step_on_a_non_finite_gradient():
     policy = make_policy(ACTION_SPACES["discrete"])
     kb = KernelBackend(policy)

@@ -225,3 +225,27 @@ def test_rollout_length_does_not_change_online_learning():
     assert one._n_updates == sixteen._n_updates == 320
     returns = [m.get_env().envs[0].get_episode_rewards() for m in models]
     assert len(returns[0]) >= 5 and returns[0] == returns[1]
+
+
+@pytest.mark.parametrize("env_id, n_envs", [("CartPole-v1", 1), ("Pendulum-v1", 2)])
+def test_the_per_rollout_stepper_learns_and_logs_as_the_general_update(monkeypatch, env_id, n_envs):
+    """The compiled per-step path (its arguments gathered once per rollout, its statistics summed in the
+    compiled call) ends on the weights and logs the statistics of the general update path, which
+    :meth:`MAPProp._apply_update` takes where no stepper applies."""
+    kwargs = dict(seed=0, n_steps=8, lr_anneal_steps=100, actor_lr_scales_end=[0.1, 1e-4, 1e-6])
+    logs, models = [], []
+    for stepper in (True, False):
+        if not stepper:
+            monkeypatch.setattr(MAPProp, "_online_stepper", lambda self, tools: None)
+        model = MAPProp("MlpPolicy", make_vec_env(env_id, n_envs=n_envs, seed=0), **kwargs)
+        model.learn(160)
+        assert (model._online_stepper(model._update_tools()) is not None) == stepper  # the path compared is taken
+        model._record_train_log()
+        logs.append(dict(model._train_log))
+        models.append(model)
+    for a, b in zip(models[0].policy.parameters(), models[1].policy.parameters(), strict=True):
+        assert torch.equal(a, b)
+    assert models[0]._n_updates == models[1]._n_updates == 160 // n_envs
+    assert set(logs[0]) == set(logs[1]) and len(logs[0]) >= 6
+    for key, value in logs[0].items():
+        assert value == pytest.approx(logs[1][key], rel=1e-5), key
