@@ -35,7 +35,7 @@ from sb3_mapprop.coagent import (
     unit_momentum,
     weight_gradients,
 )
-from sb3_mapprop.optim import flat_zeros_like, online_update_step, online_update_step_logged
+from sb3_mapprop.optim import flat_zeros_like, online_td_step_logged, online_update_step, online_update_step_logged
 from sb3_mapprop.traces import EligibilityTraces
 
 if TYPE_CHECKING:
@@ -651,8 +651,25 @@ class OnlineStepper:
         self._critic_tail = (c.out_var, c_zw, c_zb, c_gw, c_gb)
         self._categorical = a.head == kernel.HEAD_CATEGORICAL
         self._dummy_idx = np.zeros(1, dtype=np.int64)
+        self._decay = np.zeros(1, dtype=np.float32)
         self.n_actor = 2 * len(a.Ws)
         self.stats = np.zeros(6, dtype=np.float64)
+
+    def _arguments(self, x: np.ndarray, sample: PolicySample, delta: np.ndarray, decay: np.ndarray) -> tuple:
+        """:func:`sb3_mapprop.kernel.online_update`'s arguments (the hidden samples copied: settled in place)."""
+        n = x.shape[0]
+        if self._categorical:
+            a_idx, a_val = sample.actions.reshape(n), self._actor._dummy_val
+        else:
+            if self._dummy_idx.shape[0] != n:
+                self._dummy_idx = np.zeros(n, dtype=np.int64)
+            a_idx, a_val = self._dummy_idx, np.asarray(sample.actions, dtype=np.float32).reshape(n, -1)
+        return (
+            x, delta, decay, *self._head,
+            *self._actor_static, sample.actor_hidden.copy(), *self._actor_layout, a_idx, a_val, *self._actor_tail,
+            *self._critic_static, sample.critic_hidden.copy(), *self._critic_layout, sample.critic_output, sample.values,
+            *self._critic_tail,
+        )  # fmt: skip
 
     def step(
         self, x: np.ndarray, sample: PolicySample, delta: np.ndarray, decay: np.ndarray, adam_args: tuple
@@ -661,20 +678,24 @@ class OnlineStepper:
 
         :return: the gradients' squared norms and :meth:`KernelBackend.online_step`'s ``bad``
         """
+        squares, bad = online_update_step_logged(self._arguments(x, sample, delta, decay), adam_args, self.stats, self.n_actor)
+        return squares, int(bad)
+
+    def step_stored(
+        self, x: np.ndarray, sample: PolicySample, buffer: Any, t: int, next_values: np.ndarray, next_dones: np.ndarray,
+        gamma: float, decay_rate: float, adam_args: tuple,
+    ) -> tuple[np.ndarray, int]:  # fmt: skip
+        """:meth:`step` for stored step ``t`` of ``buffer`` (a ``MAPPropRolloutBuffer``), its TD error (written to
+        the buffer's advantages, as ``td_error``) and the traces' decay (``decay_rate`` = ``gamma * lambda``, 0
+        where an episode started) computed in the same compiled call."""
         n = x.shape[0]
-        if self._categorical:
-            a_idx, a_val = sample.actions.reshape(n), self._actor._dummy_val
-        else:
-            if self._dummy_idx.shape[0] != n:
-                self._dummy_idx = np.zeros(n, dtype=np.int64)
-            a_idx, a_val = self._dummy_idx, np.asarray(sample.actions, dtype=np.float32).reshape(n, -1)
-        online_args = (
-            x, delta, decay, *self._head,
-            *self._actor_static, sample.actor_hidden.copy(), *self._actor_layout, a_idx, a_val, *self._actor_tail,
-            *self._critic_static, sample.critic_hidden.copy(), *self._critic_layout, sample.critic_output, sample.values,
-            *self._critic_tail,
+        if self._decay.shape[0] != n:
+            self._decay = np.zeros(n, dtype=np.float32)
+        online_args = self._arguments(x, sample, buffer.advantages[t], self._decay)
+        squares, bad = online_td_step_logged(
+            online_args, adam_args, self.stats, self.n_actor, buffer.rewards, buffer.values, buffer.episode_starts, t,
+            next_values, next_dones, np.float32(gamma), np.float32(decay_rate),
         )  # fmt: skip
-        squares, bad = online_update_step_logged(online_args, adam_args, self.stats, self.n_actor)
         return squares, int(bad)
 
 

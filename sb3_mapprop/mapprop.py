@@ -980,20 +980,22 @@ class MAPProp(OnPolicyAlgorithm):
         settle it with its action and critic output clamped, accumulate the traces (decay 0 where an
         episode started), step."""
         t = buf.pos - 1
-        delta = buf.td_error(t, next_values, next_dones)
-        decay = (self.gamma * self.gae_lambda * (1.0 - buf.episode_starts[t])).astype(np.float32)
         # the rates SB3's learn loop would set before a train() after this step
         self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
         self._update_learning_rate()
-        if stepper is not None:
-            adam_args = self.policy.optimizer.step_arguments()  # type: ignore[attr-defined]
-            if adam_args is not None:
-                squares, bad = stepper.step(self.policy.backend.features(obs), sample, delta, decay, adam_args)
-                if bad == -2:
-                    self._refuse(int(np.flatnonzero(~np.isfinite(squares))[0]), "update")
-                elif bad >= 0:
-                    self._refuse(bad, "weights")
-                return
+        adam_args = None if stepper is None else self.policy.optimizer.step_arguments()  # type: ignore[attr-defined]
+        if adam_args is not None and isinstance(next_values, np.ndarray) and next_values.dtype == np.float32:
+            assert stepper is not None
+            x = self.policy.backend.features(obs)
+            decay_rate = self.gamma * self.gae_lambda
+            squares, bad = stepper.step_stored(x, sample, buf, t, next_values, next_dones, self.gamma, decay_rate, adam_args)
+            if bad == -2:
+                self._refuse(int(np.flatnonzero(~np.isfinite(squares))[0]), "update")
+            elif bad >= 0:
+                self._refuse(bad, "weights")
+            return
+        delta = buf.td_error(t, next_values, next_dones)
+        decay = (self.gamma * self.gae_lambda * (1.0 - buf.episode_starts[t])).astype(np.float32)
         # the sample itself, not its copy in the buffer (the same values; the buffer's actions are floats)
         batch = UpdateBatch(
             obs, sample.actions, sample.actor_hidden, sample.critic_hidden, sample.critic_output, sample.values,

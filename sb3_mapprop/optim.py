@@ -14,6 +14,7 @@ from numba import njit
 from torch.optim import optimizer as torch_optimizer
 
 from sb3_mapprop import kernel
+from sb3_mapprop.buffers import _td_errors
 
 
 # moments below this are flushed to zero: with zero gradients exp_avg decays by beta1 per step into
@@ -214,6 +215,25 @@ def online_update_step_logged(online_args, adam_args, stats, n_actor):
         stats[4] += mean / delta.size
         stats[5] += 1.0
     return squares, bad
+
+
+@njit(cache=True)
+def online_td_step_logged(
+    online_args, adam_args, stats, n_actor, rewards, values, starts, t, next_values, next_dones, gamma, decay_rate
+):
+    """:func:`online_update_step_logged` of stored step ``t`` of a rollout buffer, its TD error and the traces'
+    decay computed first, into ``online_args``' ``delta`` (the buffer's ``advantages[t]``) and ``decay``:
+    ``MAPPropRolloutBuffer.td_error``'s arithmetic, and ``gamma * lambda`` or 0 where an episode started.
+
+    :param rewards: the buffer's rewards, ``(n_steps, n_envs)``; ``values`` and ``starts`` (episode starts) likewise
+    :param decay_rate: ``gamma * lambda`` as float32
+    :return: ``(squared norms, bad)`` as :func:`online_update_step`'s
+    """
+    _td_errors(rewards[t], values[t], next_values, next_dones, gamma, online_args[1])
+    decay = online_args[2]
+    for e in range(decay.size):
+        decay[e] = decay_rate * (np.float32(1.0) - starts[t, e])
+    return online_update_step_logged(online_args, adam_args, stats, n_actor)
 
 
 @njit(cache=True)
