@@ -93,48 +93,6 @@ def _adam_f32_finite(p, g, m, v, beta1, beta2, step_size, bias2_sqrt, eps):
 
 
 @njit(cache=True, fastmath={"nsz", "contract"}, error_model="numpy")
-def _adam_f32_into(p, g, m, v, beta1, beta2, step_size, bias2_sqrt, eps, out):
-    """:func:`_adam_f32`'s new parameters written to ``out`` (``p``, ``m``, ``v`` untouched); whether all are finite."""
-    one_m_b1 = np.float32(1.0 - beta1)
-    b2 = np.float32(beta2)
-    one_m_b2 = np.float32(1.0 - beta2)
-    neg_step = np.float32(-step_size)
-    b2s = np.float32(bias2_sqrt)
-    e = np.float32(eps)
-    zero = np.float32(0.0)
-    ok = True
-    for i in range(p.size):
-        gi = g[i]
-        mi = m[i] + (gi - m[i]) * one_m_b1
-        g2 = gi * gi if abs(gi) > _TINY_GRAD else zero
-        vi = v[i] * b2 + one_m_b2 * g2
-        mi = mi if abs(mi) > _TINY else zero
-        vi = vi if vi > _TINY else zero
-        new = p[i] + neg_step * mi / (np.sqrt(vi) / b2s + e)
-        out[i] = new
-        ok &= np.isfinite(new)  # accumulated, not an early return: the loop vectorises
-    return ok
-
-
-@njit(cache=True, fastmath={"nsz", "contract"}, error_model="numpy")
-def _adam_f32_take(p, g, m, v, beta1, beta2, new):
-    """:func:`_adam_f32` with its new parameters already computed (:func:`_adam_f32_into`): the moments'
-    update (the same arithmetic) and ``p = new``, without the square root and division a second time."""
-    one_m_b1 = np.float32(1.0 - beta1)
-    b2 = np.float32(beta2)
-    one_m_b2 = np.float32(1.0 - beta2)
-    zero = np.float32(0.0)
-    for i in range(p.size):
-        gi = g[i]
-        mi = m[i] + (gi - m[i]) * one_m_b1
-        g2 = gi * gi if abs(gi) > _TINY_GRAD else zero
-        vi = v[i] * b2 + one_m_b2 * g2
-        m[i] = mi if abs(mi) > _TINY else zero
-        v[i] = vi if vi > _TINY else zero
-        p[i] = new[i]
-
-
-@njit(cache=True, fastmath={"nsz", "contract"}, error_model="numpy")
 def _adam_master_finite(w, g, m, v, beta1, beta2, step_size, bias2_sqrt, eps):
     """Whether :func:`_adam_master` would leave every weight finite in float32 (nothing written)."""
     one_m_b1 = np.float32(1.0 - beta1)
@@ -177,22 +135,6 @@ def adam_step(params, g, m, v, steps, lrs, offs, beta1, beta2, eps, masters, che
     :return: -1 when the step was taken, else the index of the first parameter it would have made non-finite
     """
     master = masters.size > 0
-    if check and not master:
-        # the new parameters computed once, checked, then taken (the moments' update is cheap to redo)
-        new = np.empty(offs[len(offs) - 1], dtype=np.float32)
-        for a in range(len(params)):
-            step = np.float64(steps[a]) + 1.0
-            lo, hi = offs[a], offs[a + 1]
-            if not _adam_f32_into(
-                params[a], g[lo:hi], m[lo:hi], v[lo:hi], beta1, beta2, lrs[a] / (1.0 - beta1**step),
-                np.sqrt(1.0 - beta2**step), eps, new[lo:hi],
-            ):  # fmt: skip
-                return a
-        for a in range(len(params)):
-            steps[a] += 1.0
-            lo, hi = offs[a], offs[a + 1]
-            _adam_f32_take(params[a], g[lo:hi], m[lo:hi], v[lo:hi], beta1, beta2, new[lo:hi])
-        return -1
     if check:
         for a in range(len(params)):
             step = np.float64(steps[a]) + 1.0
