@@ -54,6 +54,7 @@ class PolicySample:
     actor_hidden: np.ndarray
     critic_hidden: np.ndarray
     critic_output: np.ndarray
+    features: np.ndarray | None = None  # the networks' input, where the backend computed it as numpy
 
 
 @dataclass
@@ -361,7 +362,7 @@ class KernelBackend(Backend):
             actions = a_idx
         else:
             actions = a_val.reshape((-1, *self.policy.action_space.shape))  # type: ignore[misc]
-        return PolicySample(actions, values, log_probs, a_h, c_h, critic_output)
+        return PolicySample(actions, values, log_probs, a_h, c_h, critic_output, x)
 
     def _sample_draws(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """A forward sample's noise, drawn in :meth:`kernel.KernelNetwork.sample`'s order (actor normal and

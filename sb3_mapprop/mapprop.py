@@ -986,7 +986,7 @@ class MAPProp(OnPolicyAlgorithm):
         adam_args = None if stepper is None else self.policy.optimizer.step_arguments()  # type: ignore[attr-defined]
         if adam_args is not None and isinstance(next_values, np.ndarray) and next_values.dtype == np.float32:
             assert stepper is not None
-            x = self.policy.backend.features(obs)
+            x = sample.features if sample.features is not None else self.policy.backend.features(obs)
             decay_rate = self.gamma * self.gae_lambda
             squares, bad = stepper.step_stored(x, sample, buf, t, next_values, next_dones, self.gamma, decay_rate, adam_args)
             if bad == -2:
