@@ -24,7 +24,7 @@ import torch as th
 from numba import njit
 
 from benchmarks.plain_loop import make_model, plain_loop
-from sb3_mapprop.backends import OnlineBatch
+from sb3_mapprop.backends import OnlineBatch, OnlineStepper
 
 totals: collections.Counter[str] = collections.Counter()
 
@@ -91,6 +91,9 @@ def main() -> None:
     th.set_num_threads(1)
     make_model("CartPole-v1", 0, n_steps=64).learn(640)  # load the compiled kernels
     plain_loop(make_model("CartPole-v1", 0), gym.make("CartPole-v1"), 640, 0)
+    # the online update's compiled call, as MAPProp.learn (step_stored) and the plain loop (step) make it
+    timed(OnlineStepper, "step_stored", "OnlineStepper.step_stored")
+    timed(OnlineStepper, "step", "OnlineStepper.step")
     for _ in range(args.repeats):
         model = make_model("CartPole-v1", 0, n_steps=64)
         timed(model.env, "step", "env.step (VecEnv)")
