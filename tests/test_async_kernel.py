@@ -64,13 +64,21 @@ def random_traces(backend: KernelBackend, n: int, rng: np.random.Generator) -> E
     return traces
 
 
-def close(actual, expected, what: str) -> None:
+def close(actual, expected, what: str, rtol: float = 2e-4, scaled: float = 1e-5) -> None:
+    """Equal to ``rtol`` elementwise or to ``scaled`` times the largest expected magnitude."""
     actual, expected = np.asarray(actual), np.asarray(expected)
     if actual.dtype == bool or actual.dtype.kind == "i":
         np.testing.assert_array_equal(actual, expected, err_msg=what)
         return
     scale = float(np.abs(expected).max()) if expected.size else 0.0
-    np.testing.assert_allclose(actual, expected, rtol=2e-4, atol=1e-5 * max(scale, 1.0), err_msg=what)
+    np.testing.assert_allclose(actual, expected, rtol=rtol, atol=scaled * max(scale, 1.0), err_msg=what)
+
+
+# The traces grow from N(0, 0.1) to ~1e3 within these phases (the appendix's trace constants, alpha 1e3), so
+# float32 rounding is amplified 1e4-fold, and the two implementations round differently on different CPUs:
+# on an AMD EPYC host entries differed by up to 6e-4 of the largest (with both paths as they were on the
+# hosts where 2e-4 / 1e-5 held). A sign or factor error is off by far more than 1e-3.
+TRACE_TOL = {"rtol": 1e-3, "scaled": 1e-3}
 
 
 def check_phases(backend, name, n, settings, phases, seed=0):
@@ -108,9 +116,9 @@ def check_phases(backend, name, n, settings, phases, seed=0):
             close(gk, gt, f"{what}: gradient {j}")
         for net in ("actor", "critic"):
             for j, (zk, zt) in enumerate(zip(traces["kernel"].weights[net], traces["torch"].weights[net], strict=True)):
-                close(zk.numpy(), zt.numpy(), f"{what}: {net} weight trace {j}")
+                close(zk.numpy(), zt.numpy(), f"{what}: {net} weight trace {j}", **TRACE_TOL)
             for j, (zk, zt) in enumerate(zip(traces["kernel"].biases[net], traces["torch"].biases[net], strict=True)):
-                close(zk.numpy(), zt.numpy(), f"{what}: {net} bias trace {j}")
+                close(zk.numpy(), zt.numpy(), f"{what}: {net} bias trace {j}", **TRACE_TOL)
     return units["kernel"]
 
 
