@@ -880,10 +880,7 @@ class MAPProp(OnPolicyAlgorithm):
         else:
             (actor_residual, critic_residual, squares), bad = fused
             listed = squares.tolist()
-            if bad == -2:
-                self._refuse(int(np.flatnonzero(~np.isfinite(squares))[0]), "update")
-        if bad >= 0:
-            self._refuse(bad, "weights")
+        self._refuse_bad_step(squares, bad)
         n_actor = 2 * self.policy.actor.n_layers
         sums["actor_update_norm"] += math.sqrt(sum(listed[:n_actor]))
         sums["critic_update_norm"] += math.sqrt(sum(listed[n_actor:]))
@@ -989,10 +986,7 @@ class MAPProp(OnPolicyAlgorithm):
             x = sample.features if sample.features is not None else self.policy.backend.features(obs)
             decay_rate = self.gamma * self.gae_lambda
             squares, bad = stepper.step_stored(x, sample, buf, t, next_values, next_dones, self.gamma, decay_rate, adam_args)
-            if bad == -2:
-                self._refuse(int(np.flatnonzero(~np.isfinite(squares))[0]), "update")
-            elif bad >= 0:
-                self._refuse(bad, "weights")
+            self._refuse_bad_step(squares, bad)
             return
         delta = buf.td_error(t, next_values, next_dones)
         decay = (self.gamma * self.gae_lambda * (1.0 - buf.episode_starts[t])).astype(np.float32)
@@ -1084,6 +1078,14 @@ class MAPProp(OnPolicyAlgorithm):
             self.logger.record(key, value)
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/learning_rate", self.lr_schedule(self._current_progress_remaining))
+
+    def _refuse_bad_step(self, squares: np.ndarray, bad: int) -> None:
+        """Refuse a step its checks rejected: ``bad`` -2 is a non-finite gradient (``squares``, the gradients'
+        squared norms, say where), 0 or more the parameter the step would have made non-finite; -1 passes."""
+        if bad == -2:
+            self._refuse(int(np.flatnonzero(~np.isfinite(squares))[0]), "update")
+        elif bad >= 0:
+            self._refuse(bad, "weights")
 
     def _refuse(self, bad: int, what: str) -> None:
         """Refuse a step: its gradients (``what="update"``) or the weights it would give (``"weights"``) are
