@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import importlib
 import re
-import shutil
 import statistics
 import sys
 import tempfile
@@ -30,14 +29,21 @@ from stable_baselines3.common.env_util import make_vec_env
 from benchmarks.common import mapprop_kwargs
 
 
-def import_baseline(root: str) -> ModuleType:
-    """``root``'s ``sb3_mapprop`` package, imported as ``sb3_mapprop_baseline``."""
-    target = Path(tempfile.mkdtemp(prefix="ab_learn_")) / "sb3_mapprop_baseline"
-    shutil.copytree(Path(root) / "sb3_mapprop", target, ignore=shutil.ignore_patterns("__pycache__"))
-    for path in target.glob("*.py"):
-        text = path.read_text()
-        path.write_text(re.sub(r"\bsb3_mapprop\b", "sb3_mapprop_baseline", text))
-    sys.path.insert(0, str(target.parent))
+def import_baseline(root: str, copy_dir: str | None = None) -> ModuleType:
+    """``root``'s ``sb3_mapprop`` package, imported as ``sb3_mapprop_baseline``.
+
+    :param copy_dir: where the copy goes; a file whose copy there is already the same is left untouched,
+        so numba's cache there stays valid and a rerun skips the baseline's compilation (minutes)
+    """
+    parent = Path(copy_dir) if copy_dir else Path(tempfile.mkdtemp(prefix="ab_learn_"))
+    target = parent / "sb3_mapprop_baseline"
+    target.mkdir(parents=True, exist_ok=True)
+    for source in (Path(root) / "sb3_mapprop").glob("*.py"):
+        text = re.sub(r"\bsb3_mapprop\b", "sb3_mapprop_baseline", source.read_text())
+        copy = target / source.name
+        if not copy.exists() or copy.read_text() != text:
+            copy.write_text(text)
+    sys.path.insert(0, str(parent))
     return importlib.import_module("sb3_mapprop_baseline")
 
 
@@ -56,11 +62,12 @@ def main() -> None:
     parser.add_argument("--n-steps", type=int, default=64)
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--copy-dir", help="keep the baseline's copy (and its numba cache) here for reruns")
     args = parser.parse_args()
     th.set_num_threads(1)
     import sb3_mapprop
 
-    packages = {"baseline": import_baseline(args.baseline), "this": sb3_mapprop}
+    packages = {"baseline": import_baseline(args.baseline, args.copy_dir), "this": sb3_mapprop}
     for package in packages.values():  # compile and warm up
         build(package, args.env, args.seed, args.n_steps).learn(300)
     times: dict[str, list[float]] = {name: [] for name in packages}

@@ -85,6 +85,13 @@ _L3 = np.float32(-1.6668057665e-1)
 _L2 = np.float32(2.0000714765e-1)
 _L1 = np.float32(-2.4999993993e-1)
 _L0 = np.float32(3.3333331174e-1)
+# Arguments the compiled callers pass as constants: numpy scalars, not Python literals, so that the callee
+# is typed (and compiled, minutes cold) once for these and the Python-side calls' int64 / float64 / bool.
+# Every callee converts them with np.float32 first, so the arithmetic is unchanged.
+_ZERO = np.int64(0)
+_GAUSSIAN = np.int64(HEAD_GAUSSIAN)
+_ONE = np.float64(1.0)
+_NO = np.bool_(False)
 
 
 @_kernel(inline="always")
@@ -503,10 +510,14 @@ def _ascend16(h_row, g_row, alpha, k0):
     h_row[k0 + 15] = h15
 
 
-@_kernel(inline="always")
+@_kernel
 def _activate(pot, mean, slope, start, stop, act):
     """``mean = g(pot)`` and ``slope = g'(pot)`` on columns ``start:stop``, 16 columns at a time on row
-    views (see ``_softplus16``), the rest one by one."""
+    views (see ``_softplus16``), the rest one by one.
+
+    A compiled call of its own, not inlined: its two 16-wide blocks expanded at each of its three call
+    sites cost most of a cold start's compilation (minutes); one call per layer and settle step is not
+    measurable (``benchmarks.ab_learn``)."""
     n_batch = pot.shape[0]
     width = stop - start
     w16 = width - width % 16
@@ -1225,8 +1236,8 @@ def settle(
     probs = np.empty((n_batch, n_units - n_h), dtype=np.float32)
     grad = np.empty((n_batch, n_h), dtype=np.float32)
     WTs = _transposed(Ws, True)
-    _affine(x, 0, Ws[0], WTs[0], bs[0], pot, 0)
-    _activate(pot, mean, slope, 0, offs[1], act)
+    _affine(x, _ZERO, Ws[0], WTs[0], bs[0], pot, _ZERO)
+    _activate(pot, mean, slope, _ZERO, offs[1], act)
     _signals(
         Ws,
         WTs,
@@ -1339,7 +1350,7 @@ def sample(x, Ws, bs, offs, uoffs, stds, act, head, temperature, out_std, normal
     WTs = _transposed(Ws, False)
     for layer in range(n_hidden):
         if layer == 0:
-            _affine(x, 0, Ws[0], WTs[0], bs[0], pot, uoffs[0])
+            _affine(x, _ZERO, Ws[0], WTs[0], bs[0], pot, uoffs[0])
         else:
             _affine(h, offs[layer - 1], Ws[layer], WTs[layer], bs[layer], pot, uoffs[layer])
         _activate(pot, mean, slope, uoffs[layer], uoffs[layer + 1], act)
@@ -1454,7 +1465,7 @@ def online_update(
     for e in range(n):
         c_val[e, 0] = c_out[e]
     c_pot, c_sig, c_res = settle(
-        x, c_Ws, c_bs, c_h, c_offs, c_uoffs, c_var, c_steps, c_act, HEAD_GAUSSIAN, c_idx, c_val, _F1, c_out_var,
+        x, c_Ws, c_bs, c_h, c_offs, c_uoffs, c_var, c_steps, c_act, _GAUSSIAN, c_idx, c_val, _ONE, c_out_var,
         n_steps, noise,
     )  # fmt: skip
     coef = np.empty(n, dtype=np.float32)
@@ -1497,10 +1508,10 @@ def sample_pair(
         critic h, values, critic output)``
     """
     a_h, a_pot, a_idx, a_val = sample(
-        x, a_Ws, a_bs, a_offs, a_uoffs, a_stds, a_act, a_head, a_temperature, a_out_std, a_normal, a_uniform, False
+        x, a_Ws, a_bs, a_offs, a_uoffs, a_stds, a_act, a_head, a_temperature, a_out_std, a_normal, a_uniform, _NO
     )
     c_h, c_pot, _, c_val = sample(
-        x, c_Ws, c_bs, c_offs, c_uoffs, c_stds, c_act, HEAD_GAUSSIAN, _F1, c_out_std, c_normal, c_uniform, False
+        x, c_Ws, c_bs, c_offs, c_uoffs, c_stds, c_act, _GAUSSIAN, _ONE, c_out_std, c_normal, c_uniform, _NO
     )
     n_batch = x.shape[0]
     log_probs = np.empty(n_batch, dtype=np.float32)

@@ -22,6 +22,7 @@ from sb3_mapprop.buffers import _td_errors
 # microcode assist (6x slower steps measured); what they would add to a step is below lr * 1e-21
 _TINY = np.float32(1e-30)
 _TINY_GRAD = np.float32(1e-15)  # below this g * g (< 1e-30) would itself be denormal-bound: taken as 0
+_CHECK = np.bool_(True)  # not a literal True: adam_step is compiled once for this and Python's bool
 
 
 @njit(cache=True, fastmath={"nsz", "contract"}, error_model="numpy")
@@ -168,7 +169,9 @@ def adam_step(params, g, m, v, steps, lrs, offs, beta1, beta2, eps, masters, che
     return -1
 
 
-@njit(cache=True)
+# The two wrappers below are inlined into their callers: a compiled callee is linked into each caller and
+# optimised again there, so every wrapper level compiled on its own re-optimised the whole update (seconds each).
+@njit(cache=True, inline="always")
 def online_update_step(online_args, adam_args):
     """:func:`sb3_mapprop.kernel.online_update` and, when every gradient it wrote is finite, the checked
     :func:`adam_step`: the whole per-step update in one call (Python's glue between the two cost as much
@@ -184,10 +187,10 @@ def online_update_step(online_args, adam_args):
         if not np.isfinite(value):
             return a_res, c_res, squares, -2
     params, g, m, v, steps, lrs, offs, beta1, beta2, eps, masters = adam_args
-    return a_res, c_res, squares, adam_step(params, g, m, v, steps, lrs, offs, beta1, beta2, eps, masters, True)
+    return a_res, c_res, squares, adam_step(params, g, m, v, steps, lrs, offs, beta1, beta2, eps, masters, _CHECK)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def online_update_step_logged(online_args, adam_args, stats, n_actor):
     """:func:`online_update_step`, with the update's statistics added to ``stats`` when its step was taken:
     the actor's and the critic's gradient norms (``sqrt`` of the sums of the first ``n_actor`` squared norms
