@@ -655,6 +655,11 @@ class OnlineStepper:
         self._decay = np.zeros(1, dtype=np.float32)
         self.n_actor = 2 * len(a.Ws)
         self.stats = np.zeros(6, dtype=np.float64)
+        # the optimizer step's arguments, gathered once per rollout by the algorithm (MAPProp._online_update),
+        # and whether the learning rates cannot change within the rollout (then they are set once)
+        self.fixed_rates = False
+        self.adam_args: tuple | None = None
+        self.adam_state: Any = None  # the optimizer's state dict they were gathered from
 
     def _arguments(self, x: np.ndarray, sample: PolicySample, delta: np.ndarray, decay: np.ndarray) -> tuple:
         """:func:`sb3_mapprop.kernel.online_update`'s arguments (the hidden samples copied: settled in place)."""

@@ -16,6 +16,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.utils import ConstantSchedule, FloatSchedule
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs
 
@@ -560,7 +561,8 @@ class MAPProp(OnPolicyAlgorithm):
                 [float(start[g["network"]][g["layer"]]) for g in groups],
                 [float(end[g["network"]][g["layer"]]) for g in groups],
             )
-        self._rates_key = (base, frac, [None if s is None else [float(v) for v in s] for s in scales])
+        copies = key[2] if same_scales else [None if s is None else [float(v) for v in s] for s in scales]  # type: ignore[index]
+        self._rates_key = (base, frac, copies)
         # layer_learning_rates' float64 arithmetic (Python floats: a dozen of them cost less than numpy's calls)
         for group, first, last in zip(groups, *self._group_scales, strict=True):
             group["lr"] = base * (first + (last - first) * frac)
@@ -954,7 +956,32 @@ class MAPProp(OnPolicyAlgorithm):
             return None
         backend = self.policy.backend
         assert isinstance(backend, KernelBackend)
-        return backend.online_stepper(self.n_settle_steps, tools[1], self.critic_rule, self.traces)
+        stepper = backend.online_stepper(self.n_settle_steps, tools[1], self.critic_rule, self.traces)
+        if self._rates_fixed():
+            self._update_learning_rate()  # once, for the rollout
+            stepper.fixed_rates = True
+        return stepper
+
+    def _rates_fixed(self) -> bool:
+        """Whether no learning rate can change before the next rollout: a constant schedule and the
+        per-layer scales' annealing over (SB3 itself sets the rates once per rollout, in ``train()``)."""
+        schedule = self.lr_schedule
+        if isinstance(schedule, FloatSchedule):
+            schedule = schedule.value_schedule
+        return isinstance(schedule, ConstantSchedule) and self._anneal_fraction() >= 1.0
+
+    def _stepper_adam_args(self, stepper: OnlineStepper) -> tuple | None:
+        """The optimizer step's arguments, gathered once per rollout (per step they cost as much as the
+        VecEnv's step): afterwards only the rates are refreshed (in place), unless they are fixed for the
+        rollout; gathered again if the optimizer's state was replaced (``load_state_dict``). Betas and eps
+        are read once per rollout, as the settle step sizes are."""
+        optimizer = self.policy.optimizer
+        if stepper.adam_args is None or stepper.adam_state is not optimizer.state:
+            stepper.adam_args = optimizer.step_arguments()  # type: ignore[attr-defined]
+            stepper.adam_state = optimizer.state
+        elif not stepper.fixed_rates:
+            optimizer.refresh_rates()  # type: ignore[attr-defined]
+        return stepper.adam_args
 
     def _add_stepper_stats(self, stepper: OnlineStepper | None) -> None:
         """The statistics a rollout's :class:`OnlineStepper` summed, added to the online updates' sums."""
@@ -979,8 +1006,9 @@ class MAPProp(OnPolicyAlgorithm):
         t = buf.pos - 1
         # the rates SB3's learn loop would set before a train() after this step
         self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
-        self._update_learning_rate()
-        adam_args = None if stepper is None else self.policy.optimizer.step_arguments()  # type: ignore[attr-defined]
+        if stepper is None or not stepper.fixed_rates:
+            self._update_learning_rate()
+        adam_args = self._stepper_adam_args(stepper) if stepper is not None else None
         if adam_args is not None and isinstance(next_values, np.ndarray) and next_values.dtype == np.float32:
             assert stepper is not None
             x = sample.features if sample.features is not None else self.policy.backend.features(obs)

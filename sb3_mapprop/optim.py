@@ -467,12 +467,22 @@ class KernelAdam(th.optim.Adam):
         return None
 
     def _learning_rates(self) -> np.ndarray:
-        """Every parameter's rate, rebuilt only when a group's rate changed."""
+        """Every parameter's rate, rewritten only when a group's rate changed; in place where the number of
+        parameters is the same, so that :meth:`step_arguments` kept by a caller see the new rates."""
         rates = [g["lr"] for g in self.param_groups]
         if rates != getattr(self, "_rates_key", None):
-            self._rates = np.array([g["lr"] for g in self.param_groups for _ in g["params"]], dtype=np.float64)
+            per_param = [g["lr"] for g in self.param_groups for _ in g["params"]]
+            kept = getattr(self, "_rates", None)
+            if kept is not None and kept.shape[0] == len(per_param):
+                kept[:] = per_param
+            else:
+                self._rates = np.array(per_param, dtype=np.float64)
             self._rates_key = rates
         return self._rates
+
+    def refresh_rates(self) -> None:
+        """Bring the rates in the arguments :meth:`step_arguments` returned up to the groups' current ``lr``."""
+        self._learning_rates()
 
     def has_step_hooks(self) -> bool:
         """Whether any optimizer step hook (this optimizer's or torch's global ones) is registered."""

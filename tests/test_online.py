@@ -2,10 +2,13 @@
 
 from pathlib import Path
 
+import copy
+
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import Logger
 
@@ -249,3 +252,51 @@ def test_the_per_rollout_stepper_learns_and_logs_as_the_general_update(monkeypat
     assert set(logs[0]) == set(logs[1]) and len(logs[0]) >= 6
     for key, value in logs[0].items():
         assert value == pytest.approx(logs[1][key], rel=1e-5), key
+
+
+class _ReloadOptimizer(BaseCallback):
+    """Replaces the optimizer's state by a copy of itself (``load_state_dict``) at one step of a rollout."""
+
+    def __init__(self, at: int) -> None:
+        super().__init__()
+        self.at = at
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps == self.at:
+            optimizer = self.model.policy.optimizer
+            optimizer.load_state_dict(copy.deepcopy(optimizer.state_dict()))
+        return True
+
+
+def test_fixed_rates_gather_the_optimizer_step_once_per_rollout_and_again_after_a_reload(monkeypatch):
+    """With a constant rate the stepper takes the optimizer step's arguments once per rollout; a callback
+    replacing the optimizer's state mid-rollout makes it gather them again: the weights and Adam moments
+    end as on the general update path (which reads the optimizer every step)."""
+    models = []
+    for stepper in (True, False):
+        if not stepper:
+            monkeypatch.setattr(MAPProp, "_online_stepper", lambda self, tools: None)
+        model = MAPProp("MlpPolicy", make_vec_env("CartPole-v1", n_envs=1, seed=0), seed=0, n_steps=32)
+        assert model._rates_fixed()
+        model.learn(96, callback=_ReloadOptimizer(at=40))
+        models.append(model)
+    fast, general = models
+    for a, b in zip(fast.policy.parameters(), general.policy.parameters(), strict=True):
+        assert torch.equal(a, b)
+        assert torch.equal(fast.policy.optimizer.state[a]["exp_avg"], general.policy.optimizer.state[b]["exp_avg"])
+
+
+def test_a_rate_schedule_still_sets_the_rates_every_step():
+    """A schedule that moves with progress is not fixed: the rates follow it step by step, as before."""
+
+    class Rates(BaseCallback):
+        def _on_step(self) -> bool:
+            seen.append(self.model.policy.optimizer.param_groups[0]["lr"])
+            return True
+
+    seen: list[float] = []
+    model = MAPProp("MlpPolicy", "CartPole-v1", seed=0, n_steps=50, learning_rate=lambda progress: 1e-3 * progress)
+    assert not model._rates_fixed()
+    model.learn(100, callback=Rates())
+    # each step's update set the rate of its progress: a new rate at every step after the first update
+    assert len(seen) == 100 and all(later < earlier for earlier, later in zip(seen[1:], seen[2:], strict=False))
