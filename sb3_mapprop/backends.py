@@ -328,6 +328,7 @@ class KernelBackend(Backend):
         self._grads = [p.grad.numpy() for p in self.params]  # type: ignore[union-attr]
         self._flat_grads = tuple(g.reshape(-1) for g in self._grads)
         self._offsets = {"actor": 0, "critic": 2 * policy.actor.n_layers}
+        self._stepper: OnlineStepper | None = None  # the last online_stepper, kept across rollouts
         # per network, its layers' weight and bias gradients (optimizer order: W^1, b^1, W^2, ...)
         self._layer_grads = {
             name: (
@@ -578,8 +579,17 @@ class KernelBackend(Backend):
     def online_stepper(
         self, n_steps: int, step_sizes: dict[str, list[float]], critic_rule: str, traces: EligibilityTraces
     ) -> OnlineStepper:
-        """An :class:`OnlineStepper` over the current parameters, traces and gradients (for one rollout)."""
-        return OnlineStepper(self, n_steps, step_sizes, critic_rule, traces)
+        """An :class:`OnlineStepper` over the current parameters, traces and gradients (for one rollout): the
+        last one while it was gathered from the same objects (at n_steps 1, building it every rollout cost
+        as much as the VecEnv's step), its statistics at zero and its optimizer arguments to be gathered."""
+        kept = self._stepper
+        if kept is not None and kept.gathered_from(n_steps, step_sizes, critic_rule, traces):
+            kept.adam_args = None
+            kept.fixed_rates = False
+            kept.stats.fill(0.0)
+            return kept
+        self._stepper = OnlineStepper(self, n_steps, step_sizes, critic_rule, traces)
+        return self._stepper
 
     def _online_args(
         self,
@@ -644,6 +654,9 @@ class OnlineStepper:
         c_gw, c_gb = backend._layer_grads["critic"]
         self._head = (n_steps, critic_rule == "reference", np.float32(1e-6), a._no_noise, backend._flat_grads)
         a_steps, c_steps = a.step_array(step_sizes["actor"]), c.step_array(step_sizes["critic"])
+        # what it was gathered from, held (so the ids stay theirs) for gathered_from
+        self._sources = (traces.numpy_views("actor"), traces.numpy_views("critic"), a_steps, c_steps)
+        self._key = (n_steps, critic_rule, *(id(source) for source in self._sources))
         self._actor_static = (a.Ws, a.bs)
         self._actor_layout = (a.offs, a.uoffs, a.variances, a_steps, a.act, a.head)
         self._actor_tail = (a.temperature, a.out_var, a_zw, a_zb, a_gw, a_gb)
@@ -660,6 +673,18 @@ class OnlineStepper:
         self.fixed_rates = False
         self.adam_args: tuple | None = None
         self.adam_state: Any = None  # the optimizer's state dict they were gathered from
+
+    def gathered_from(
+        self, n_steps: int, step_sizes: dict[str, list[float]], critic_rule: str, traces: EligibilityTraces
+    ) -> bool:
+        """Whether these settings and the objects they give are the ones this stepper was gathered from
+        (the settle step sizes' arrays are new when their values changed)."""
+        a, c = self._actor, self._critic
+        key = (
+            n_steps, critic_rule, id(traces.numpy_views("actor")), id(traces.numpy_views("critic")),
+            id(a.step_array(step_sizes["actor"])), id(c.step_array(step_sizes["critic"])),
+        )  # fmt: skip
+        return key == self._key
 
     def _arguments(self, x: np.ndarray, sample: PolicySample, delta: np.ndarray, decay: np.ndarray) -> tuple:
         """:func:`sb3_mapprop.kernel.online_update`'s arguments (the hidden samples copied: settled in place)."""

@@ -3,6 +3,7 @@
 from pathlib import Path
 
 import copy
+import itertools
 
 import gymnasium as gym
 import numpy as np
@@ -299,4 +300,18 @@ def test_a_rate_schedule_still_sets_the_rates_every_step():
     assert not model._rates_fixed()
     model.learn(100, callback=Rates())
     # each step's update set the rate of its progress: a new rate at every step after the first update
-    assert len(seen) == 100 and all(later < earlier for earlier, later in zip(seen[1:], seen[2:], strict=False))
+    assert len(seen) == 100 and all(later < earlier for earlier, later in itertools.pairwise(seen[1:]))
+
+
+def test_the_stepper_is_kept_across_rollouts_until_what_it_gathered_changes():
+    """One stepper serves every rollout (its statistics back at zero each time) until the settle step sizes
+    change."""
+    model = MAPProp("MlpPolicy", "CartPole-v1", seed=0, n_steps=4)
+    model.learn(8)
+    first = model._online_stepper(model._update_tools())
+    assert first is not None
+    first.stats[:] = 1.0
+    assert model._online_stepper(model._update_tools()) is first
+    assert not first.stats.any()
+    model._settle_sizes["actor"] = [2 * s for s in model._settle_sizes["actor"]]
+    assert model._online_stepper(model._update_tools()) is not first
