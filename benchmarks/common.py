@@ -86,6 +86,15 @@ def paper_metric(runs: list[list[float]]) -> tuple[float, float]:
     return float(per_run.mean()), float(per_run.std(ddof=0))
 
 
+def host() -> str:
+    """The CPU numba compiles the kernels for (with AVX-512 or not): float32 sums vectorise to its width,
+    so runs of the same seed follow the same trajectory only on the same kind of CPU."""
+    import llvmlite.binding as llvm
+
+    avx512 = bool(llvm.get_host_cpu_features().get("avx512f", False))
+    return f"{llvm.get_host_cpu_name()}{' avx512' if avx512 else ''}"
+
+
 def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
     """Write a result file so that a crash never leaves half of one behind."""
     path.parent.mkdir(parents=True, exist_ok=True)

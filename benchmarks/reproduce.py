@@ -21,7 +21,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from benchmarks.common import EpisodeBudget, paper_metric, write_json_atomic
+from benchmarks.common import EpisodeBudget, host, paper_metric, write_json_atomic
 
 ROOT = Path(__file__).resolve().parent.parent
 EPISODES = {"CartPole-v1": 1000, "Acrobot-v1": 500, "LunarLander-v3": 2500, "MountainCarContinuous-v0": 500}
@@ -225,7 +225,7 @@ def run_one(task: str, algo: str, seed: int, results: str, episodes: int | None 
             path,
             dict(task=task, algo=algo, seed=seed, budget=budget.n_episodes, returns=budget.returns, lengths=budget.lengths,
                  steps=int(steps if steps is not None else sum(budget.lengths)), wall_s=time.time() - start,
-                 complete=len(budget.returns) >= budget.n_episodes, resumed_at=resumed_at),
+                 complete=len(budget.returns) >= budget.n_episodes, resumed_at=resumed_at, host=host()),
         )  # fmt: skip
 
     def checkpoint(budget: EpisodeBudget) -> None:

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
-from benchmarks.common import write_json_atomic
+from benchmarks.common import host, write_json_atomic
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results" / "time_to_solve"
@@ -167,7 +167,7 @@ def main() -> None:
                 path = args.results / f"{task}_{algo}_seed{seed}.json"
                 if path.exists():
                     continue
-                result = run_one(task, algo, seed)
+                result = {**run_one(task, algo, seed), "host": host()}
                 write_json_atomic(path, result)
                 print(json.dumps(result), flush=True)
     report(args.results)
