@@ -584,9 +584,7 @@ class KernelBackend(Backend):
         as much as the VecEnv's step), its statistics at zero and its optimizer arguments to be gathered."""
         kept = self._stepper
         if kept is not None and kept.gathered_from(n_steps, step_sizes, critic_rule, traces):
-            kept.adam_args = None
-            kept.fixed_rates = False
-            kept.stats.fill(0.0)
+            kept.restart()
             return kept
         self._stepper = OnlineStepper(self, n_steps, step_sizes, critic_rule, traces)
         return self._stepper
@@ -648,15 +646,13 @@ class OnlineStepper:
         a, c = backend.kernels["actor"], backend.kernels["critic"]
         assert c.head == kernel.HEAD_GAUSSIAN, "the critic's head is a Gaussian value"
         self._actor, self._critic = a, c
-        a_zw, a_zb = traces.numpy_views("actor")
-        c_zw, c_zb = traces.numpy_views("critic")
+        # what it was gathered from, held (so the ids stay theirs) for gathered_from
+        self._sources = self._sources_of(step_sizes, traces)
+        self._key = (n_steps, critic_rule, *map(id, self._sources))
+        (a_zw, a_zb), (c_zw, c_zb), a_steps, c_steps = self._sources
         a_gw, a_gb = backend._layer_grads["actor"]
         c_gw, c_gb = backend._layer_grads["critic"]
         self._head = (n_steps, critic_rule == "reference", np.float32(1e-6), a._no_noise, backend._flat_grads)
-        a_steps, c_steps = a.step_array(step_sizes["actor"]), c.step_array(step_sizes["critic"])
-        # what it was gathered from, held (so the ids stay theirs) for gathered_from
-        self._sources = (traces.numpy_views("actor"), traces.numpy_views("critic"), a_steps, c_steps)
-        self._key = (n_steps, critic_rule, *(id(source) for source in self._sources))
         self._actor_static = (a.Ws, a.bs)
         self._actor_layout = (a.offs, a.uoffs, a.variances, a_steps, a.act, a.head)
         self._actor_tail = (a.temperature, a.out_var, a_zw, a_zb, a_gw, a_gb)
@@ -674,17 +670,26 @@ class OnlineStepper:
         self.adam_args: tuple | None = None
         self.adam_state: Any = None  # the optimizer's state dict they were gathered from
 
+    def restart(self) -> None:
+        """Ready for another rollout: statistics at zero, the optimizer's arguments and rates to be read again."""
+        self.stats.fill(0.0)
+        self.fixed_rates = False
+        self.adam_args = self.adam_state = None
+
+    def _sources_of(self, step_sizes: dict[str, list[float]], traces: EligibilityTraces) -> tuple:
+        """The objects a stepper gathers from: the traces' views and the settle step sizes' arrays (new
+        arrays when their values changed)."""
+        a, c = self._actor, self._critic
+        return (
+            traces.numpy_views("actor"), traces.numpy_views("critic"),
+            a.step_array(step_sizes["actor"]), c.step_array(step_sizes["critic"]),
+        )  # fmt: skip
+
     def gathered_from(
         self, n_steps: int, step_sizes: dict[str, list[float]], critic_rule: str, traces: EligibilityTraces
     ) -> bool:
-        """Whether these settings and the objects they give are the ones this stepper was gathered from
-        (the settle step sizes' arrays are new when their values changed)."""
-        a, c = self._actor, self._critic
-        key = (
-            n_steps, critic_rule, id(traces.numpy_views("actor")), id(traces.numpy_views("critic")),
-            id(a.step_array(step_sizes["actor"])), id(c.step_array(step_sizes["critic"])),
-        )  # fmt: skip
-        return key == self._key
+        """Whether these settings and the objects they give are the ones this stepper was gathered from."""
+        return (n_steps, critic_rule, *map(id, self._sources_of(step_sizes, traces))) == self._key
 
     def _arguments(self, x: np.ndarray, sample: PolicySample, delta: np.ndarray, decay: np.ndarray) -> tuple:
         """:func:`sb3_mapprop.kernel.online_update`'s arguments (the hidden samples copied: settled in place)."""
