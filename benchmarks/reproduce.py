@@ -48,6 +48,9 @@ ALGOS = {
     ),
     # the YAML's settings with Adam's steps accumulated in float64 master weights (the reference runs in float64)
     "mapprop_f64": ("mapprop", {"policy_kwargs": "dict(optimizer_kwargs=dict(eps=1e-9, master_weights=True))"}),
+    # LunarLander-v3: a longer horizon than the reference's gamma 0.98 (the zoo's A2C / PPO use 0.99 / 0.999), against
+    # the runs that hover until the time limit
+    "mapprop_gamma99": ("mapprop", {"gamma": 0.99}),
     # asynchronous MAP propagation (Algorithm 3) with hyperparams/mapprop_async.yml (the paper's Table 4)
     "mapprop_async": ("mapprop_async", {}),
     # the same with the random schedule (each hidden layer updates at a tick with probability 0.5)

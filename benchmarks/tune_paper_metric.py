@@ -13,6 +13,8 @@ in an sqlite file: run the command again, or in a second process, and it goes on
     python -m benchmarks.tune_paper_metric --task Acrobot-v1 --report
     python -m benchmarks.tune_paper_metric --task MountainCarContinuous-v0 --rescale-obs --output-variance \\
         --study-name mapprop-mc-rescale --seeds 100 101 102 --enqueue-yaml
+    python -m benchmarks.tune_paper_metric --task Acrobot-v1 --around-yaml --study-name mapprop-Acrobot-v1-local \\
+        --seeds 100 101 102 103 --enqueue-yaml
 """
 
 from __future__ import annotations
@@ -70,9 +72,63 @@ def trial_overrides(
     return params
 
 
-def objective(task: str, seeds: list[int], episodes: int | None = None, **sampling: Any):
+# the YAML's values scaled in local studies (``--around-yaml``): factor ranges, log-uniform
+LOCAL_FACTORS = {
+    "actor_lr_x": (0.25, 4.0),
+    "critic_lr_x": (0.25, 8.0),
+    "actor_var_x": (0.25, 4.0),
+    "critic_var_x": (0.25, 4.0),
+    "temperature_x": (0.5, 2.0),
+    "anneal_x": (0.25, 4.0),
+}
+LOCAL_CHOICES = {"gamma": [0.98, 0.99, 0.995], "gae_lambda": [0.9, 0.95, 0.97, 0.99]}
+
+
+def _local_factors(hp: dict) -> list[str]:
+    """The factors that apply to a YAML entry (no temperature for a Gaussian head, no horizon without annealing)."""
+    absent = {"temperature_x": "temperature" not in hp, "anneal_x": "lr_anneal_steps" not in hp}
+    return [name for name in LOCAL_FACTORS if not absent.get(name, False)]
+
+
+def _scaled(values: list[float], factor: float) -> list[float]:
+    return [float(v) * factor for v in values]
+
+
+def local_overrides(trial: optuna.Trial, task: str) -> dict:
+    """The YAML's entry for ``task`` with each group of settings scaled by a sampled factor (rates of each
+    net, variances of each net, temperature, annealing horizon) and gamma / lambda from a few values around
+    it: a search near settings known to work, where the global sampler's space is mostly settings that fail.
+    Every factor 1 (and the YAML's gamma and lambda) is the YAML itself."""
+    import yaml
+
+    hp = yaml.safe_load((ROOT / "hyperparams" / "mapprop.yml").read_text())[task]
+    x = {name: trial.suggest_float(name, *LOCAL_FACTORS[name], log=True) for name in _local_factors(hp)}
+    out: dict[str, Any] = {name: trial.suggest_categorical(name, choices) for name, choices in LOCAL_CHOICES.items()}
+    # learning_rate multiplies both nets' scales: the critic's scales carry its factor over the actor's
+    out["learning_rate"] = float(hp["learning_rate"]) * x["actor_lr_x"]
+    for key in ("critic_lr_scales", "critic_lr_scales_end"):
+        if key in hp:
+            out[key] = _scaled(hp[key], x["critic_lr_x"] / x["actor_lr_x"])
+    out["actor_variances"] = _scaled(hp["actor_variances"], x["actor_var_x"])
+    out["critic_variances"] = _scaled(hp["critic_variances"], x["critic_var_x"])
+    if "temperature_x" in x:
+        out["temperature"] = float(hp["temperature"]) * x["temperature_x"]
+    if "anneal_x" in x:
+        out["lr_anneal_steps"] = round(hp["lr_anneal_steps"] * x["anneal_x"])
+    return out
+
+
+def local_yaml_trial(task: str) -> dict:
+    """The YAML's own settings in :func:`local_overrides`' parameters (every factor 1)."""
+    import yaml
+
+    hp = yaml.safe_load((ROOT / "hyperparams" / "mapprop.yml").read_text())[task]
+    return dict.fromkeys(_local_factors(hp), 1.0) | {"gamma": hp["gamma"], "gae_lambda": hp["gae_lambda"]}
+
+
+def objective(task: str, seeds: list[int], episodes: int | None = None, around_yaml: bool = False, **sampling: Any):
     def run(trial: optuna.Trial) -> float:
-        overrides = trial_overrides(trial, **sampling)
+        overrides = local_overrides(trial, task) if around_yaml else trial_overrides(trial, **sampling)
         name = f"tune_trial{trial.number}"
         reproduce.ALGOS[name] = ("mapprop", overrides)
         metrics = []
@@ -151,17 +207,21 @@ def main() -> None:
     parser.add_argument("--normalize", action="store_true", help="every trial with observation normalisation")
     parser.add_argument("--output-variance", action="store_true", help="also sample the actor's output variance")
     parser.add_argument("--rescale-obs", action="store_true", help="every trial with observations rescaled to [-1, 1]")
+    parser.add_argument("--around-yaml", action="store_true", help="scale the YAML's settings (local_overrides)")
     args = parser.parse_args()
+    if args.around_yaml and (args.normalize or args.output_variance or args.rescale_obs):
+        parser.error("--around-yaml scales the YAML's own settings: no --normalize, --output-variance or --rescale-obs")
     study = study_for(args.task, args.results, args.study_name)
     if args.enqueue_yaml:
-        study.enqueue_trial(yaml_trial(args.task, args.output_variance), skip_if_exists=True)
+        first = local_yaml_trial(args.task) if args.around_yaml else yaml_trial(args.task, args.output_variance)
+        study.enqueue_trial(first, skip_if_exists=True)
     if not args.report:
         sampling = {
             "normalize": args.normalize,
             "output_variance": args.output_variance,
             "rescale_task": args.task if args.rescale_obs else None,
         }
-        study.optimize(objective(args.task, args.seeds, args.episodes, **sampling), n_trials=args.trials)
+        study.optimize(objective(args.task, args.seeds, args.episodes, args.around_yaml, **sampling), n_trials=args.trials)
     report(study, args.top)
 
 

@@ -145,3 +145,25 @@ def test_single_step_table2_settings_run_and_record_the_settle_residual():
     out = single_step.run_regression("map_eq16", 0, 160, 5, "table2")
     assert out["batch"] == 16 and len(out["curve"]) == 2 and len(out["settle_residual"]) == 2
     assert all(len(r) == 3 for r in out["settle_residual"])
+
+
+def test_local_tuning_is_the_yaml_at_factor_one_and_scales_each_group():
+    import yaml
+    from optuna.trial import FixedTrial
+
+    from benchmarks import tune_paper_metric as tpm
+
+    hp = yaml.safe_load((tpm.ROOT / "hyperparams" / "mapprop.yml").read_text())["Acrobot-v1"]
+    at_one = tpm.local_overrides(FixedTrial(tpm.local_yaml_trial("Acrobot-v1")), "Acrobot-v1")
+    for key, value in at_one.items():
+        assert value == pytest.approx(hp[key]), key
+    values = tpm.local_yaml_trial("Acrobot-v1") | {"critic_lr_x": 4.0, "actor_var_x": 0.5}
+    scaled = tpm.local_overrides(FixedTrial(values), "Acrobot-v1")
+    # the critic's effective rates (learning_rate x scale) 4x, the actor's unchanged
+    critic_rate = scaled["learning_rate"] * np.array(scaled["critic_lr_scales"])
+    assert critic_rate == pytest.approx(4 * hp["learning_rate"] * np.array(hp["critic_lr_scales"]))
+    assert scaled["learning_rate"] == pytest.approx(hp["learning_rate"])
+    assert scaled["actor_variances"] == pytest.approx([v / 2 for v in hp["actor_variances"]])
+    assert scaled["critic_variances"] == pytest.approx(hp["critic_variances"])
+    # LunarLander's rates are constant: no annealing horizon to scale
+    assert "anneal_x" not in tpm.local_yaml_trial("LunarLander-v3")
