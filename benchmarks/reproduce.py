@@ -51,6 +51,9 @@ ALGOS = {
     # LunarLander-v3: a longer horizon than the reference's gamma 0.98 (the zoo's A2C / PPO use 0.99 / 0.999), against
     # the runs that hover until the time limit
     "mapprop_gamma99": ("mapprop", {"gamma": 0.99}),
+    # the same with the softmax temperature 4 instead of 8: the output layer barely learns (rate 4e-8), so at T 8 the
+    # policy stays too random to come to rest on the pad (runs that hover until the time limit)
+    "mapprop_gamma99_t4": ("mapprop", {"gamma": 0.99, "temperature": 4.0}),
     # CartPole-v1: the best trial (11) of the local study around the YAML (tune_paper_metric --around-yaml, 300
     # episodes on seeds 100-103), values rounded to 3 digits
     "mapprop_local_cartpole_t11": (

@@ -183,7 +183,8 @@ def study_for(task: str, results: Path = RESULTS, name: str | None = None) -> op
 
 
 def report(study: optuna.Study, top: int) -> None:
-    done = sorted((t for t in study.trials if t.value is not None), key=lambda t: -t.value)
+    # complete trials only: a pruned one keeps the metric of the seeds it ran (fewer, and lower)
+    done = sorted((t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE), key=lambda t: -(t.value or 0.0))
     states = [t.state.name for t in study.trials]
     print(f"{len(states)} trials: {states.count('COMPLETE')} complete, {states.count('PRUNED')} pruned")
     print("| trial | metric (mean over seeds) | per seed | overrides |")

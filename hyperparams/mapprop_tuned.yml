@@ -31,3 +31,27 @@ MountainCarContinuous-v0:
     - gymnasium.wrappers.RescaleObservation:
         min_obs: -1.0
         max_obs: 1.0
+
+CartPole-v1:
+  # Tuned: the best trial of a local study around hyperparams/mapprop.yml's entry (benchmarks/tune_paper_metric.py
+  # --around-yaml: 300 episodes on seeds 100-103, 13 trials), values rounded to 3 digits: actor rates 1.77x,
+  # critic rates 1.38x, critic variances 3.8x, actor variances 1.12x, temperature 1.19x, annealing over 32,500
+  # steps instead of 50,000, lambda 0.97 instead of 0.95. One env (the paper's; hyperparams/mapprop.yml runs 4,
+  # faster in seconds but lower on the per-episode metric).
+  n_timesteps: !!float 5e5
+  policy: 'MlpPolicy'
+  n_envs: 1
+  n_steps: 64
+  gamma: 0.98
+  gae_lambda: 0.97
+  n_settle_steps: 20
+  critic_rule: reference
+  temperature: 2.38
+  actor_variances: [0.0335, 0.112, 0.112]
+  critic_variances: [0.114, 0.382, 0.382]
+  learning_rate: !!float 1.77e-2
+  actor_lr_scales: [1.0, 1.0e-3, 1.0e-4]
+  actor_lr_scales_end: [0.1, 1.0e-4, 1.0e-6]
+  critic_lr_scales: [1.57, 1.57e-3, 1.57e-4]
+  critic_lr_scales_end: [0.157, 1.57e-4, 1.57e-5]
+  lr_anneal_steps: 32500

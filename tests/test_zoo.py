@@ -195,6 +195,31 @@ def test_the_tuned_settings_train_through_the_zoo(tmp_path):
     assert model.num_timesteps == 256 and model.critic_rule == "reference"
 
 
+# the zoo's own keys in a hyperparameter file entry (the rest are MAPProp's keyword arguments)
+ZOO_KEYS = {"n_timesteps", "policy", "n_envs", "env_wrapper", "normalize"}
+
+
+@pytest.mark.parametrize("name", ["mapprop.yml", "mapprop_tuned.yml"])
+def test_every_yaml_entry_builds_the_model_it_says(name):
+    """Each entry's settings are MAPProp's own keywords and reach the model (a typo'd key would fail here,
+    not after a long run)."""
+    import importlib.util
+
+    import yaml
+
+    for env_id, hp in yaml.safe_load((ROOT / "hyperparams" / name).read_text()).items():
+        if env_id.startswith("LunarLander") and importlib.util.find_spec("Box2D") is None:
+            continue
+        model = MAPProp(hp["policy"], env_id, **{k: v for k, v in hp.items() if k not in ZOO_KEYS})
+        for key in ("gamma", "gae_lambda", "n_steps", "n_settle_steps"):
+            assert key not in hp or getattr(model, key) == hp[key], (env_id, key)
+        if "actor_variances" in hp:
+            assert model.policy.actor.hidden_variances == pytest.approx(hp["actor_variances"][:-1]), env_id
+        if "critic_lr_scales" in hp and isinstance(hp.get("learning_rate"), float):
+            expected = [hp["learning_rate"] * s for s in hp["critic_lr_scales"]]
+            assert model.layer_learning_rates("critic") == pytest.approx(expected), env_id
+
+
 def test_zoo_baseline_from_the_same_script(tmp_path):
     run(["--algo", "a2c", "--env", "CartPole-v1", "-n", "400", "-f", "logs", "--eval-freq", "-1"], tmp_path)
     assert (tmp_path / "logs" / "a2c" / "CartPole-v1_1" / "CartPole-v1.zip").exists()
