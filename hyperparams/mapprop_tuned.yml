@@ -1,7 +1,7 @@
 # MAPProp with settings found here to do better than the paper's (hyperparams/mapprop.yml keeps those),
-# RL-Zoo format: `python train.py --algo mapprop_tuned --env MountainCarContinuous-v0`. Each entry says what
-# it changes against hyperparams/mapprop.yml and what that measured (docs/results.md, "Beyond the paper's
-# settings"; `python -m benchmarks.reproduce --algos mapprop_tuned`).
+# RL-Zoo format: `python train.py --algo mapprop_tuned --env MountainCarContinuous-v0` (or CartPole-v1,
+# LunarLander-v3). Each entry says what it changes against hyperparams/mapprop.yml and what that measured
+# (docs/results.md, "Beyond the paper's settings" and "Tuning with MAPProp's own sampler").
 
 MountainCarContinuous-v0:
   # Tuned: hyperparams/mapprop.yml's entry with the observations rescaled to [-1, 1] from the space's bounds
@@ -55,3 +55,22 @@ CartPole-v1:
   critic_lr_scales: [1.57, 1.57e-3, 1.57e-4]
   critic_lr_scales_end: [0.157, 1.57e-4, 1.57e-5]
   lr_anneal_steps: 32500
+
+LunarLander-v3:
+  # Tuned: hyperparams/mapprop.yml's entry with gamma 0.99 instead of 0.98 (the landing bonus weighs more from
+  # where a hovering lander is). Seeds 0-4, 2500 episodes: 120.66 (32.88) against the YAML's 93.75 (30.88, 7
+  # seeds); two runs of five still hover until the time limit in half their last 1000 episodes.
+  n_timesteps: !!float 2.5e6
+  policy: 'MlpPolicy'
+  n_envs: 1
+  n_steps: 64
+  gamma: 0.99
+  gae_lambda: 0.97
+  n_settle_steps: 20
+  critic_rule: reference
+  temperature: 8.0
+  actor_variances: [0.06, 0.2, 0.2]
+  critic_variances: [0.003, 0.01, 0.01]
+  learning_rate: !!float 1e-2
+  actor_lr_scales: [0.4, 4.0e-4, 4.0e-6]
+  critic_lr_scales: [1.0, 1.0e-3, 1.0e-5]
