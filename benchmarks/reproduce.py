@@ -54,6 +54,11 @@ ALGOS = {
     # the same with the softmax temperature 4 instead of 8: the output layer barely learns (rate 4e-8), so at T 8 the
     # policy stays too random to come to rest on the pad (runs that hover until the time limit)
     "mapprop_gamma99_t4": ("mapprop", {"gamma": 0.99, "temperature": 4.0}),
+    # Acrobot-v1: the critic's rates 4x (the best cell of the sensitivity sweep, 3 seeds)
+    "mapprop_critic_x4": (
+        "mapprop",
+        {"critic_lr_scales": [8.0, 8.0e-3, 8.0e-4], "critic_lr_scales_end": [0.8, 8.0e-4, 8.0e-5]},
+    ),
     # CartPole-v1: the best trial (11) of the local study around the YAML (tune_paper_metric --around-yaml, 300
     # episodes on seeds 100-103), values rounded to 3 digits
     "mapprop_local_cartpole_t11": (
