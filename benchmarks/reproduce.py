@@ -60,21 +60,9 @@ ALGOS = {
         {"critic_lr_scales": [8.0, 8.0e-3, 8.0e-4], "critic_lr_scales_end": [0.8, 8.0e-4, 8.0e-5]},
     ),
     # CartPole-v1: the best trial (11) of the local study around the YAML (tune_paper_metric --around-yaml, 300
-    # episodes on seeds 100-103), values rounded to 3 digits
-    "mapprop_local_cartpole_t11": (
-        "mapprop",
-        {
-            "gamma": 0.98,
-            "gae_lambda": 0.97,
-            "learning_rate": 1.77e-2,
-            "temperature": 2.38,
-            "lr_anneal_steps": 32500,
-            "critic_lr_scales": [1.57, 1.57e-3, 1.57e-4],
-            "critic_lr_scales_end": [0.157, 1.57e-4, 1.57e-5],
-            "actor_variances": [0.0335, 0.112, 0.112],
-            "critic_variances": [0.114, 0.382, 0.382],
-        },
-    ),
+    # episodes on seeds 100-103), values rounded to 3 digits: the CartPole entry of hyperparams/mapprop_tuned.yml,
+    # run as the paper's runs are (one-step rollouts, the online mode's weights are those of any n_steps)
+    "mapprop_local_cartpole_t11": ("mapprop_tuned", {"n_envs": 1, "n_steps": 1}),
     # asynchronous MAP propagation (Algorithm 3) with hyperparams/mapprop_async.yml (the paper's Table 4)
     "mapprop_async": ("mapprop_async", {}),
     # the same with the random schedule (each hidden layer updates at a tick with probability 0.5)

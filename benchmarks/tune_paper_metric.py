@@ -37,15 +37,20 @@ RESULTS = ROOT / "benchmarks" / "results" / "tuning"
 NORMALIZE = "dict(norm_obs=True, norm_reward=False)"  # the zoo's VecNormalize of the observations only
 
 
+def yaml_entry(task: str) -> dict:
+    """``hyperparams/mapprop.yml``'s entry for ``task``."""
+    import yaml
+
+    return yaml.safe_load((ROOT / "hyperparams" / "mapprop.yml").read_text())[task]
+
+
 RESCALE_OBS = {"gymnasium.wrappers.RescaleObservation": {"min_obs": -1.0, "max_obs": 1.0}}
 
 
 def rescaled_wrappers(task: str) -> list:
     """The YAML's env wrappers for ``task`` followed by a rescaling of the observations to [-1, 1] from the
     observation space's bounds (a fixed map)."""
-    import yaml
-
-    hp = yaml.safe_load((ROOT / "hyperparams" / "mapprop.yml").read_text())[task]
+    hp = yaml_entry(task)
     return [*hp.get("env_wrapper", []), RESCALE_OBS]
 
 
@@ -99,9 +104,7 @@ def local_overrides(trial: optuna.Trial, task: str) -> dict:
     net, variances of each net, temperature, annealing horizon) and gamma / lambda from a few values around
     it: a search near settings known to work, where the global sampler's space is mostly settings that fail.
     Every factor 1 (and the YAML's gamma and lambda) is the YAML itself."""
-    import yaml
-
-    hp = yaml.safe_load((ROOT / "hyperparams" / "mapprop.yml").read_text())[task]
+    hp = yaml_entry(task)
     x = {name: trial.suggest_float(name, *LOCAL_FACTORS[name], log=True) for name in _local_factors(hp)}
     out: dict[str, Any] = {name: trial.suggest_categorical(name, choices) for name, choices in LOCAL_CHOICES.items()}
     # learning_rate multiplies both nets' scales: the critic's scales carry its factor over the actor's
@@ -120,9 +123,7 @@ def local_overrides(trial: optuna.Trial, task: str) -> dict:
 
 def local_yaml_trial(task: str) -> dict:
     """The YAML's own settings in :func:`local_overrides`' parameters (every factor 1)."""
-    import yaml
-
-    hp = yaml.safe_load((ROOT / "hyperparams" / "mapprop.yml").read_text())[task]
+    hp = yaml_entry(task)
     return dict.fromkeys(_local_factors(hp), 1.0) | {"gamma": hp["gamma"], "gae_lambda": hp["gae_lambda"]}
 
 
@@ -154,9 +155,7 @@ def objective(task: str, seeds: list[int], episodes: int | None = None, around_y
 def yaml_trial(task: str, output_variance: bool = False) -> dict:
     """``hyperparams/mapprop.yml``'s entry for ``task`` in the sampler's parameters (to enqueue as a trial:
     the study then scores the YAML on its own seeds)."""
-    import yaml
-
-    hp = yaml.safe_load((ROOT / "hyperparams" / "mapprop.yml").read_text())[task]
+    hp = yaml_entry(task)
     actor, critic = hp["actor_variances"], hp["critic_variances"]
     scales, critic_scales = hp["actor_lr_scales"], hp["critic_lr_scales"]
     return ({"var_out": actor[-1]} if output_variance else {}) | {
