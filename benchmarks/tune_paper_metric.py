@@ -37,11 +37,11 @@ RESULTS = ROOT / "benchmarks" / "results" / "tuning"
 NORMALIZE = "dict(norm_obs=True, norm_reward=False)"  # the zoo's VecNormalize of the observations only
 
 
-def yaml_entry(task: str) -> dict:
-    """``hyperparams/mapprop.yml``'s entry for ``task``."""
+def yaml_entry(task: str, base: str = "mapprop") -> dict:
+    """``hyperparams/BASE.yml``'s entry for ``task`` (``mapprop``: the paper's settings)."""
     import yaml
 
-    return yaml.safe_load((ROOT / "hyperparams" / "mapprop.yml").read_text())[task]
+    return yaml.safe_load((ROOT / "hyperparams" / f"{base}.yml").read_text())[task]
 
 
 RESCALE_OBS = {"gymnasium.wrappers.RescaleObservation": {"min_obs": -1.0, "max_obs": 1.0}}
@@ -99,12 +99,15 @@ def _scaled(values: list[float], factor: float) -> list[float]:
     return [float(v) * factor for v in values]
 
 
-def local_overrides(trial: optuna.Trial, task: str) -> dict:
+def local_overrides(trial: optuna.Trial, task: str, base: str = "mapprop") -> dict:
     """The YAML's entry for ``task`` with each group of settings scaled by a sampled factor (rates of each
     net, variances of each net, temperature, annealing horizon) and gamma / lambda from a few values around
     it: a search near settings known to work, where the global sampler's space is mostly settings that fail.
-    Every factor 1 (and the YAML's gamma and lambda) is the YAML itself."""
-    hp = yaml_entry(task)
+    Every factor 1 (and the YAML's gamma and lambda) is the YAML itself.
+
+    :param base: the hyperparameter file (``hyperparams/BASE.yml``) whose entry is scaled
+    """
+    hp = yaml_entry(task, base)
     x = {name: trial.suggest_float(name, *LOCAL_FACTORS[name], log=True) for name in _local_factors(hp)}
     out: dict[str, Any] = {name: trial.suggest_categorical(name, choices) for name, choices in LOCAL_CHOICES.items()}
     # learning_rate multiplies both nets' scales: the critic's scales carry its factor over the actor's
@@ -121,17 +124,22 @@ def local_overrides(trial: optuna.Trial, task: str) -> dict:
     return out
 
 
-def local_yaml_trial(task: str) -> dict:
+def local_yaml_trial(task: str, base: str = "mapprop") -> dict:
     """The YAML's own settings in :func:`local_overrides`' parameters (every factor 1)."""
-    hp = yaml_entry(task)
+    hp = yaml_entry(task, base)
     return dict.fromkeys(_local_factors(hp), 1.0) | {"gamma": hp["gamma"], "gae_lambda": hp["gae_lambda"]}
 
 
-def objective(task: str, seeds: list[int], episodes: int | None = None, around_yaml: bool = False, **sampling: Any):
+def objective(
+    task: str, seeds: list[int], episodes: int | None = None, around_yaml: bool = False, base: str = "mapprop", **sampling: Any
+):
+    """The study's objective; ``base`` is the hyperparameter file a local study (``around_yaml``) scales and
+    every trial overrides."""
+
     def run(trial: optuna.Trial) -> float:
-        overrides = local_overrides(trial, task) if around_yaml else trial_overrides(trial, **sampling)
+        overrides = local_overrides(trial, task, base) if around_yaml else trial_overrides(trial, **sampling)
         name = f"tune_trial{trial.number}"
-        reproduce.ALGOS[name] = ("mapprop", overrides)
+        reproduce.ALGOS[name] = (base, overrides)
         metrics = []
         with tempfile.TemporaryDirectory() as results:
             for step, seed in enumerate(seeds):
@@ -208,12 +216,20 @@ def main() -> None:
     parser.add_argument("--output-variance", action="store_true", help="also sample the actor's output variance")
     parser.add_argument("--rescale-obs", action="store_true", help="every trial with observations rescaled to [-1, 1]")
     parser.add_argument("--around-yaml", action="store_true", help="scale the YAML's settings (local_overrides)")
+    parser.add_argument(
+        "--yaml",
+        default="mapprop",
+        choices=["mapprop", "mapprop_tuned"],
+        help="the file --around-yaml scales (hyperparams/YAML.yml)",
+    )
     args = parser.parse_args()
+    if args.yaml != "mapprop" and not args.around_yaml:
+        parser.error("--yaml picks the entry a local study scales: use it with --around-yaml")
     if args.around_yaml and (args.normalize or args.output_variance or args.rescale_obs):
         parser.error("--around-yaml scales the YAML's own settings: no --normalize, --output-variance or --rescale-obs")
     study = study_for(args.task, args.results, args.study_name)
     if args.enqueue_yaml:
-        first = local_yaml_trial(args.task) if args.around_yaml else yaml_trial(args.task, args.output_variance)
+        first = local_yaml_trial(args.task, args.yaml) if args.around_yaml else yaml_trial(args.task, args.output_variance)
         study.enqueue_trial(first, skip_if_exists=True)
     if not args.report:
         sampling = {
@@ -221,7 +237,8 @@ def main() -> None:
             "output_variance": args.output_variance,
             "rescale_task": args.task if args.rescale_obs else None,
         }
-        study.optimize(objective(args.task, args.seeds, args.episodes, args.around_yaml, **sampling), n_trials=args.trials)
+        run = objective(args.task, args.seeds, args.episodes, args.around_yaml, args.yaml, **sampling)
+        study.optimize(run, n_trials=args.trials)
     report(study, args.top)
 
 

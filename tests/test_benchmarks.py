@@ -167,3 +167,19 @@ def test_local_tuning_is_the_yaml_at_factor_one_and_scales_each_group():
     assert scaled["critic_variances"] == pytest.approx(hp["critic_variances"])
     # LunarLander's rates are constant: no annealing horizon to scale
     assert "anneal_x" not in tpm.local_yaml_trial("LunarLander-v3")
+
+
+def test_local_tuning_around_the_tuned_file_scales_its_entry_and_keeps_its_wrappers():
+    import yaml
+    from optuna.trial import FixedTrial
+
+    from benchmarks import tune_paper_metric as tpm
+
+    task = "MountainCarContinuous-v0"
+    hp = yaml.safe_load((tpm.ROOT / "hyperparams" / "mapprop_tuned.yml").read_text())[task]
+    paper = tpm.yaml_entry(task)
+    assert hp["env_wrapper"] != paper["env_wrapper"]  # the tuned entry rescales the observations
+    values = tpm.local_yaml_trial(task, "mapprop_tuned") | {"actor_var_x": 2.0}
+    scaled = tpm.local_overrides(FixedTrial(values), task, "mapprop_tuned")
+    assert scaled["actor_variances"] == pytest.approx([2 * v for v in hp["actor_variances"]])
+    assert "env_wrapper" not in scaled  # the trial overrides the tuned entry, whose wrappers stay
