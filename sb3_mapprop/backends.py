@@ -35,7 +35,7 @@ from sb3_mapprop.coagent import (
     unit_momentum,
     weight_gradients,
 )
-from sb3_mapprop.optim import flat_zeros_like, online_td_step_logged, online_update_step, online_update_step_logged
+from sb3_mapprop.optim import flat_zeros_like, online_step_bundled, online_td_step_bundled, online_update_step
 from sb3_mapprop.traces import EligibilityTraces
 
 if TYPE_CHECKING:
@@ -246,6 +246,11 @@ class Backend(ABC):
     def sample(self, obs: VecEnvObs) -> PolicySample:
         """A forward sample of actor and critic (Algorithm 2, line 10) for observations as the VecEnv gives them."""
 
+    def sample_next(self, obs: VecEnvObs) -> PolicySample:
+        """:meth:`sample` for a rollout's next step: the same values, in arrays the backend may reuse two
+        calls later (the rollout stores a sample before it takes the one after next)."""
+        return self.sample(obs)
+
     @abstractmethod
     def settle(
         self,
@@ -343,6 +348,8 @@ class KernelBackend(Backend):
         self._empty3 = np.zeros((0, 0, 0), dtype=np.float32)
         self._empty_len = np.zeros((0, 0), dtype=np.int64)
         self._draw_buffers: dict[int, tuple[np.ndarray, ...]] = {}
+        self._sample_bundle: kernel.ArgBundle | None = None  # sample_pair_into's constant arguments
+        self._reused_outputs: dict[int, list[tuple[np.ndarray, ...]]] = {}  # sample_next's two sets per batch size
 
     @staticmethod
     def supports(policy: MAPPropPolicy) -> bool:
@@ -353,16 +360,43 @@ class KernelBackend(Backend):
 
     def sample(self, obs: VecEnvObs) -> PolicySample:
         x = self.features(obs)
+        return self._sample_into(x, self._sample_outputs(x.shape[0]))
+
+    def sample_next(self, obs: VecEnvObs) -> PolicySample:
+        """:meth:`sample` into one of two sets of arrays kept per batch size, taken in turn: returning new
+        arrays from the compiled call cost as much as computing the sample."""
+        x = self.features(obs)
+        pair = self._reused_outputs.get(x.shape[0])
+        if pair is None:
+            pair = self._reused_outputs[x.shape[0]] = [self._sample_outputs(x.shape[0]), self._sample_outputs(x.shape[0])]
+        outputs = pair[0]
+        pair.reverse()
+        return self._sample_into(x, outputs)
+
+    def _sample_outputs(self, n: int) -> tuple[np.ndarray, ...]:
+        """Arrays for :func:`sb3_mapprop.kernel.sample_pair_into`'s outputs at batch ``n``."""
         a, c = self.kernels["actor"], self.kernels["critic"]
-        a_normal, a_uniform, c_normal, c_uniform = self._sample_draws(x.shape[0])
-        a_h, _, a_idx, a_val, log_probs, c_h, values, critic_output = kernel.sample_pair(
-            x, a.Ws, a.bs, a.offs, a.uoffs, a.stds, a.act, a.head, a.temperature, a._out_std, a.out_var, a_normal,
-            a_uniform, c.Ws, c.bs, c.offs, c.uoffs, c.stds, c.act, c._out_std, c_normal, c_uniform,
+        n_out = int(a.uoffs[-1] - a.offs[-1])
+        return (
+            np.empty((n, int(a.offs[-1])), np.float32), np.empty(n, np.int64), np.empty((n, n_out), np.float32),
+            np.empty(n, np.float32), np.empty((n, int(c.offs[-1])), np.float32), np.empty(n, np.float32),
+            np.empty(n, np.float32),
         )  # fmt: skip
+
+    def _sample_into(self, x: np.ndarray, outputs: tuple[np.ndarray, ...]) -> PolicySample:
+        a = self.kernels["actor"]
+        if self._sample_bundle is None:
+            c = self.kernels["critic"]
+            self._sample_bundle = kernel.make_bundle((
+                a.Ws, a.bs, a.offs, a.uoffs, a.stds, a.act, a.head, a.temperature, a._out_std, a.out_var,
+                c.Ws, c.bs, c.offs, c.uoffs, c.stds, c.act, c._out_std,
+            ))  # fmt: skip
+        kernel.sample_pair_into(self._sample_bundle, x, *self._sample_draws(x.shape[0]), outputs)
+        a_h, a_idx, a_val, log_probs, c_h, values, critic_output = outputs
         if a.head == kernel.HEAD_CATEGORICAL:
             actions = a_idx
         else:
-            actions = a_val.reshape((-1, *self.policy.action_space.shape))  # type: ignore[misc]
+            actions = a_val.reshape((-1, *self.policy.action_space.shape))  # type: ignore[arg-type, misc]
         return PolicySample(actions, values, log_probs, a_h, c_h, critic_output, x)
 
     def _sample_draws(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -669,6 +703,8 @@ class OnlineStepper:
         self.fixed_rates = False
         self.adam_args: tuple | None = None
         self.adam_state: Any = None  # the optimizer's state dict they were gathered from
+        self._bundled: kernel.ArgBundle | None = None  # the constants and adam_args as one compiled-call argument
+        self._bundled_adam: tuple | None = None
 
     def restart(self) -> None:
         """Ready for another rollout: statistics at zero, the optimizer's arguments and rates to be read again."""
@@ -691,21 +727,34 @@ class OnlineStepper:
         """Whether these settings and the objects they give are the ones this stepper was gathered from."""
         return (n_steps, critic_rule, *map(id, self._sources_of(step_sizes, traces))) == self._key
 
-    def _arguments(self, x: np.ndarray, sample: PolicySample, delta: np.ndarray, decay: np.ndarray) -> tuple:
-        """:func:`sb3_mapprop.kernel.online_update`'s arguments (the hidden samples copied: settled in place)."""
-        n = x.shape[0]
+    def _bundle(self, adam_args: tuple) -> kernel.ArgBundle:
+        """The constant arguments with ``adam_args`` as one :class:`~sb3_mapprop.kernel.ArgBundle`, made again only
+        when ``adam_args`` holds other objects (they are gathered every rollout, mostly the same ones)."""
+        kept = self._bundled_adam
+        if (
+            self._bundled is None
+            or kept is None
+            or len(kept) != len(adam_args)
+            or any(a is not b for a, b in zip(kept, adam_args, strict=True))
+        ):
+            self._bundled = kernel.make_bundle((
+                self._head, self._actor_static, self._actor_layout, self._actor_tail, self._critic_static,
+                self._critic_layout, self._critic_tail, adam_args, self.n_actor,
+            ))  # fmt: skip
+            self._bundled_adam = adam_args
+        return self._bundled
+
+    def _step_values(self, sample: PolicySample) -> tuple[np.ndarray, ...]:
+        """The update's per-step arguments from ``sample``: the hidden samples copied (settled in place), the
+        clamped action (indices for a softmax head, values otherwise), the critic's output and value."""
+        n = sample.actor_hidden.shape[0]
         if self._categorical:
             a_idx, a_val = sample.actions.reshape(n), self._actor._dummy_val
         else:
             if self._dummy_idx.shape[0] != n:
                 self._dummy_idx = np.zeros(n, dtype=np.int64)
             a_idx, a_val = self._dummy_idx, np.asarray(sample.actions, dtype=np.float32).reshape(n, -1)
-        return (
-            x, delta, decay, *self._head,
-            *self._actor_static, sample.actor_hidden.copy(), *self._actor_layout, a_idx, a_val, *self._actor_tail,
-            *self._critic_static, sample.critic_hidden.copy(), *self._critic_layout, sample.critic_output, sample.values,
-            *self._critic_tail,
-        )  # fmt: skip
+        return sample.actor_hidden.copy(), a_idx, a_val, sample.critic_hidden.copy(), sample.critic_output, sample.values
 
     def step(
         self, x: np.ndarray, sample: PolicySample, delta: np.ndarray, decay: np.ndarray, adam_args: tuple
@@ -714,7 +763,10 @@ class OnlineStepper:
 
         :return: the gradients' squared norms and :meth:`KernelBackend.online_step`'s ``bad``
         """
-        squares, bad = online_update_step_logged(self._arguments(x, sample, delta, decay), adam_args, self.stats, self.n_actor)
+        a_h, a_idx, a_val, c_h, c_out, c_before = self._step_values(sample)
+        squares, bad = online_step_bundled(
+            self._bundle(adam_args), x, delta, decay, a_h, a_idx, a_val, c_h, c_out, c_before, self.stats
+        )
         return squares, int(bad)
 
     def step_stored(
@@ -727,10 +779,11 @@ class OnlineStepper:
         n = x.shape[0]
         if self._decay.shape[0] != n:
             self._decay = np.zeros(n, dtype=np.float32)
-        online_args = self._arguments(x, sample, buffer.advantages[t], self._decay)
-        squares, bad = online_td_step_logged(
-            online_args, adam_args, self.stats, self.n_actor, buffer.rewards, buffer.values, buffer.episode_starts, t,
-            next_values, next_dones, np.float32(gamma), np.float32(decay_rate),
+        a_h, a_idx, a_val, c_h, c_out, c_before = self._step_values(sample)
+        squares, bad = online_td_step_bundled(
+            self._bundle(adam_args), x, buffer.advantages[t], self._decay, a_h, a_idx, a_val, c_h, c_out, c_before,
+            self.stats, buffer.rewards, buffer.values, buffer.episode_starts, t, next_values, next_dones, np.float32(gamma),
+            np.float32(decay_rate),
         )  # fmt: skip
         return squares, int(bad)
 

@@ -17,7 +17,8 @@ from __future__ import annotations
 
 import numba
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.experimental import structref
 
 HEAD_CATEGORICAL = 0
 HEAD_GAUSSIAN = 1
@@ -57,6 +58,33 @@ def _kernel(fn=None, *, fastmath=_FM, inline="never"):
     if fn is None:
         return lambda f: _kernel(f, fastmath=fastmath, inline=inline)
     return _with_slp(njit(cache=True, fastmath=fastmath, error_model="numpy", inline=inline)(fn))
+
+
+@structref.register
+class ArgBundleType(types.StructRef):
+    """The numba type of an :class:`ArgBundle`: one per type of the tuple it holds."""
+
+    def preprocess_fields(self, fields):
+        return tuple((name, types.unliteral(typ)) for name, typ in fields)
+
+
+class ArgBundle(structref.StructRefProxy):
+    """
+    A compiled call's constant arguments (a nested tuple of arrays and scalars, ``items``), held as one object.
+
+    numba converts each array argument on every call (about 0.1 us each): the per-step update's ~100 arrays
+    cost about 10 us a call as arguments, one bundle of them about 1 us. The arrays are referenced, not
+    copied, so in-place changes (an optimizer step, a rate refreshed) are seen. Made by :func:`make_bundle`.
+    """
+
+
+structref.define_proxy(ArgBundle, ArgBundleType, ["items"])
+
+
+@njit(cache=True)
+def make_bundle(items):
+    """An :class:`ArgBundle` of ``items`` (compiled and cached per type, unlike the proxy's own constructor)."""
+    return ArgBundle(items)
 
 
 _F0 = np.float32(0.0)
@@ -1533,6 +1561,28 @@ def sample_pair(
         values[n] = c_pot[n, 0]
         critic_output[n] = c_val[n, 0]
     return a_h, a_pot, a_idx, a_val, log_probs, c_h, values, critic_output
+
+
+@njit(cache=True)
+def sample_pair_into(bundle, x, a_normal, a_uniform, c_normal, c_uniform, out):
+    """
+    :func:`sample_pair` with its constant arguments in one :class:`ArgBundle` (``sample_pair``'s in order,
+    without ``x`` and the draws), its results written into ``out``: ``(actor h, action indices, action values,
+    log-probabilities, critic h, values, critic output)`` (the actor's output potential is not kept).
+    """
+    a_Ws, a_bs, a_offs, a_uoffs, a_stds, a_act, a_head, a_temp, a_out_std, a_out_var = bundle.items[:10]
+    c_Ws, c_bs, c_offs, c_uoffs, c_stds, c_act, c_out_std = bundle.items[10:]
+    a_h, _, a_idx, a_val, log_probs, c_h, values, critic_output = sample_pair(
+        x, a_Ws, a_bs, a_offs, a_uoffs, a_stds, a_act, a_head, a_temp, a_out_std, a_out_var, a_normal, a_uniform,
+        c_Ws, c_bs, c_offs, c_uoffs, c_stds, c_act, c_out_std, c_normal, c_uniform,
+    )  # fmt: skip
+    out[0][:] = a_h
+    out[1][:] = a_idx
+    out[2][:] = a_val
+    out[3][:] = log_probs
+    out[4][:] = c_h
+    out[5][:] = values
+    out[6][:] = critic_output
 
 
 class KernelNetwork:

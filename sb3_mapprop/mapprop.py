@@ -638,7 +638,7 @@ class MAPProp(OnPolicyAlgorithm):
             )
             if tools is not None:
                 # the forward sample at S_{t+1}, drawn before the update with delta_t (and reused to act there)
-                next_sample = self.policy.sample(new_obs)
+                next_sample = self.policy.backend.sample_next(new_obs)
                 self._pending = (new_obs, next_sample)
                 self._online_update(rollout_buffer, obs, sample, next_sample.values, dones, tools, stepper)
             obs, episode_starts = new_obs, dones

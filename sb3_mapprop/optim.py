@@ -220,7 +220,7 @@ def online_update_step_logged(online_args, adam_args, stats, n_actor):
     return squares, bad
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def online_td_step_logged(
     online_args, adam_args, stats, n_actor, rewards, values, starts, t, next_values, next_dones, gamma, decay_rate
 ):
@@ -237,6 +237,41 @@ def online_td_step_logged(
     for e in range(decay.size):
         decay[e] = decay_rate * (np.float32(1.0) - starts[t, e])
     return online_update_step_logged(online_args, adam_args, stats, n_actor)
+
+
+@njit(cache=True, inline="always")
+def _bundled_online_args(bundle, x, delta, decay, a_h, a_idx, a_val, c_h, c_out, c_before):
+    """:func:`sb3_mapprop.kernel.online_update`'s arguments from a stepper's bundle (its constants, see
+    ``OnlineStepper``) and the step's own values; with the bundle's Adam arguments and ``n_actor``."""
+    head, a_static, a_layout, a_tail, c_static, c_layout, c_tail, adam_args, n_actor = bundle.items
+    online_args = (
+        x, delta, decay, *head, *a_static, a_h, *a_layout, a_idx, a_val, *a_tail,
+        *c_static, c_h, *c_layout, c_out, c_before, *c_tail,
+    )  # fmt: skip
+    return online_args, adam_args, n_actor
+
+
+@njit(cache=True)
+def online_step_bundled(bundle, x, delta, decay, a_h, a_idx, a_val, c_h, c_out, c_before, stats):
+    """:func:`online_update_step_logged` with the constant arguments in one :class:`~sb3_mapprop.kernel.ArgBundle`.
+
+    :return: ``(squared norms, bad)`` as :func:`online_update_step`'s
+    """
+    online_args, adam_args, n_actor = _bundled_online_args(bundle, x, delta, decay, a_h, a_idx, a_val, c_h, c_out, c_before)
+    return online_update_step_logged(online_args, adam_args, stats, n_actor)
+
+
+@njit(cache=True)
+def online_td_step_bundled(
+    bundle, x, delta, decay, a_h, a_idx, a_val, c_h, c_out, c_before, stats, rewards, values, starts, t, next_values,
+    next_dones, gamma, decay_rate,
+):  # fmt: skip
+    """:func:`online_td_step_logged` with the constant arguments in one :class:`~sb3_mapprop.kernel.ArgBundle`
+    (``delta`` is the buffer's ``advantages[t]``, written here)."""
+    online_args, adam_args, n_actor = _bundled_online_args(bundle, x, delta, decay, a_h, a_idx, a_val, c_h, c_out, c_before)
+    return online_td_step_logged(
+        online_args, adam_args, stats, n_actor, rewards, values, starts, t, next_values, next_dones, gamma, decay_rate
+    )
 
 
 @njit(cache=True)

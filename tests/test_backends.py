@@ -73,6 +73,28 @@ def test_same_samples_from_the_same_draws(head, batch):
 
 
 @pytest.mark.parametrize("head", sorted(ACTION_SPACES))
+def test_sample_next_is_sample_in_two_sets_of_arrays_taken_in_turn(head):
+    """The rollouts' sample: :meth:`KernelBackend.sample`'s values and draws, written into two sets of arrays
+    used in turn, so a sample stays intact while the next one is taken."""
+    policy = make_policy(ACTION_SPACES[head])
+    kb = KernelBackend(policy)
+    fields = ("actions", "values", "log_probs", "actor_hidden", "critic_hidden", "critic_output")
+    observations = [np.random.default_rng(i).uniform(-2, 2, (3, 4)).astype(np.float32) for i in range(3)]
+    policy.reseed(3)
+    fresh = [kb.sample(obs) for obs in observations]
+    policy.reseed(3)
+    first, second = kb.sample_next(observations[0]), kb.sample_next(observations[1])
+    for f in fields:  # the second sample did not touch the first's arrays
+        np.testing.assert_array_equal(getattr(first, f), getattr(fresh[0], f), err_msg=f)
+        np.testing.assert_array_equal(getattr(second, f), getattr(fresh[1], f), err_msg=f)
+    third = kb.sample_next(observations[2])
+    for f in fields:
+        np.testing.assert_array_equal(getattr(third, f), getattr(fresh[2], f), err_msg=f)
+        assert np.shares_memory(getattr(third, f), getattr(first, f)), f  # the first's arrays, reused
+        assert not np.shares_memory(getattr(third, f), getattr(second, f)), f
+
+
+@pytest.mark.parametrize("head", sorted(ACTION_SPACES))
 @pytest.mark.parametrize("batch", [1, 5])
 @pytest.mark.parametrize("settle_noise", [0.0, 0.02])
 @pytest.mark.parametrize("net_arch, activation_fn", [((6, 5), "softplus"), ((7,), "relu"), ((5, 4, 3), "softplus")])
