@@ -731,6 +731,8 @@ class OnlineStepper:
         """The constant arguments with ``adam_args`` as one :class:`~sb3_mapprop.kernel.ArgBundle`, made again only
         when ``adam_args`` holds other objects (they are gathered every rollout, mostly the same ones)."""
         kept = self._bundled_adam
+        if kept is adam_args and self._bundled is not None:  # the same tuple: within a rollout
+            return self._bundled
         if (
             self._bundled is None
             or kept is None

@@ -1715,6 +1715,19 @@ class KernelNetwork:
         )
 
 
+@njit(cache=True)
+def all_finite(a, b):
+    """Whether every entry of the float arrays ``a`` and ``b`` is finite (one compiled call for an env step's
+    observations and rewards, where two numpy sums cost several microseconds)."""
+    for v in a.ravel():
+        if not np.isfinite(v):
+            return False
+    for v in b.ravel():
+        if not np.isfinite(v):
+            return False
+    return True
+
+
 @njit(cache=True, fastmath={"reassoc", "contract"}, error_model="numpy")
 def _sum_squares_f32(flat):
     acc = np.float32(0.0)

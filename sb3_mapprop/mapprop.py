@@ -24,6 +24,7 @@ from sb3_mapprop import defaults
 from sb3_mapprop.asynchronous import AsyncRun
 from sb3_mapprop.backends import NETWORKS, KernelBackend, OnlineBatch, OnlineResult, OnlineStepper, PolicySample
 from sb3_mapprop.buffers import MAPPropDictRolloutBuffer, MAPPropRolloutBuffer
+from sb3_mapprop.kernel import all_finite
 from sb3_mapprop.coagent import (
     SCHEDULES,
     AsyncSettings,
@@ -81,14 +82,8 @@ def _equal_lists(a: list[Any], b: list[Any]) -> bool:
 
 def check_env_output(obs: VecEnvObs, rewards: np.ndarray) -> None:
     """Refuse non-finite observations or rewards before anything is stored or learned from them."""
-    # one sum per array: NaN or inf anywhere makes it non-finite (cheaper than isfinite().all() per step)
-    if (
-        isinstance(obs, np.ndarray)
-        and obs.dtype.kind == "f"
-        and rewards.dtype.kind == "f"
-        and math.isfinite(float(rewards.sum()) + float(obs.sum()))
-    ):
-        return  # the per-step case: one float sum over both arrays
+    if isinstance(obs, np.ndarray) and obs.dtype.kind == "f" and rewards.dtype.kind == "f" and all_finite(obs, rewards):
+        return  # the per-step case: one compiled check of both arrays
     arrays = [rewards, *(obs.values() if isinstance(obs, dict) else obs if isinstance(obs, tuple) else [obs])]
     for array in arrays:
         if array.dtype.kind == "f" and not math.isfinite(float(array.sum())) and not np.isfinite(array).all():
