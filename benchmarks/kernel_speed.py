@@ -233,7 +233,8 @@ def measure(batch: int, kmod, omod, min_time: float) -> list[tuple[str, float, f
 
 def fused_step(batch: int):
     """The online mode's two compiled calls per env step, through the backend (with their Python): the
-    forward sample at the next observation, then :meth:`KernelBackend.online_step`."""
+    forward sample at the next observation (``sample_next``), then the rollout's ``OnlineStepper.step``
+    (:meth:`KernelBackend.online_step` in a checkout without them)."""
     from sb3_mapprop import MAPProp
     from sb3_mapprop.backends import KernelBackend, OnlineBatch
     from sb3_mapprop.traces import EligibilityTraces
@@ -255,6 +256,18 @@ def fused_step(batch: int):
     )
     backend.online_update(backend.features(obs), online, N_SETTLE, sizes, model.critic_rule, traces)
     policy.optimizer.checked_step()  # the first step makes the optimizer's flat state
+
+    if hasattr(backend, "sample_next") and hasattr(backend, "online_stepper"):
+        # the rollouts' path: the next sample into reused arrays, then the per-rollout stepper's one call
+        stepper = backend.online_stepper(N_SETTLE, sizes, model.critic_rule, traces)
+        adam_args = policy.optimizer.step_arguments()
+        x = backend.features(obs)
+
+        def run() -> None:
+            backend.sample_next(obs)
+            stepper.step(x, first, delta, decay, adam_args)
+
+        return run
 
     def run() -> None:
         backend.sample(obs)
