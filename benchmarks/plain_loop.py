@@ -52,7 +52,7 @@ def plain_loop(model: MAPProp, env: gym.Env, steps: int, seed: int) -> None:
                 rewards += gamma * backend.sample(next_obs[None]).values[0]
             if done:
                 next_obs = env.reset()[0]
-            next_sample = backend.sample(next_obs[None])
+            next_sample = backend.sample_next(next_obs[None])  # as the rollouts take it (reused arrays)
             dones = np.array([done], dtype=np.float32)
             delta = rewards + gamma * next_sample.values * (1.0 - dones) - sample.values
             model.num_timesteps = t + 1
