@@ -63,6 +63,20 @@ ALGOS = {
     # episodes on seeds 100-103), values rounded to 3 digits: the CartPole entry of hyperparams/mapprop_tuned.yml,
     # run as the paper's runs are (one-step rollouts, the online mode's weights are those of any n_steps)
     "mapprop_local_cartpole_t11": ("mapprop_tuned", {"n_envs": 1, "n_steps": 1}),
+    # MountainCarContinuous-v0: the best trial (6) of the local study around hyperparams/mapprop_tuned.yml's entry
+    # (tune_paper_metric --around-yaml --yaml mapprop_tuned, 500 episodes on seeds 100-103), rounded to 3 digits:
+    # actor rates 1.96x, critic rates 3.46x, actor variances 0.74x, critic variances 1.45x, gamma 0.99, lambda 0.9
+    "mapprop_local_mc_t6": (
+        "mapprop_tuned",
+        {
+            "gamma": 0.99,
+            "gae_lambda": 0.9,
+            "learning_rate": 0.0196,
+            "critic_lr_scales": [1.77, 1.77e-3, 1.77e-4],
+            "actor_variances": [0.0221, 0.0737, 0.368],
+            "critic_variances": [0.00436, 0.0145, 0.0726],
+        },
+    ),
     # asynchronous MAP propagation (Algorithm 3) with hyperparams/mapprop_async.yml (the paper's Table 4)
     "mapprop_async": ("mapprop_async", {}),
     # the same with the random schedule (each hidden layer updates at a tick with probability 0.5)
