@@ -347,8 +347,8 @@ class KernelBackend(Backend):
         self._async_consts: dict[tuple, tuple] = {}
         self._empty3 = np.zeros((0, 0, 0), dtype=np.float32)
         self._empty_len = np.zeros((0, 0), dtype=np.int64)
-        self._draw_buffers: dict[int, tuple[np.ndarray, ...]] = {}
         self._sample_bundle: kernel.ArgBundle | None = None  # sample_pair_into's constant arguments
+        self._bundled_rng: np.random.Generator | None = None  # the generator in it
         self._reused_outputs: dict[int, list[tuple[np.ndarray, ...]]] = {}  # sample_next's two sets per batch size
 
     @staticmethod
@@ -385,37 +385,22 @@ class KernelBackend(Backend):
 
     def _sample_into(self, x: np.ndarray, outputs: tuple[np.ndarray, ...]) -> PolicySample:
         a = self.kernels["actor"]
-        if self._sample_bundle is None:
+        rng = self.rng
+        if self._sample_bundle is None or self._bundled_rng is not rng:  # a reseed makes a new generator
             c = self.kernels["critic"]
             self._sample_bundle = kernel.make_bundle((
-                a.Ws, a.bs, a.offs, a.uoffs, a.stds, a.act, a.head, a.temperature, a._out_std, a.out_var,
+                rng, a.Ws, a.bs, a.offs, a.uoffs, a.stds, a.act, a.head, a.temperature, a._out_std, a.out_var,
                 c.Ws, c.bs, c.offs, c.uoffs, c.stds, c.act, c._out_std,
             ))  # fmt: skip
-        kernel.sample_pair_into(self._sample_bundle, x, *self._sample_draws(x.shape[0]), outputs)
+            self._bundled_rng = rng
+        # the noise is drawn inside the compiled call (four numpy generator calls cost as much as the sample)
+        kernel.sample_pair_into(self._sample_bundle, x, outputs)
         a_h, a_idx, a_val, log_probs, c_h, values, critic_output = outputs
         if a.head == kernel.HEAD_CATEGORICAL:
             actions = a_idx
         else:
             actions = a_val.reshape((-1, *self.policy.action_space.shape))  # type: ignore[arg-type, misc]
         return PolicySample(actions, values, log_probs, a_h, c_h, critic_output, x)
-
-    def _sample_draws(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """A forward sample's noise, drawn in :meth:`kernel.KernelNetwork.sample`'s order (actor normal and
-        uniform, then the critic's) into buffers kept per batch size (the kernel only reads them).
-        Positional arguments: numpy's generators parse keywords slowly (a microsecond a call)."""
-        buffers = self._draw_buffers.get(n)
-        if buffers is None:
-            a, c = self.kernels["actor"], self.kernels["critic"]
-            buffers = tuple(
-                np.empty(shape, dtype=np.float32) for shape in ((n, int(a.uoffs[-1])), (n,), (n, int(c.uoffs[-1])), (n,))
-            )
-            self._draw_buffers[n] = buffers
-        rng, f32 = self.rng, np.float32
-        rng.standard_normal(None, f32, buffers[0])
-        rng.random(None, f32, buffers[1])
-        rng.standard_normal(None, f32, buffers[2])
-        rng.random(None, f32, buffers[3])
-        return buffers  # type: ignore[return-value]
 
     def settle(
         self,

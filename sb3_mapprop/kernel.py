@@ -1564,14 +1564,23 @@ def sample_pair(
 
 
 @njit(cache=True)
-def sample_pair_into(bundle, x, a_normal, a_uniform, c_normal, c_uniform, out):
+def sample_pair_into(bundle, x, out):
     """
-    :func:`sample_pair` with its constant arguments in one :class:`ArgBundle` (``sample_pair``'s in order,
-    without ``x`` and the draws), its results written into ``out``: ``(actor h, action indices, action values,
-    log-probabilities, critic h, values, critic output)`` (the actor's output potential is not kept).
+    :func:`sample_pair` with its noise drawn here and its constant arguments in one :class:`ArgBundle`: the
+    policy's ``numpy.random.Generator`` first, then ``sample_pair``'s arguments in order without ``x`` and the
+    draws. The draws are made in the order and with the methods of ``KernelBackend``'s Python (actor normal,
+    actor uniform, critic normal, critic uniform; float32), from the same generator state, so the values are
+    the same. The results go into ``out``: ``(actor h, action indices, action values, log-probabilities,
+    critic h, values, critic output)`` (the actor's output potential is not kept).
     """
-    a_Ws, a_bs, a_offs, a_uoffs, a_stds, a_act, a_head, a_temp, a_out_std, a_out_var = bundle.items[:10]
-    c_Ws, c_bs, c_offs, c_uoffs, c_stds, c_act, c_out_std = bundle.items[10:]
+    rng = bundle.items[0]
+    a_Ws, a_bs, a_offs, a_uoffs, a_stds, a_act, a_head, a_temp, a_out_std, a_out_var = bundle.items[1:11]
+    c_Ws, c_bs, c_offs, c_uoffs, c_stds, c_act, c_out_std = bundle.items[11:]
+    n = x.shape[0]
+    a_normal = rng.standard_normal((n, a_uoffs[len(a_uoffs) - 1]), np.float32)
+    a_uniform = rng.random(n, np.float32)
+    c_normal = rng.standard_normal((n, c_uoffs[len(c_uoffs) - 1]), np.float32)
+    c_uniform = rng.random(n, np.float32)
     a_h, _, a_idx, a_val, log_probs, c_h, values, critic_output = sample_pair(
         x, a_Ws, a_bs, a_offs, a_uoffs, a_stds, a_act, a_head, a_temp, a_out_std, a_out_var, a_normal, a_uniform,
         c_Ws, c_bs, c_offs, c_uoffs, c_stds, c_act, c_out_std, c_normal, c_uniform,

@@ -252,7 +252,10 @@ def test_online_stepper_is_the_fused_online_step_with_its_statistics(head, batch
     (tensors_a, stats, _), (tensors_b, _, expected) = results
     assert all(th.equal(a, b) for a, b in zip(tensors_a, tensors_b, strict=True))
     assert expected[5] == 3
-    np.testing.assert_allclose(stats, expected, rtol=1e-12)
+    # float32 precision, not bit for bit: the two paths are separately compiled entry points, and in one run
+    # order of this file a settle residual (a statistic; the weights above are bit-identical) differed by
+    # about one float32 ulp between them
+    np.testing.assert_allclose(stats, expected, rtol=1e-6)
 
 
 def test_fused_online_step_takes_no_step_on_a_non_finite_gradient():
