@@ -728,7 +728,7 @@ class OnlineStepper:
                 self._head, self._actor_static, self._actor_layout, self._actor_tail, self._critic_static,
                 self._critic_layout, self._critic_tail, adam_args, self.n_actor,
             ))  # fmt: skip
-            self._bundled_adam = adam_args
+        self._bundled_adam = adam_args  # the same objects: later steps of the rollout pass this tuple
         return self._bundled
 
     def _step_values(self, sample: PolicySample) -> tuple[np.ndarray, ...]:
