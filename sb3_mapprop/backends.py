@@ -386,6 +386,9 @@ class KernelBackend(Backend):
     def _sample_into(self, x: np.ndarray, outputs: tuple[np.ndarray, ...]) -> PolicySample:
         a = self.kernels["actor"]
         rng = self.rng
+        if type(rng) is not np.random.Generator:  # a stand-in (a wrapper recording the draws): numba cannot hold it
+            self._sample_drawn_in_python(x, outputs, rng)
+            return self._policy_sample(x, outputs)
         if self._sample_bundle is None or self._bundled_rng is not rng:  # a reseed makes a new generator
             c = self.kernels["critic"]
             self._sample_bundle = kernel.make_bundle((
@@ -395,7 +398,28 @@ class KernelBackend(Backend):
             self._bundled_rng = rng
         # the noise is drawn inside the compiled call (four numpy generator calls cost as much as the sample)
         kernel.sample_pair_into(self._sample_bundle, x, outputs)
+        return self._policy_sample(x, outputs)
+
+    def _sample_drawn_in_python(self, x: np.ndarray, outputs: tuple[np.ndarray, ...], rng: Any) -> None:
+        """:func:`sb3_mapprop.kernel.sample_pair_into` with the noise drawn here from ``rng``, by the same calls in
+        the same order (actor normal, actor uniform, critic normal, critic uniform; float32)."""
+        a, c = self.kernels["actor"], self.kernels["critic"]
+        n, f32 = x.shape[0], np.float32
+        draws = [np.empty(shape, dtype=f32) for shape in ((n, int(a.uoffs[-1])), (n,), (n, int(c.uoffs[-1])), (n,))]
+        rng.standard_normal(None, f32, draws[0])
+        rng.random(None, f32, draws[1])
+        rng.standard_normal(None, f32, draws[2])
+        rng.random(None, f32, draws[3])
+        a_h, _, a_idx, a_val, log_probs, c_h, values, critic_output = kernel.sample_pair(
+            x, a.Ws, a.bs, a.offs, a.uoffs, a.stds, a.act, a.head, a.temperature, a._out_std, a.out_var, draws[0],
+            draws[1], c.Ws, c.bs, c.offs, c.uoffs, c.stds, c.act, c._out_std, draws[2], draws[3],
+        )  # fmt: skip
+        for out, value in zip(outputs, (a_h, a_idx, a_val, log_probs, c_h, values, critic_output), strict=True):
+            out[...] = value
+
+    def _policy_sample(self, x: np.ndarray, outputs: tuple[np.ndarray, ...]) -> PolicySample:
         a_h, a_idx, a_val, log_probs, c_h, values, critic_output = outputs
+        a = self.kernels["actor"]
         if a.head == kernel.HEAD_CATEGORICAL:
             actions = a_idx
         else:

@@ -94,6 +94,38 @@ def test_sample_next_is_sample_in_two_sets_of_arrays_taken_in_turn(head):
         assert not np.shares_memory(getattr(third, f), getattr(second, f)), f
 
 
+class _Wrapped:
+    """A generator-like stand-in for the policy's generator (as a replay that records the draws uses)."""
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        self.rng, self.calls = rng, 0
+
+    def standard_normal(self, *args):
+        self.calls += 1
+        return self.rng.standard_normal(*args)
+
+    def random(self, *args):
+        self.calls += 1
+        return self.rng.random(*args)
+
+
+@pytest.mark.parametrize("head", sorted(ACTION_SPACES))
+def test_a_generator_stand_in_gives_the_compiled_draws(head):
+    """The compiled sample draws from the policy's numpy generator inside the call; any other generator-like
+    object is drawn from in Python, by the same four calls, for the same values."""
+    policy = make_policy(ACTION_SPACES[head])
+    kb = KernelBackend(policy)
+    obs = np.random.default_rng(1).uniform(-2, 2, (4, 4)).astype(np.float32)
+    policy.reseed(8)
+    inside = [kb.sample(obs) for _ in range(2)]
+    policy._rng = wrapped = _Wrapped(np.random.default_rng(8))
+    outside = [kb.sample(obs) for _ in range(2)]
+    assert wrapped.calls == 8
+    for a, b in zip(inside, outside, strict=True):
+        for field in ("actions", "values", "log_probs", "actor_hidden", "critic_hidden", "critic_output"):
+            np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=field)
+
+
 @pytest.mark.parametrize("head", sorted(ACTION_SPACES))
 @pytest.mark.parametrize("batch", [1, 5])
 @pytest.mark.parametrize("settle_noise", [0.0, 0.02])
