@@ -59,7 +59,8 @@ CartPole-v1:
 LunarLander-v3:
   # Tuned: hyperparams/mapprop.yml's entry with gamma 0.99 instead of 0.98 (the landing bonus weighs more from
   # where a hovering lander is). Seeds 0-4, 2500 episodes: 120.66 (32.88) against the YAML's 93.75 (30.88, 7
-  # seeds); two runs of five still hover until the time limit in half their last 1000 episodes.
+  # seeds); seeds 5-9, not used to choose it: 110.01 (26.69); 115.34 (30.42) over ten. Five runs of ten still
+  # hover until the time limit in 43-61% of their last 1000 episodes.
   n_timesteps: !!float 2.5e6
   policy: 'MlpPolicy'
   n_envs: 1
