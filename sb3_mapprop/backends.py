@@ -384,17 +384,13 @@ class KernelBackend(Backend):
         )  # fmt: skip
 
     def _sample_into(self, x: np.ndarray, outputs: tuple[np.ndarray, ...]) -> PolicySample:
-        a = self.kernels["actor"]
         rng = self.rng
         if type(rng) is not np.random.Generator:  # a stand-in (a wrapper recording the draws): numba cannot hold it
             self._sample_drawn_in_python(x, outputs, rng)
             return self._policy_sample(x, outputs)
         if self._sample_bundle is None or self._bundled_rng is not rng:  # a reseed makes a new generator
-            c = self.kernels["critic"]
-            self._sample_bundle = kernel.make_bundle((
-                rng, a.Ws, a.bs, a.offs, a.uoffs, a.stds, a.act, a.head, a.temperature, a._out_std, a.out_var,
-                c.Ws, c.bs, c.offs, c.uoffs, c.stds, c.act, c._out_std,
-            ))  # fmt: skip
+            actor, critic = self._sample_constants()
+            self._sample_bundle = kernel.make_bundle((rng, *actor, *critic))
             self._bundled_rng = rng
         # the noise is drawn inside the compiled call (four numpy generator calls cost as much as the sample)
         kernel.sample_pair_into(self._sample_bundle, x, outputs)
@@ -410,12 +406,21 @@ class KernelBackend(Backend):
         rng.random(None, f32, draws[1])
         rng.standard_normal(None, f32, draws[2])
         rng.random(None, f32, draws[3])
+        actor, critic = self._sample_constants()
         a_h, _, a_idx, a_val, log_probs, c_h, values, critic_output = kernel.sample_pair(
-            x, a.Ws, a.bs, a.offs, a.uoffs, a.stds, a.act, a.head, a.temperature, a._out_std, a.out_var, draws[0],
-            draws[1], c.Ws, c.bs, c.offs, c.uoffs, c.stds, c.act, c._out_std, draws[2], draws[3],
-        )  # fmt: skip
+            x, *actor, draws[0], draws[1], *critic, draws[2], draws[3]
+        )
         for out, value in zip(outputs, (a_h, a_idx, a_val, log_probs, c_h, values, critic_output), strict=True):
             out[...] = value
+
+    def _sample_constants(self) -> tuple[tuple, tuple]:
+        """:func:`sb3_mapprop.kernel.sample_pair`'s fixed arguments: the actor's (after ``x``, before its draws),
+        then the critic's (before its draws); the compiled sample's bundle holds them after the generator."""
+        a, c = self.kernels["actor"], self.kernels["critic"]
+        return (
+            (a.Ws, a.bs, a.offs, a.uoffs, a.stds, a.act, a.head, a.temperature, a._out_std, a.out_var),
+            (c.Ws, c.bs, c.offs, c.uoffs, c.stds, c.act, c._out_std),
+        )
 
     def _policy_sample(self, x: np.ndarray, outputs: tuple[np.ndarray, ...]) -> PolicySample:
         a_h, a_idx, a_val, log_probs, c_h, values, critic_output = outputs
@@ -667,6 +672,11 @@ class KernelBackend(Backend):
             g.fill(0.0)
 
 
+def _same_objects(a: tuple, b: tuple) -> bool:
+    """Whether two tuples hold the same objects, item for item (the tuple itself first: the common case)."""
+    return a is b or (len(a) == len(b) and all(x is y for x, y in zip(a, b, strict=True)))
+
+
 class OnlineStepper:
     """
     The online update of one env step and its checked Adam step as one compiled call, with the arguments
@@ -740,14 +750,7 @@ class OnlineStepper:
         """The constant arguments with ``adam_args`` as one :class:`~sb3_mapprop.kernel.ArgBundle`, made again only
         when ``adam_args`` holds other objects (they are gathered every rollout, mostly the same ones)."""
         kept = self._bundled_adam
-        if kept is adam_args and self._bundled is not None:  # the same tuple: within a rollout
-            return self._bundled
-        if (
-            self._bundled is None
-            or kept is None
-            or len(kept) != len(adam_args)
-            or any(a is not b for a, b in zip(kept, adam_args, strict=True))
-        ):
+        if self._bundled is None or kept is None or not _same_objects(kept, adam_args):
             self._bundled = kernel.make_bundle((
                 self._head, self._actor_static, self._actor_layout, self._actor_tail, self._critic_static,
                 self._critic_layout, self._critic_tail, adam_args, self.n_actor,

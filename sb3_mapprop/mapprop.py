@@ -24,7 +24,6 @@ from sb3_mapprop import defaults
 from sb3_mapprop.asynchronous import AsyncRun
 from sb3_mapprop.backends import NETWORKS, KernelBackend, OnlineBatch, OnlineResult, OnlineStepper, PolicySample
 from sb3_mapprop.buffers import MAPPropDictRolloutBuffer, MAPPropRolloutBuffer
-from sb3_mapprop.kernel import all_finite
 from sb3_mapprop.coagent import (
     SCHEDULES,
     AsyncSettings,
@@ -34,6 +33,7 @@ from sb3_mapprop.coagent import (
     critic_coefficients,
     gaussian_log_prob,
 )
+from sb3_mapprop.kernel import all_finite
 from sb3_mapprop.optim import KernelAdam
 from sb3_mapprop.policies import SUPPORTED_ACTION_SPACES, CnnPolicy, MAPPropPolicy, MultiInputPolicy
 from sb3_mapprop.traces import EligibilityTraces
