@@ -79,6 +79,10 @@ ALGOS = {
             "critic_variances": [0.00436, 0.0145, 0.0726],
         },
     ),
+    # MountainCarContinuous-v0: hyperparams/mapprop_tuned.yml's entry with a longer horizon (the goal's bonus from
+    # where the car starts, over 100 steps away, weighs 0.13 at gamma 0.98, 0.37 at 0.99, 0.61 at 0.995)
+    "mapprop_tuned_g99": ("mapprop_tuned", {"gamma": 0.99}),
+    "mapprop_tuned_g995": ("mapprop_tuned", {"gamma": 0.995}),
     # asynchronous MAP propagation (Algorithm 3) with hyperparams/mapprop_async.yml (the paper's Table 4)
     "mapprop_async": ("mapprop_async", {}),
     # the same with the random schedule (each hidden layer updates at a tick with probability 0.5)
