@@ -16,6 +16,9 @@ ACTOR_LR_SCALES: tuple[float, ...] = (1.0, 1e-3, 1e-4)
 CRITIC_LR_SCALES: tuple[float, ...] = (2.0, 2e-3, 2e-4)
 SETTLE_STEP_FRACTION = 0.5
 ADAM_EPS = 1e-9
+# online rollout length when none is given: the weights are those of any n_steps (learning is per step), and
+# 64-step rollouts pay SB3's per-rollout cost (callbacks, buffer, logging) once per 64 steps
+ONLINE_N_STEPS = 64
 # env steps over which train/explained_variance is computed (a one-step rollout has no variance)
 EXPLAINED_VARIANCE_WINDOW = 1000
 

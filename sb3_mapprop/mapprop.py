@@ -153,8 +153,10 @@ class MAPProp(OnPolicyAlgorithm):
     :param env: the environment, or its registered id
     :param learning_rate: base learning rate, a float or an SB3 schedule of the remaining progress;
         each layer's rate is this times its scale (``actor_lr_scales``, ``critic_lr_scales``)
-    :param n_steps: steps per env per rollout (online: learning is per step whatever it is; a longer
-        rollout pays SB3's per-rollout cost less often)
+    :param n_steps: steps per env per rollout. Online, learning is per step whatever it is, and a longer
+        rollout pays SB3's per-rollout cost less often: the default there is 64 (with one
+        env about 1.2x the steps per second of one-step rollouts, the same weights). The other modes
+        default to 1 (their updates or learning-rate schedule follow the rollouts)
     :param gamma: discount factor
     :param gae_lambda: lambda: the eligibility-trace decay (online) or GAE's lambda (gae)
     :param mode: ``"online"`` (eligibility traces, Algorithm 2) or ``"gae"``
@@ -222,7 +224,7 @@ class MAPProp(OnPolicyAlgorithm):
         policy: str | type[MAPPropPolicy],
         env: GymEnv | str,
         learning_rate: float | Schedule = 1e-2,
-        n_steps: int = 1,
+        n_steps: int | None = None,
         gamma: float = 0.98,
         gae_lambda: float = 0.95,
         mode: str = "online",
@@ -258,6 +260,8 @@ class MAPProp(OnPolicyAlgorithm):
         **unsupported: Any,
     ) -> None:
         refuse_unsupported("MAPProp", unsupported, UNSUPPORTED)
+        if n_steps is None:
+            n_steps = defaults.ONLINE_N_STEPS if mode == "online" else 1
         super().__init__(
             policy,  # type: ignore[arg-type]  # any BasePolicy works; SB3 annotates ActorCriticPolicy
             env,

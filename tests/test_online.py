@@ -209,6 +209,18 @@ def test_annealing_counts_steps_per_env():
     assert one.layer_learning_rates("actor")[0] == pytest.approx(0.5 * 1e-2, rel=1e-6)
 
 
+def test_default_rollout_length_is_64_online_and_1_in_the_other_modes():
+    """Online, n_steps only sets the rollouts' cadence (see the test below), so its default is a longer rollout;
+    the modes whose updates (gae) or learning-rate steps (async) follow the rollouts keep one-step rollouts."""
+    env = make_vec_env("CartPole-v1", n_envs=1)
+    assert MAPProp("MlpPolicy", env).n_steps == 64
+    assert MAPProp("MlpPolicy", env, mode="gae").n_steps == 1
+    assert MAPProp("MlpPolicy", env, mode="async").n_steps == 1
+    assert MAPProp("MlpPolicy", env, n_steps=5).n_steps == 5
+    model = MAPProp("MlpPolicy", env, seed=0).learn(100)  # SB3's granularity: whole rollouts
+    assert model.num_timesteps == 128 and model._n_updates == 128
+
+
 def test_rollout_length_does_not_change_online_learning():
     """Online, every step is learned from as it is stored (Algorithm 2 exactly): rollouts of 16 steps end
     on the same weights, Adam state, traces and episodes as rollouts of 1, bit for bit."""
