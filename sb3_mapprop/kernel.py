@@ -301,243 +301,6 @@ def _relu16(p_row, m_row, s_row, k0):
     s_row[k0 + 15] = s15
 
 
-@_kernel(inline="always")
-def _signal16(s_row, h_row, m_row, sl_row, iv, k0):
-    """``signal = (H - g(pot)) * g'(pot) / sigma^2`` on 16 consecutive columns (see ``_softplus16``)."""
-    h0, h1, h2, h3, h4, h5, h6, h7, h8, h9, h10, h11, h12, h13, h14, h15 = (
-        h_row[k0 + 0],
-        h_row[k0 + 1],
-        h_row[k0 + 2],
-        h_row[k0 + 3],
-        h_row[k0 + 4],
-        h_row[k0 + 5],
-        h_row[k0 + 6],
-        h_row[k0 + 7],
-        h_row[k0 + 8],
-        h_row[k0 + 9],
-        h_row[k0 + 10],
-        h_row[k0 + 11],
-        h_row[k0 + 12],
-        h_row[k0 + 13],
-        h_row[k0 + 14],
-        h_row[k0 + 15],
-    )
-    m0, m1, m2, m3, m4, m5, m6, m7, m8, m9, m10, m11, m12, m13, m14, m15 = (
-        m_row[k0 + 0],
-        m_row[k0 + 1],
-        m_row[k0 + 2],
-        m_row[k0 + 3],
-        m_row[k0 + 4],
-        m_row[k0 + 5],
-        m_row[k0 + 6],
-        m_row[k0 + 7],
-        m_row[k0 + 8],
-        m_row[k0 + 9],
-        m_row[k0 + 10],
-        m_row[k0 + 11],
-        m_row[k0 + 12],
-        m_row[k0 + 13],
-        m_row[k0 + 14],
-        m_row[k0 + 15],
-    )
-    d0, d1, d2, d3, d4, d5, d6, d7, d8, d9, d10, d11, d12, d13, d14, d15 = (
-        sl_row[k0 + 0],
-        sl_row[k0 + 1],
-        sl_row[k0 + 2],
-        sl_row[k0 + 3],
-        sl_row[k0 + 4],
-        sl_row[k0 + 5],
-        sl_row[k0 + 6],
-        sl_row[k0 + 7],
-        sl_row[k0 + 8],
-        sl_row[k0 + 9],
-        sl_row[k0 + 10],
-        sl_row[k0 + 11],
-        sl_row[k0 + 12],
-        sl_row[k0 + 13],
-        sl_row[k0 + 14],
-        sl_row[k0 + 15],
-    )
-    s0 = (h0 - m0) * d0 * iv
-    s1 = (h1 - m1) * d1 * iv
-    s2 = (h2 - m2) * d2 * iv
-    s3 = (h3 - m3) * d3 * iv
-    s4 = (h4 - m4) * d4 * iv
-    s5 = (h5 - m5) * d5 * iv
-    s6 = (h6 - m6) * d6 * iv
-    s7 = (h7 - m7) * d7 * iv
-    s8 = (h8 - m8) * d8 * iv
-    s9 = (h9 - m9) * d9 * iv
-    s10 = (h10 - m10) * d10 * iv
-    s11 = (h11 - m11) * d11 * iv
-    s12 = (h12 - m12) * d12 * iv
-    s13 = (h13 - m13) * d13 * iv
-    s14 = (h14 - m14) * d14 * iv
-    s15 = (h15 - m15) * d15 * iv
-    s_row[k0 + 0] = s0
-    s_row[k0 + 1] = s1
-    s_row[k0 + 2] = s2
-    s_row[k0 + 3] = s3
-    s_row[k0 + 4] = s4
-    s_row[k0 + 5] = s5
-    s_row[k0 + 6] = s6
-    s_row[k0 + 7] = s7
-    s_row[k0 + 8] = s8
-    s_row[k0 + 9] = s9
-    s_row[k0 + 10] = s10
-    s_row[k0 + 11] = s11
-    s_row[k0 + 12] = s12
-    s_row[k0 + 13] = s13
-    s_row[k0 + 14] = s14
-    s_row[k0 + 15] = s15
-
-
-@_kernel(inline="always")
-def _prior16(g_row, h_row, m_row, iv, k0):
-    """``grad = (g(pot) - H) / sigma^2`` on 16 consecutive columns (see ``_softplus16``)."""
-    h0, h1, h2, h3, h4, h5, h6, h7, h8, h9, h10, h11, h12, h13, h14, h15 = (
-        h_row[k0 + 0],
-        h_row[k0 + 1],
-        h_row[k0 + 2],
-        h_row[k0 + 3],
-        h_row[k0 + 4],
-        h_row[k0 + 5],
-        h_row[k0 + 6],
-        h_row[k0 + 7],
-        h_row[k0 + 8],
-        h_row[k0 + 9],
-        h_row[k0 + 10],
-        h_row[k0 + 11],
-        h_row[k0 + 12],
-        h_row[k0 + 13],
-        h_row[k0 + 14],
-        h_row[k0 + 15],
-    )
-    m0, m1, m2, m3, m4, m5, m6, m7, m8, m9, m10, m11, m12, m13, m14, m15 = (
-        m_row[k0 + 0],
-        m_row[k0 + 1],
-        m_row[k0 + 2],
-        m_row[k0 + 3],
-        m_row[k0 + 4],
-        m_row[k0 + 5],
-        m_row[k0 + 6],
-        m_row[k0 + 7],
-        m_row[k0 + 8],
-        m_row[k0 + 9],
-        m_row[k0 + 10],
-        m_row[k0 + 11],
-        m_row[k0 + 12],
-        m_row[k0 + 13],
-        m_row[k0 + 14],
-        m_row[k0 + 15],
-    )
-    g0 = (m0 - h0) * iv
-    g1 = (m1 - h1) * iv
-    g2 = (m2 - h2) * iv
-    g3 = (m3 - h3) * iv
-    g4 = (m4 - h4) * iv
-    g5 = (m5 - h5) * iv
-    g6 = (m6 - h6) * iv
-    g7 = (m7 - h7) * iv
-    g8 = (m8 - h8) * iv
-    g9 = (m9 - h9) * iv
-    g10 = (m10 - h10) * iv
-    g11 = (m11 - h11) * iv
-    g12 = (m12 - h12) * iv
-    g13 = (m13 - h13) * iv
-    g14 = (m14 - h14) * iv
-    g15 = (m15 - h15) * iv
-    g_row[k0 + 0] = g0
-    g_row[k0 + 1] = g1
-    g_row[k0 + 2] = g2
-    g_row[k0 + 3] = g3
-    g_row[k0 + 4] = g4
-    g_row[k0 + 5] = g5
-    g_row[k0 + 6] = g6
-    g_row[k0 + 7] = g7
-    g_row[k0 + 8] = g8
-    g_row[k0 + 9] = g9
-    g_row[k0 + 10] = g10
-    g_row[k0 + 11] = g11
-    g_row[k0 + 12] = g12
-    g_row[k0 + 13] = g13
-    g_row[k0 + 14] = g14
-    g_row[k0 + 15] = g15
-
-
-@_kernel(inline="always")
-def _ascend16(h_row, g_row, alpha, k0):
-    """``H += alpha * grad`` on 16 consecutive columns (see ``_softplus16``)."""
-    h0, h1, h2, h3, h4, h5, h6, h7, h8, h9, h10, h11, h12, h13, h14, h15 = (
-        h_row[k0 + 0],
-        h_row[k0 + 1],
-        h_row[k0 + 2],
-        h_row[k0 + 3],
-        h_row[k0 + 4],
-        h_row[k0 + 5],
-        h_row[k0 + 6],
-        h_row[k0 + 7],
-        h_row[k0 + 8],
-        h_row[k0 + 9],
-        h_row[k0 + 10],
-        h_row[k0 + 11],
-        h_row[k0 + 12],
-        h_row[k0 + 13],
-        h_row[k0 + 14],
-        h_row[k0 + 15],
-    )
-    g0, g1, g2, g3, g4, g5, g6, g7, g8, g9, g10, g11, g12, g13, g14, g15 = (
-        g_row[k0 + 0],
-        g_row[k0 + 1],
-        g_row[k0 + 2],
-        g_row[k0 + 3],
-        g_row[k0 + 4],
-        g_row[k0 + 5],
-        g_row[k0 + 6],
-        g_row[k0 + 7],
-        g_row[k0 + 8],
-        g_row[k0 + 9],
-        g_row[k0 + 10],
-        g_row[k0 + 11],
-        g_row[k0 + 12],
-        g_row[k0 + 13],
-        g_row[k0 + 14],
-        g_row[k0 + 15],
-    )
-    h0 += alpha * g0
-    h1 += alpha * g1
-    h2 += alpha * g2
-    h3 += alpha * g3
-    h4 += alpha * g4
-    h5 += alpha * g5
-    h6 += alpha * g6
-    h7 += alpha * g7
-    h8 += alpha * g8
-    h9 += alpha * g9
-    h10 += alpha * g10
-    h11 += alpha * g11
-    h12 += alpha * g12
-    h13 += alpha * g13
-    h14 += alpha * g14
-    h15 += alpha * g15
-    h_row[k0 + 0] = h0
-    h_row[k0 + 1] = h1
-    h_row[k0 + 2] = h2
-    h_row[k0 + 3] = h3
-    h_row[k0 + 4] = h4
-    h_row[k0 + 5] = h5
-    h_row[k0 + 6] = h6
-    h_row[k0 + 7] = h7
-    h_row[k0 + 8] = h8
-    h_row[k0 + 9] = h9
-    h_row[k0 + 10] = h10
-    h_row[k0 + 11] = h11
-    h_row[k0 + 12] = h12
-    h_row[k0 + 13] = h13
-    h_row[k0 + 14] = h14
-    h_row[k0 + 15] = h15
-
-
 @_kernel
 def _activate(pot, mean, slope, start, stop, act):
     """``mean = g(pot)`` and ``slope = g'(pot)`` on columns ``start:stop``, 16 columns at a time on row
@@ -569,7 +332,8 @@ def _activate(pot, mean, slope, start, stop, act):
 def _vm4(A, ac, k, M, out, oc, n0):
     """Rows n0..n0+3: ``out[n, oc:oc+m] += A[n, ac:ac+k] @ M`` (M is (k, m)), blocks of 4 x 16 (then 8)
     accumulators held in locals, so in registers, each row of M loaded once for four samples; the SLP
-    vectoriser turns each group of lines into vector operations; leftover columns by a plain loop."""
+    vectoriser turns each group of lines into vector operations; leftover columns by a plain loop. The
+    sample rows are viewed once and indexed unsigned (see :func:`_vm1`)."""
     m = M.shape[1]
     c0 = 0
     while c0 + 16 <= m:
@@ -649,12 +413,16 @@ def _vm4(A, ac, k, M, out, oc, n0):
             o3[14],
             o3[15],
         )
-        for i in range(k):
+        A0 = A[n0 + 0, ac : ac + k]
+        A1 = A[n0 + 1, ac : ac + k]
+        A2 = A[n0 + 2, ac : ac + k]
+        A3 = A[n0 + 3, ac : ac + k]
+        for i in range(np.uint64(k)):
             row = M[i, c0 : c0 + 16]
-            x0 = A[n0 + 0, ac + i]
-            x1 = A[n0 + 1, ac + i]
-            x2 = A[n0 + 2, ac + i]
-            x3 = A[n0 + 3, ac + i]
+            x0 = A0[i]
+            x1 = A1[i]
+            x2 = A2[i]
+            x3 = A3[i]
             a0_0 += x0 * row[0]
             a0_1 += x0 * row[1]
             a0_2 += x0 * row[2]
@@ -793,12 +561,16 @@ def _vm4(A, ac, k, M, out, oc, n0):
         a1_0, a1_1, a1_2, a1_3, a1_4, a1_5, a1_6, a1_7 = o1[0], o1[1], o1[2], o1[3], o1[4], o1[5], o1[6], o1[7]
         a2_0, a2_1, a2_2, a2_3, a2_4, a2_5, a2_6, a2_7 = o2[0], o2[1], o2[2], o2[3], o2[4], o2[5], o2[6], o2[7]
         a3_0, a3_1, a3_2, a3_3, a3_4, a3_5, a3_6, a3_7 = o3[0], o3[1], o3[2], o3[3], o3[4], o3[5], o3[6], o3[7]
-        for i in range(k):
+        A0 = A[n0 + 0, ac : ac + k]
+        A1 = A[n0 + 1, ac : ac + k]
+        A2 = A[n0 + 2, ac : ac + k]
+        A3 = A[n0 + 3, ac : ac + k]
+        for i in range(np.uint64(k)):
             row = M[i, c0 : c0 + 8]
-            x0 = A[n0 + 0, ac + i]
-            x1 = A[n0 + 1, ac + i]
-            x2 = A[n0 + 2, ac + i]
-            x3 = A[n0 + 3, ac + i]
+            x0 = A0[i]
+            x1 = A1[i]
+            x2 = A2[i]
+            x3 = A3[i]
             a0_0 += x0 * row[0]
             a0_1 += x0 * row[1]
             a0_2 += x0 * row[2]
@@ -873,230 +645,205 @@ def _vm4(A, ac, k, M, out, oc, n0):
 
 @_kernel
 def _vm1(A, ac, k, M, out, oc, n0):
-    """Row n0: ``out[n0, oc:oc+m] += A[n0, ac:ac+k] @ M``, blocks of 32, 16, 8 accumulators in locals."""
+    """Row n0: ``out[n0, oc:oc+m] += A[n0, ac:ac+k] @ M``, blocks of 32, 16, 8 accumulators in locals.
+
+    Indexed with unsigned integers (``np.uint64``), without a row view per input: numba wraps a negative
+    signed index (a compare and a select per access) and a slice normalises its bounds, work that cost
+    more than the multiply-adds here. The same arithmetic in the same order."""
     m = M.shape[1]
     c0 = 0
+    n = np.uint64(n0)
+    a = A[n0, ac : ac + k]
     while c0 + 32 <= m:
-        o0 = out[n0 + 0, oc + c0 : oc + c0 + 32]
-        (
-            a0_0,
-            a0_1,
-            a0_2,
-            a0_3,
-            a0_4,
-            a0_5,
-            a0_6,
-            a0_7,
-            a0_8,
-            a0_9,
-            a0_10,
-            a0_11,
-            a0_12,
-            a0_13,
-            a0_14,
-            a0_15,
-            a0_16,
-            a0_17,
-            a0_18,
-            a0_19,
-            a0_20,
-            a0_21,
-            a0_22,
-            a0_23,
-            a0_24,
-            a0_25,
-            a0_26,
-            a0_27,
-            a0_28,
-            a0_29,
-            a0_30,
-            a0_31,
-        ) = (
-            o0[0],
-            o0[1],
-            o0[2],
-            o0[3],
-            o0[4],
-            o0[5],
-            o0[6],
-            o0[7],
-            o0[8],
-            o0[9],
-            o0[10],
-            o0[11],
-            o0[12],
-            o0[13],
-            o0[14],
-            o0[15],
-            o0[16],
-            o0[17],
-            o0[18],
-            o0[19],
-            o0[20],
-            o0[21],
-            o0[22],
-            o0[23],
-            o0[24],
-            o0[25],
-            o0[26],
-            o0[27],
-            o0[28],
-            o0[29],
-            o0[30],
-            o0[31],
-        )
-        for i in range(k):
-            row = M[i, c0 : c0 + 32]
-            x0 = A[n0 + 0, ac + i]
-            a0_0 += x0 * row[0]
-            a0_1 += x0 * row[1]
-            a0_2 += x0 * row[2]
-            a0_3 += x0 * row[3]
-            a0_4 += x0 * row[4]
-            a0_5 += x0 * row[5]
-            a0_6 += x0 * row[6]
-            a0_7 += x0 * row[7]
-            a0_8 += x0 * row[8]
-            a0_9 += x0 * row[9]
-            a0_10 += x0 * row[10]
-            a0_11 += x0 * row[11]
-            a0_12 += x0 * row[12]
-            a0_13 += x0 * row[13]
-            a0_14 += x0 * row[14]
-            a0_15 += x0 * row[15]
-            a0_16 += x0 * row[16]
-            a0_17 += x0 * row[17]
-            a0_18 += x0 * row[18]
-            a0_19 += x0 * row[19]
-            a0_20 += x0 * row[20]
-            a0_21 += x0 * row[21]
-            a0_22 += x0 * row[22]
-            a0_23 += x0 * row[23]
-            a0_24 += x0 * row[24]
-            a0_25 += x0 * row[25]
-            a0_26 += x0 * row[26]
-            a0_27 += x0 * row[27]
-            a0_28 += x0 * row[28]
-            a0_29 += x0 * row[29]
-            a0_30 += x0 * row[30]
-            a0_31 += x0 * row[31]
-        o0[0] = a0_0
-        o0[1] = a0_1
-        o0[2] = a0_2
-        o0[3] = a0_3
-        o0[4] = a0_4
-        o0[5] = a0_5
-        o0[6] = a0_6
-        o0[7] = a0_7
-        o0[8] = a0_8
-        o0[9] = a0_9
-        o0[10] = a0_10
-        o0[11] = a0_11
-        o0[12] = a0_12
-        o0[13] = a0_13
-        o0[14] = a0_14
-        o0[15] = a0_15
-        o0[16] = a0_16
-        o0[17] = a0_17
-        o0[18] = a0_18
-        o0[19] = a0_19
-        o0[20] = a0_20
-        o0[21] = a0_21
-        o0[22] = a0_22
-        o0[23] = a0_23
-        o0[24] = a0_24
-        o0[25] = a0_25
-        o0[26] = a0_26
-        o0[27] = a0_27
-        o0[28] = a0_28
-        o0[29] = a0_29
-        o0[30] = a0_30
-        o0[31] = a0_31
+        cb = np.uint64(oc + c0)
+        mb = np.uint64(c0)
+        a0_0 = out[n, cb + np.uint64(0)]
+        a0_1 = out[n, cb + np.uint64(1)]
+        a0_2 = out[n, cb + np.uint64(2)]
+        a0_3 = out[n, cb + np.uint64(3)]
+        a0_4 = out[n, cb + np.uint64(4)]
+        a0_5 = out[n, cb + np.uint64(5)]
+        a0_6 = out[n, cb + np.uint64(6)]
+        a0_7 = out[n, cb + np.uint64(7)]
+        a0_8 = out[n, cb + np.uint64(8)]
+        a0_9 = out[n, cb + np.uint64(9)]
+        a0_10 = out[n, cb + np.uint64(10)]
+        a0_11 = out[n, cb + np.uint64(11)]
+        a0_12 = out[n, cb + np.uint64(12)]
+        a0_13 = out[n, cb + np.uint64(13)]
+        a0_14 = out[n, cb + np.uint64(14)]
+        a0_15 = out[n, cb + np.uint64(15)]
+        a0_16 = out[n, cb + np.uint64(16)]
+        a0_17 = out[n, cb + np.uint64(17)]
+        a0_18 = out[n, cb + np.uint64(18)]
+        a0_19 = out[n, cb + np.uint64(19)]
+        a0_20 = out[n, cb + np.uint64(20)]
+        a0_21 = out[n, cb + np.uint64(21)]
+        a0_22 = out[n, cb + np.uint64(22)]
+        a0_23 = out[n, cb + np.uint64(23)]
+        a0_24 = out[n, cb + np.uint64(24)]
+        a0_25 = out[n, cb + np.uint64(25)]
+        a0_26 = out[n, cb + np.uint64(26)]
+        a0_27 = out[n, cb + np.uint64(27)]
+        a0_28 = out[n, cb + np.uint64(28)]
+        a0_29 = out[n, cb + np.uint64(29)]
+        a0_30 = out[n, cb + np.uint64(30)]
+        a0_31 = out[n, cb + np.uint64(31)]
+        for i in range(np.uint64(k)):
+            x0 = a[i]
+            a0_0 += x0 * M[i, mb + np.uint64(0)]
+            a0_1 += x0 * M[i, mb + np.uint64(1)]
+            a0_2 += x0 * M[i, mb + np.uint64(2)]
+            a0_3 += x0 * M[i, mb + np.uint64(3)]
+            a0_4 += x0 * M[i, mb + np.uint64(4)]
+            a0_5 += x0 * M[i, mb + np.uint64(5)]
+            a0_6 += x0 * M[i, mb + np.uint64(6)]
+            a0_7 += x0 * M[i, mb + np.uint64(7)]
+            a0_8 += x0 * M[i, mb + np.uint64(8)]
+            a0_9 += x0 * M[i, mb + np.uint64(9)]
+            a0_10 += x0 * M[i, mb + np.uint64(10)]
+            a0_11 += x0 * M[i, mb + np.uint64(11)]
+            a0_12 += x0 * M[i, mb + np.uint64(12)]
+            a0_13 += x0 * M[i, mb + np.uint64(13)]
+            a0_14 += x0 * M[i, mb + np.uint64(14)]
+            a0_15 += x0 * M[i, mb + np.uint64(15)]
+            a0_16 += x0 * M[i, mb + np.uint64(16)]
+            a0_17 += x0 * M[i, mb + np.uint64(17)]
+            a0_18 += x0 * M[i, mb + np.uint64(18)]
+            a0_19 += x0 * M[i, mb + np.uint64(19)]
+            a0_20 += x0 * M[i, mb + np.uint64(20)]
+            a0_21 += x0 * M[i, mb + np.uint64(21)]
+            a0_22 += x0 * M[i, mb + np.uint64(22)]
+            a0_23 += x0 * M[i, mb + np.uint64(23)]
+            a0_24 += x0 * M[i, mb + np.uint64(24)]
+            a0_25 += x0 * M[i, mb + np.uint64(25)]
+            a0_26 += x0 * M[i, mb + np.uint64(26)]
+            a0_27 += x0 * M[i, mb + np.uint64(27)]
+            a0_28 += x0 * M[i, mb + np.uint64(28)]
+            a0_29 += x0 * M[i, mb + np.uint64(29)]
+            a0_30 += x0 * M[i, mb + np.uint64(30)]
+            a0_31 += x0 * M[i, mb + np.uint64(31)]
+        out[n, cb + np.uint64(0)] = a0_0
+        out[n, cb + np.uint64(1)] = a0_1
+        out[n, cb + np.uint64(2)] = a0_2
+        out[n, cb + np.uint64(3)] = a0_3
+        out[n, cb + np.uint64(4)] = a0_4
+        out[n, cb + np.uint64(5)] = a0_5
+        out[n, cb + np.uint64(6)] = a0_6
+        out[n, cb + np.uint64(7)] = a0_7
+        out[n, cb + np.uint64(8)] = a0_8
+        out[n, cb + np.uint64(9)] = a0_9
+        out[n, cb + np.uint64(10)] = a0_10
+        out[n, cb + np.uint64(11)] = a0_11
+        out[n, cb + np.uint64(12)] = a0_12
+        out[n, cb + np.uint64(13)] = a0_13
+        out[n, cb + np.uint64(14)] = a0_14
+        out[n, cb + np.uint64(15)] = a0_15
+        out[n, cb + np.uint64(16)] = a0_16
+        out[n, cb + np.uint64(17)] = a0_17
+        out[n, cb + np.uint64(18)] = a0_18
+        out[n, cb + np.uint64(19)] = a0_19
+        out[n, cb + np.uint64(20)] = a0_20
+        out[n, cb + np.uint64(21)] = a0_21
+        out[n, cb + np.uint64(22)] = a0_22
+        out[n, cb + np.uint64(23)] = a0_23
+        out[n, cb + np.uint64(24)] = a0_24
+        out[n, cb + np.uint64(25)] = a0_25
+        out[n, cb + np.uint64(26)] = a0_26
+        out[n, cb + np.uint64(27)] = a0_27
+        out[n, cb + np.uint64(28)] = a0_28
+        out[n, cb + np.uint64(29)] = a0_29
+        out[n, cb + np.uint64(30)] = a0_30
+        out[n, cb + np.uint64(31)] = a0_31
         c0 += 32
     if c0 + 16 <= m:
-        o0 = out[n0 + 0, oc + c0 : oc + c0 + 16]
-        a0_0, a0_1, a0_2, a0_3, a0_4, a0_5, a0_6, a0_7, a0_8, a0_9, a0_10, a0_11, a0_12, a0_13, a0_14, a0_15 = (
-            o0[0],
-            o0[1],
-            o0[2],
-            o0[3],
-            o0[4],
-            o0[5],
-            o0[6],
-            o0[7],
-            o0[8],
-            o0[9],
-            o0[10],
-            o0[11],
-            o0[12],
-            o0[13],
-            o0[14],
-            o0[15],
-        )
-        for i in range(k):
-            row = M[i, c0 : c0 + 16]
-            x0 = A[n0 + 0, ac + i]
-            a0_0 += x0 * row[0]
-            a0_1 += x0 * row[1]
-            a0_2 += x0 * row[2]
-            a0_3 += x0 * row[3]
-            a0_4 += x0 * row[4]
-            a0_5 += x0 * row[5]
-            a0_6 += x0 * row[6]
-            a0_7 += x0 * row[7]
-            a0_8 += x0 * row[8]
-            a0_9 += x0 * row[9]
-            a0_10 += x0 * row[10]
-            a0_11 += x0 * row[11]
-            a0_12 += x0 * row[12]
-            a0_13 += x0 * row[13]
-            a0_14 += x0 * row[14]
-            a0_15 += x0 * row[15]
-        o0[0] = a0_0
-        o0[1] = a0_1
-        o0[2] = a0_2
-        o0[3] = a0_3
-        o0[4] = a0_4
-        o0[5] = a0_5
-        o0[6] = a0_6
-        o0[7] = a0_7
-        o0[8] = a0_8
-        o0[9] = a0_9
-        o0[10] = a0_10
-        o0[11] = a0_11
-        o0[12] = a0_12
-        o0[13] = a0_13
-        o0[14] = a0_14
-        o0[15] = a0_15
+        cb = np.uint64(oc + c0)
+        mb = np.uint64(c0)
+        a0_0 = out[n, cb + np.uint64(0)]
+        a0_1 = out[n, cb + np.uint64(1)]
+        a0_2 = out[n, cb + np.uint64(2)]
+        a0_3 = out[n, cb + np.uint64(3)]
+        a0_4 = out[n, cb + np.uint64(4)]
+        a0_5 = out[n, cb + np.uint64(5)]
+        a0_6 = out[n, cb + np.uint64(6)]
+        a0_7 = out[n, cb + np.uint64(7)]
+        a0_8 = out[n, cb + np.uint64(8)]
+        a0_9 = out[n, cb + np.uint64(9)]
+        a0_10 = out[n, cb + np.uint64(10)]
+        a0_11 = out[n, cb + np.uint64(11)]
+        a0_12 = out[n, cb + np.uint64(12)]
+        a0_13 = out[n, cb + np.uint64(13)]
+        a0_14 = out[n, cb + np.uint64(14)]
+        a0_15 = out[n, cb + np.uint64(15)]
+        for i in range(np.uint64(k)):
+            x0 = a[i]
+            a0_0 += x0 * M[i, mb + np.uint64(0)]
+            a0_1 += x0 * M[i, mb + np.uint64(1)]
+            a0_2 += x0 * M[i, mb + np.uint64(2)]
+            a0_3 += x0 * M[i, mb + np.uint64(3)]
+            a0_4 += x0 * M[i, mb + np.uint64(4)]
+            a0_5 += x0 * M[i, mb + np.uint64(5)]
+            a0_6 += x0 * M[i, mb + np.uint64(6)]
+            a0_7 += x0 * M[i, mb + np.uint64(7)]
+            a0_8 += x0 * M[i, mb + np.uint64(8)]
+            a0_9 += x0 * M[i, mb + np.uint64(9)]
+            a0_10 += x0 * M[i, mb + np.uint64(10)]
+            a0_11 += x0 * M[i, mb + np.uint64(11)]
+            a0_12 += x0 * M[i, mb + np.uint64(12)]
+            a0_13 += x0 * M[i, mb + np.uint64(13)]
+            a0_14 += x0 * M[i, mb + np.uint64(14)]
+            a0_15 += x0 * M[i, mb + np.uint64(15)]
+        out[n, cb + np.uint64(0)] = a0_0
+        out[n, cb + np.uint64(1)] = a0_1
+        out[n, cb + np.uint64(2)] = a0_2
+        out[n, cb + np.uint64(3)] = a0_3
+        out[n, cb + np.uint64(4)] = a0_4
+        out[n, cb + np.uint64(5)] = a0_5
+        out[n, cb + np.uint64(6)] = a0_6
+        out[n, cb + np.uint64(7)] = a0_7
+        out[n, cb + np.uint64(8)] = a0_8
+        out[n, cb + np.uint64(9)] = a0_9
+        out[n, cb + np.uint64(10)] = a0_10
+        out[n, cb + np.uint64(11)] = a0_11
+        out[n, cb + np.uint64(12)] = a0_12
+        out[n, cb + np.uint64(13)] = a0_13
+        out[n, cb + np.uint64(14)] = a0_14
+        out[n, cb + np.uint64(15)] = a0_15
         c0 += 16
     if c0 + 8 <= m:
-        o0 = out[n0 + 0, oc + c0 : oc + c0 + 8]
-        a0_0, a0_1, a0_2, a0_3, a0_4, a0_5, a0_6, a0_7 = o0[0], o0[1], o0[2], o0[3], o0[4], o0[5], o0[6], o0[7]
-        for i in range(k):
-            row = M[i, c0 : c0 + 8]
-            x0 = A[n0 + 0, ac + i]
-            a0_0 += x0 * row[0]
-            a0_1 += x0 * row[1]
-            a0_2 += x0 * row[2]
-            a0_3 += x0 * row[3]
-            a0_4 += x0 * row[4]
-            a0_5 += x0 * row[5]
-            a0_6 += x0 * row[6]
-            a0_7 += x0 * row[7]
-        o0[0] = a0_0
-        o0[1] = a0_1
-        o0[2] = a0_2
-        o0[3] = a0_3
-        o0[4] = a0_4
-        o0[5] = a0_5
-        o0[6] = a0_6
-        o0[7] = a0_7
+        cb = np.uint64(oc + c0)
+        mb = np.uint64(c0)
+        a0_0 = out[n, cb + np.uint64(0)]
+        a0_1 = out[n, cb + np.uint64(1)]
+        a0_2 = out[n, cb + np.uint64(2)]
+        a0_3 = out[n, cb + np.uint64(3)]
+        a0_4 = out[n, cb + np.uint64(4)]
+        a0_5 = out[n, cb + np.uint64(5)]
+        a0_6 = out[n, cb + np.uint64(6)]
+        a0_7 = out[n, cb + np.uint64(7)]
+        for i in range(np.uint64(k)):
+            x0 = a[i]
+            a0_0 += x0 * M[i, mb + np.uint64(0)]
+            a0_1 += x0 * M[i, mb + np.uint64(1)]
+            a0_2 += x0 * M[i, mb + np.uint64(2)]
+            a0_3 += x0 * M[i, mb + np.uint64(3)]
+            a0_4 += x0 * M[i, mb + np.uint64(4)]
+            a0_5 += x0 * M[i, mb + np.uint64(5)]
+            a0_6 += x0 * M[i, mb + np.uint64(6)]
+            a0_7 += x0 * M[i, mb + np.uint64(7)]
+        out[n, cb + np.uint64(0)] = a0_0
+        out[n, cb + np.uint64(1)] = a0_1
+        out[n, cb + np.uint64(2)] = a0_2
+        out[n, cb + np.uint64(3)] = a0_3
+        out[n, cb + np.uint64(4)] = a0_4
+        out[n, cb + np.uint64(5)] = a0_5
+        out[n, cb + np.uint64(6)] = a0_6
+        out[n, cb + np.uint64(7)] = a0_7
         c0 += 8
-    for r in range(1):
-        for i in range(k):
-            x = A[n0 + r, ac + i]
-            for c in range(c0, m):
-                out[n0 + r, oc + c] += x * M[i, c]
+    for i in range(k):
+        x = a[i]
+        for c in range(c0, m):
+            out[n0, oc + c] += x * M[i, c]
 
 
 @_kernel(fastmath=_FM_SUM, inline="always")
@@ -1191,14 +938,11 @@ def _signals(
             _activate(pot, mean, slope, uoffs[layer], uoffs[layer + 1], act)
     for layer in range(n_hidden):
         iv = inv_var[layer]
-        a, b = offs[layer], offs[layer + 1]
-        w16 = (b - a) - (b - a) % 16
+        # unsigned columns: with signed ones numba's negative-index wrap kept this loop from vectorising
+        lo, hi = np.uint64(offs[layer]), np.uint64(offs[layer + 1])
         for n in range(n_batch):
-            sr, hr, mr, slr = sig[n, a:b], h[n, a:b], mean[n, a:b], slope[n, a:b]
-            for k0 in range(0, w16, 16):
-                _signal16(sr, hr, mr, slr, iv, k0)
-            for k in range(w16, b - a):
-                sr[k] = (hr[k] - mr[k]) * slr[k] * iv
+            for k in range(lo, hi):
+                sig[n, k] = (h[n, k] - mean[n, k]) * slope[n, k] * iv
     start = uoffs[n_hidden]
     stop = uoffs[n_hidden + 1]
     if head == HEAD_CATEGORICAL:
@@ -1220,14 +964,10 @@ def _hidden_gradient(h, Ws, WTs, offs, uoffs, inv_var, mean, sig, layer, grad):
     ``(g(pot) - H^l) / sigma_l^2 + signal^{l+1} (W^{l+1})^T`` (the product on the transposed copy)."""
     n_batch = h.shape[0]
     iv = inv_var[layer]
-    a, b = offs[layer], offs[layer + 1]
-    w16 = (b - a) - (b - a) % 16
+    lo, hi = np.uint64(offs[layer]), np.uint64(offs[layer + 1])
     for n in range(n_batch):
-        gr, hr, mr = grad[n, a:b], h[n, a:b], mean[n, a:b]
-        for k0 in range(0, w16, 16):
-            _prior16(gr, hr, mr, iv, k0)
-        for k in range(w16, b - a):
-            gr[k] = (mr[k] - hr[k]) * iv
+        for k in range(lo, hi):
+            grad[n, k] = (mean[n, k] - h[n, k]) * iv
     up = uoffs[layer + 1]
     _product(sig, up, uoffs[layer + 2] - up, WTs[layer + 1], Ws[layer + 1], grad, offs[layer], n_batch)
 
@@ -1291,14 +1031,10 @@ def settle(
         for layer in range(n_hidden):
             _hidden_gradient(h, Ws, WTs, offs, uoffs, inv_var, mean, sig, layer, grad)
             alpha = np.float32(steps[layer])
-            a, b = offs[layer], offs[layer + 1]
-            w16 = (b - a) - (b - a) % 16
+            lo, hi = np.uint64(offs[layer]), np.uint64(offs[layer + 1])
             for n in range(n_batch):
-                hr, gr = h[n, a:b], grad[n, a:b]
-                for k0 in range(0, w16, 16):
-                    _ascend16(hr, gr, alpha, k0)
-                for k in range(w16, b - a):
-                    hr[k] += alpha * gr[k]
+                for k in range(lo, hi):
+                    h[n, k] += alpha * grad[n, k]
         if noise.shape[0] > 0:
             for n in range(n_batch):
                 for k in range(n_h):
