@@ -54,7 +54,8 @@ ALGOS = {
     # the same with the softmax temperature 4 instead of 8: the output layer barely learns (rate 4e-8), so at T 8 the
     # policy stays too random to come to rest on the pad (runs that hover until the time limit)
     "mapprop_gamma99_t4": ("mapprop", {"gamma": 0.99, "temperature": 4.0}),
-    # gamma 0.995: a longer horizon still (the landing bonus from where a hovering lander is weighs more)
+    # gamma 0.995: a longer horizon still (the landing bonus from where a hovering lander is weighs more); also
+    # run on Acrobot-v1 (-1 a step until the goal: the same question of horizon)
     "mapprop_gamma995": ("mapprop", {"gamma": 0.995}),
     # Acrobot-v1: the critic's rates 4x (the best cell of the sensitivity sweep, 3 seeds)
     "mapprop_critic_x4": (
