@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import sys
 import time
 
 import numpy as np
@@ -178,6 +179,9 @@ def load_baseline(root: str):
     for name in ("kernel", "optim"):
         spec = importlib.util.spec_from_file_location(f"baseline_{name}", os.path.join(root, "sb3_mapprop", f"{name}.py"))
         mod = importlib.util.module_from_spec(spec)
+        # registered first: numba's cache records the module by name and imports it again when it loads
+        # the compiled code (an unregistered module is cached as '<dynamic>', which a later run cannot load)
+        sys.modules[spec.name] = mod  # type: ignore[union-attr]
         spec.loader.exec_module(mod)  # type: ignore[union-attr]
         mods.append(mod)
     return mods[0], mods[1]
@@ -283,7 +287,9 @@ def main() -> None:
     parser.add_argument("--min-time", type=float, default=0.3, help="rough seconds per measurement")
     parser.add_argument(
         "--baseline",
-        help="another checkout's root (e.g. a `git worktree` of an older commit): time its kernels too, in this process",
+        help="another checkout's root (e.g. a `git worktree` of an older commit): time its kernels too, in this "
+        "process. Its rows read slow: unchanged code (sample, Adam) measured 1.4-1.7x slower this way; compare "
+        "the settle with benchmarks.settle_ab (an A/A run there reads 0.94-1.01) or alternate separate runs",
     )
     args = parser.parse_args()
     th.set_num_threads(1)
@@ -311,8 +317,11 @@ def main() -> None:
             per = "" if "Adam" in label or "norms" in label else f"{t / batch * 1e6:.1f}"
             gfs = "" if gf is None else f"{gf:.1f}"
             if args.baseline:
-                tb = results["baseline"][i][1]
-                print(f"| {batch} | {label} | {tb * 1e6:.1f} | {t * 1e6:.1f} | {per} | {gfs} | {tb / t:.1f}x |", flush=True)
+                # the whole step as MAPProp takes it is timed for this checkout only (it goes through the backend)
+                base_rows = results["baseline"]
+                tb = base_rows[i][1] if i < len(base_rows) else None
+                before, ratio = ("", "") if tb is None else (f"{tb * 1e6:.1f}", f"{tb / t:.1f}x")
+                print(f"| {batch} | {label} | {before} | {t * 1e6:.1f} | {per} | {gfs} | {ratio} |", flush=True)
             else:
                 print(f"| {batch} | {label} | {t * 1e6:.1f} | {per} | {gfs} |", flush=True)
     print()
