@@ -12,6 +12,8 @@ CASES = [
     ("categorical", (7,), "relu"),
     ("gaussian", (64, 32), "softplus"),
     ("gaussian", (5, 4, 3), "softplus"),
+    # 56 and 24 units: the products' blocks of 32, 16 and 8 columns (and 8-wide remainders) all run
+    ("categorical", (56, 24), "softplus"),
 ]
 
 
