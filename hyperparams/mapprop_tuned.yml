@@ -57,15 +57,15 @@ CartPole-v1:
   lr_anneal_steps: 32500
 
 LunarLander-v3:
-  # Tuned: hyperparams/mapprop.yml's entry with gamma 0.99 instead of 0.98 (the landing bonus weighs more from
-  # where a hovering lander is). Seeds 0-4, 2500 episodes: 120.66 (32.88) against the YAML's 93.75 (30.88, 7
-  # seeds); seeds 5-9, not used to choose it: 110.01 (26.69); 115.34 (30.42) over ten. Five runs of ten still
-  # hover until the time limit in 43-61% of their last 1000 episodes.
+  # Tuned: hyperparams/mapprop.yml's entry with gamma 0.995 instead of 0.98 (the landing bonus weighs more from
+  # where a hovering lander is). Ten seeds, 2500 episodes: 126.45 (33.66) against 115.34 (30.42) with gamma 0.99
+  # (this entry before) and the YAML's 93.75 (30.88, 7 seeds); seeds 0-4 131.64, seeds 5-9 121.26. Three runs of
+  # ten still hover until the time limit in 52-66% of their last 1000 episodes.
   n_timesteps: !!float 2.5e6
   policy: 'MlpPolicy'
   n_envs: 1
   n_steps: 64
-  gamma: 0.99
+  gamma: 0.995
   gae_lambda: 0.97
   n_settle_steps: 20
   critic_rule: reference
