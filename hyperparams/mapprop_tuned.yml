@@ -58,8 +58,8 @@ CartPole-v1:
 
 LunarLander-v3:
   # Tuned: hyperparams/mapprop.yml's entry with gamma 0.995 instead of 0.98 (the landing bonus weighs more from
-  # where a hovering lander is). Ten seeds, 2500 episodes: 126.45 (33.66) against 115.34 (30.42) with gamma 0.99
-  # (this entry before) and the YAML's 93.75 (30.88, 7 seeds); seeds 0-4 131.64, seeds 5-9 121.26. Three runs of
+  # where a hovering lander is). Ten seeds, 2500 episodes: 126.28 (33.50) against 115.34 (30.42) with gamma 0.99
+  # (this entry before) and the YAML's 93.75 (30.88, 7 seeds); seeds 0-4 131.64, seeds 5-9 120.92. Three runs of
   # ten still hover until the time limit in 52-66% of their last 1000 episodes.
   n_timesteps: !!float 2.5e6
   policy: 'MlpPolicy'
