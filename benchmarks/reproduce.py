@@ -57,6 +57,8 @@ ALGOS = {
     # gamma 0.995: a longer horizon still (the landing bonus from where a hovering lander is weighs more); also
     # run on Acrobot-v1 (-1 a step until the goal: the same question of horizon)
     "mapprop_gamma995": ("mapprop", {"gamma": 0.995}),
+    # LunarLander-v3: the zoo's PPO horizon (0.999), the next step of 0.98 -> 0.99 -> 0.995
+    "mapprop_gamma999": ("mapprop", {"gamma": 0.999}),
     # Acrobot-v1: the critic's rates 4x (the best cell of the sensitivity sweep, 3 seeds)
     "mapprop_critic_x4": (
         "mapprop",
