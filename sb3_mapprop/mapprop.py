@@ -155,7 +155,7 @@ class MAPProp(OnPolicyAlgorithm):
         each layer's rate is this times its scale (``actor_lr_scales``, ``critic_lr_scales``)
     :param n_steps: steps per env per rollout. Online, learning is per step whatever it is, and a longer
         rollout pays SB3's per-rollout cost less often: the default there is 64 (with one
-        env about 1.2x the steps per second of one-step rollouts, the same weights). The other modes
+        env about 1.3x the steps per second of one-step rollouts, the same weights). The other modes
         default to 1 (their updates or learning-rate schedule follow the rollouts)
     :param gamma: discount factor
     :param gae_lambda: lambda: the eligibility-trace decay (online) or GAE's lambda (gae)
