@@ -59,6 +59,12 @@ ALGOS = {
     "mapprop_gamma995": ("mapprop", {"gamma": 0.995}),
     # LunarLander-v3: the zoo's PPO horizon (0.999), the next step of 0.98 -> 0.99 -> 0.995
     "mapprop_gamma999": ("mapprop", {"gamma": 0.999}),
+    # LunarLander-v3: gamma 0.995 with a lower softmax temperature. The actor's upper layers barely learn (rates
+    # 4e-6 and 4e-8), so T bounds how deterministic the policy can become; a run that hovers is one whose lander
+    # reaches the pad and keeps firing its engines, never coming to rest for the +100. T 4, and the paper's
+    # Table 3 value T 2 (the reference code uses 8)
+    "mapprop_gamma995_t4": ("mapprop", {"gamma": 0.995, "temperature": 4.0}),
+    "mapprop_gamma995_t2": ("mapprop", {"gamma": 0.995, "temperature": 2.0}),
     # Acrobot-v1: the critic's rates 4x (the best cell of the sensitivity sweep, 3 seeds)
     "mapprop_critic_x4": (
         "mapprop",
