@@ -42,6 +42,10 @@ def plain_loop(model: MAPProp, env: gym.Env, steps: int, seed: int) -> None:
     start = np.ones(1, dtype=np.float32)
     sample = backend.sample(obs)
     stepper = backend.online_stepper(model.n_settle_steps, step_sizes, model.critic_rule, traces)
+    # a constant rate with the scales annealing: the compiled step sets the rates (as MAPProp.learn's rollouts do)
+    planned = model._constant_schedule() and not model._rates_fixed()
+    if planned:
+        model._plan_rates(stepper)
     with th.no_grad():
         for t in range(steps):
             action = np.clip(sample.actions, env.action_space.low, env.action_space.high)[0] if box else sample.actions[0]
@@ -57,11 +61,13 @@ def plain_loop(model: MAPProp, env: gym.Env, steps: int, seed: int) -> None:
             delta = rewards + gamma * next_sample.values * (1.0 - dones) - sample.values
             model.num_timesteps = t + 1
             model._current_progress_remaining = 1.0 - (t + 1) / steps
-            model._update_learning_rate()
+            if not planned:
+                model._update_learning_rate()
             x = backend.features(obs)
             decay = (decay_rate * (1.0 - start)).astype(np.float32)
             args = optimizer.step_arguments()  # None before the first step made the optimizer's state
             if args is None:
+                model._update_learning_rate()  # the optimizer's own step reads the groups' rates
                 batch = OnlineBatch(
                     sample.actions, sample.actor_hidden, sample.critic_hidden, sample.critic_output, sample.values, delta,
                     decay,
@@ -69,7 +75,7 @@ def plain_loop(model: MAPProp, env: gym.Env, steps: int, seed: int) -> None:
                 backend.online_update(x, batch, model.n_settle_steps, step_sizes, model.critic_rule, traces)
                 bad = optimizer.checked_step()
             else:
-                _, bad = stepper.step(x, sample, delta, decay, args)
+                _, bad = stepper.step(x, sample, delta, decay, args, model._anneal_fraction() if planned else -1.0)
             if bad != -1:
                 raise FloatingPointError("non-finite update")
             obs, sample, start = next_obs[None], next_sample, dones

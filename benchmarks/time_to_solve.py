@@ -52,11 +52,15 @@ class SolveTimer(BaseCallback):
         self.start = time.perf_counter()
 
     def _on_step(self) -> bool:
+        ended = False
         for info in self.locals["infos"]:
             if "episode" in info:
                 self.returns.append(float(info["episode"]["r"]))
                 self.episodes += 1
-        if len(self.returns) == WINDOW and np.mean(self.returns) >= self.threshold:
+                ended = True
+        # the mean moves only when an episode ends: taken every step it cost a one-env algorithm a few us per
+        # env step (np.mean over the deque) and a 16-env one a sixteenth of that
+        if ended and len(self.returns) == WINDOW and np.mean(self.returns) >= self.threshold:
             self.solved_at = (time.perf_counter() - self.start, self.num_timesteps, self.episodes)
             return False
         return True

@@ -724,12 +724,31 @@ class OnlineStepper:
         self.adam_state: Any = None  # the optimizer's state dict they were gathered from
         self._bundled: kernel.ArgBundle | None = None  # the constants and adam_args as one compiled-call argument
         self._bundled_adam: tuple | None = None
+        # the rates as a function of the anneal fraction, for the rollout (plan_rates): (base, first, last)
+        self._rate_plan = (np.zeros(1), np.zeros(0), np.zeros(0))
+        self.planned_rates = False
 
     def restart(self) -> None:
         """Ready for another rollout: statistics at zero, the optimizer's arguments and rates to be read again."""
         self.stats.fill(0.0)
-        self.fixed_rates = False
+        self.fixed_rates = self.planned_rates = False
         self.adam_args = self.adam_state = None
+
+    def plan_rates(self, base: float, first: list[float], last: list[float]) -> None:
+        """Let the compiled step set the rates itself for the rest of the rollout, each parameter's
+        ``base * (first + (last - first) * frac)`` at the anneal fraction each step passes: the same float64
+        arithmetic as ``MAPProp._update_learning_rate``, without its Python per step.
+
+        :param first: each parameter's scale at the anneal's start, in the optimizer's order; ``last`` at its end
+        """
+        base_arr, first_arr, last_arr = self._rate_plan
+        if first_arr.shape[0] != len(first):
+            self._rate_plan = base_arr, first_arr, last_arr = np.zeros(1), np.zeros(len(first)), np.zeros(len(first))
+            self._bundled = None  # the bundle holds the plan's arrays
+        base_arr[0] = base
+        first_arr[:] = first
+        last_arr[:] = last
+        self.planned_rates = True
 
     def _sources_of(self, step_sizes: dict[str, list[float]], traces: EligibilityTraces) -> tuple:
         """The objects a stepper gathers from: the traces' views and the settle step sizes' arrays (new
@@ -753,7 +772,7 @@ class OnlineStepper:
         if self._bundled is None or kept is None or not _same_objects(kept, adam_args):
             self._bundled = kernel.make_bundle((
                 self._head, self._actor_static, self._actor_layout, self._actor_tail, self._critic_static,
-                self._critic_layout, self._critic_tail, adam_args, self.n_actor,
+                self._critic_layout, self._critic_tail, adam_args, self.n_actor, self._rate_plan,
             ))  # fmt: skip
         self._bundled_adam = adam_args  # the same objects: later steps of the rollout pass this tuple
         return self._bundled
@@ -771,25 +790,27 @@ class OnlineStepper:
         return sample.actor_hidden.copy(), a_idx, a_val, sample.critic_hidden.copy(), sample.critic_output, sample.values
 
     def step(
-        self, x: np.ndarray, sample: PolicySample, delta: np.ndarray, decay: np.ndarray, adam_args: tuple
+        self, x: np.ndarray, sample: PolicySample, delta: np.ndarray, decay: np.ndarray, adam_args: tuple, frac: float = -1.0
     ) -> tuple[np.ndarray, int]:
         """One update from ``sample`` (taken at ``x``) with TD error ``delta``.
 
+        :param frac: the anneal fraction the planned rates are set for first (:meth:`plan_rates`); -1: the
+            rates in ``adam_args`` as they are
         :return: the gradients' squared norms and :meth:`KernelBackend.online_step`'s ``bad``
         """
         a_h, a_idx, a_val, c_h, c_out, c_before = self._step_values(sample)
         squares, bad = online_step_bundled(
-            self._bundle(adam_args), x, delta, decay, a_h, a_idx, a_val, c_h, c_out, c_before, self.stats
+            self._bundle(adam_args), x, delta, decay, a_h, a_idx, a_val, c_h, c_out, c_before, self.stats, frac
         )
         return squares, int(bad)
 
     def step_stored(
         self, x: np.ndarray, sample: PolicySample, buffer: Any, t: int, next_values: np.ndarray, next_dones: np.ndarray,
-        gamma: float, decay_rate: float, adam_args: tuple,
+        gamma: float, decay_rate: float, adam_args: tuple, frac: float = -1.0,
     ) -> tuple[np.ndarray, int]:  # fmt: skip
         """:meth:`step` for stored step ``t`` of ``buffer`` (a ``MAPPropRolloutBuffer``), its TD error (written to
         the buffer's advantages, as ``td_error``) and the traces' decay (``decay_rate`` = ``gamma * lambda``, 0
-        where an episode started) computed in the same compiled call."""
+        where an episode started) computed in the same compiled call; ``frac`` as :meth:`step`'s."""
         n = x.shape[0]
         if self._decay.shape[0] != n:
             self._decay = np.zeros(n, dtype=np.float32)
@@ -797,7 +818,7 @@ class OnlineStepper:
         squares, bad = online_td_step_bundled(
             self._bundle(adam_args), x, buffer.advantages[t], self._decay, a_h, a_idx, a_val, c_h, c_out, c_before,
             self.stats, buffer.rewards, buffer.values, buffer.episode_starts, t, next_values, next_dones, np.float32(gamma),
-            np.float32(decay_rate),
+            np.float32(decay_rate), frac,
         )  # fmt: skip
         return squares, int(bad)
 

@@ -611,37 +611,41 @@ class MAPProp(OnPolicyAlgorithm):
         online = self.mode == "online"
         tools = self._update_tools() if online else None
         stepper = self._online_stepper(tools) if tools is not None else None
-        while n_steps < n_rollout_steps:
-            sample = self._sample_for(obs)
-            actions = sample.actions
-            new_obs, rewards, dones, infos = env.step(actions if bounds is None else np.clip(actions, *bounds))
-            check_env_output(new_obs, rewards)
-            self.num_timesteps += env.num_envs
-            callback.update_locals(locals())
-            if not callback.on_step():
-                self._add_stepper_stats(stepper)
-                return False
-            self._update_info_buffer(infos, dones)
-            n_steps += 1
-            self._bootstrap_truncated(rewards, dones, infos)
-            rollout_buffer.add_sample(
-                obs,
-                actions,
-                rewards,
-                episode_starts,
-                sample.values,
-                sample.log_probs,
-                sample.actor_hidden,
-                sample.critic_hidden,
-                sample.critic_output,
-            )
-            if tools is not None:
-                # the forward sample at S_{t+1}, drawn before the update with delta_t (and reused to act there)
-                next_sample = self.policy.backend.sample_next(new_obs)
-                self._pending = (new_obs, next_sample)
-                self._online_update(rollout_buffer, obs, sample, next_sample.values, dones, tools, stepper)
-            obs, episode_starts = new_obs, dones
-            self._last_obs, self._last_episode_starts = self.policy.check_obs(new_obs), dones
+        try:
+            while n_steps < n_rollout_steps:
+                sample = self._sample_for(obs)
+                actions = sample.actions
+                new_obs, rewards, dones, infos = env.step(actions if bounds is None else np.clip(actions, *bounds))
+                check_env_output(new_obs, rewards)
+                self.num_timesteps += env.num_envs
+                callback.update_locals(locals())
+                if not callback.on_step():
+                    self._add_stepper_stats(stepper)
+                    return False
+                self._update_info_buffer(infos, dones)
+                n_steps += 1
+                self._bootstrap_truncated(rewards, dones, infos)
+                rollout_buffer.add_sample(
+                    obs,
+                    actions,
+                    rewards,
+                    episode_starts,
+                    sample.values,
+                    sample.log_probs,
+                    sample.actor_hidden,
+                    sample.critic_hidden,
+                    sample.critic_output,
+                )
+                if tools is not None:
+                    # the forward sample at S_{t+1}, drawn before the update with delta_t (and reused to act there)
+                    next_sample = self.policy.backend.sample_next(new_obs)
+                    self._pending = (new_obs, next_sample)
+                    self._online_update(rollout_buffer, obs, sample, next_sample.values, dones, tools, stepper)
+                obs, episode_starts = new_obs, dones
+                self._last_obs, self._last_episode_starts = self.policy.check_obs(new_obs), dones
+        finally:
+            # the compiled step set the rates itself (planned): the optimizer's groups are brought up to them
+            self._end_planned_rates(stepper)
         if online:
             self._add_stepper_stats(stepper)
             # every step's TD error is in the buffer already (lambda 0: its advantage)
@@ -959,15 +963,40 @@ class MAPProp(OnPolicyAlgorithm):
         if self._rates_fixed():
             self._update_learning_rate()  # once, for the rollout
             stepper.fixed_rates = True
+        elif self._constant_schedule() and self.n_steps > 2:
+            # planning costs two Python rate updates per rollout (before and after it): shorter rollouts set them
+            # per step, as cheaply
+            self._plan_rates(stepper)
         return stepper
+
+    def _constant_schedule(self) -> bool:
+        schedule = self.lr_schedule
+        if isinstance(schedule, FloatSchedule):
+            schedule = schedule.value_schedule
+        return isinstance(schedule, ConstantSchedule)
 
     def _rates_fixed(self) -> bool:
         """Whether no learning rate can change before the next rollout: a constant schedule and the
         per-layer scales' annealing over (SB3 itself sets the rates once per rollout, in ``train()``)."""
-        schedule = self.lr_schedule
-        if isinstance(schedule, FloatSchedule):
-            schedule = schedule.value_schedule
-        return isinstance(schedule, ConstantSchedule) and self._anneal_fraction() >= 1.0
+        return self._constant_schedule() and self._anneal_fraction() >= 1.0
+
+    def _plan_rates(self, stepper: OnlineStepper) -> None:
+        """A constant schedule with the per-layer scales still annealing: the compiled step sets every rate from
+        the anneal fraction it is passed, the arithmetic of :meth:`_update_learning_rate`, whose Python cost a
+        few microseconds per step. The scales are read once, for the rollout (a callback that changes them is
+        seen from the next rollout on, as SB3's rates are set once per rollout)."""
+        self._update_learning_rate()  # the groups' scales (_group_scales) for these scales
+        groups = self.policy.optimizer.param_groups
+        first = [scale for group, scale in zip(groups, self._group_scales[0], strict=True) for _ in group["params"]]
+        last = [scale for group, scale in zip(groups, self._group_scales[1], strict=True) for _ in group["params"]]
+        stepper.plan_rates(self.lr_schedule(self._current_progress_remaining), first, last)
+
+    def _end_planned_rates(self, stepper: OnlineStepper | None) -> None:
+        """After a rollout whose compiled steps set the rates (:meth:`_plan_rates`): the optimizer's groups
+        brought to the last step's rates (the same values), and its rate array marked as written from outside."""
+        if stepper is not None and stepper.planned_rates:
+            self._update_learning_rate()
+            self.policy.optimizer.rates_written()  # type: ignore[attr-defined]
 
     def _stepper_adam_args(self, stepper: OnlineStepper) -> tuple | None:
         """The optimizer step's arguments, gathered once per rollout (per step they cost as much as the
@@ -978,7 +1007,7 @@ class MAPProp(OnPolicyAlgorithm):
         if stepper.adam_args is None or stepper.adam_state is not optimizer.state:
             stepper.adam_args = optimizer.step_arguments()  # type: ignore[attr-defined]
             stepper.adam_state = optimizer.state
-        elif not stepper.fixed_rates:
+        elif not (stepper.fixed_rates or stepper.planned_rates):
             optimizer.refresh_rates()  # type: ignore[attr-defined]
         return stepper.adam_args
 
@@ -1005,16 +1034,22 @@ class MAPProp(OnPolicyAlgorithm):
         t = buf.pos - 1
         # the rates SB3's learn loop would set before a train() after this step
         self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
-        if stepper is None or not stepper.fixed_rates:
+        planned = stepper is not None and stepper.planned_rates
+        if stepper is None or not (stepper.fixed_rates or planned):
             self._update_learning_rate()
         adam_args = self._stepper_adam_args(stepper) if stepper is not None else None
         if adam_args is not None and isinstance(next_values, np.ndarray) and next_values.dtype == np.float32:
             assert stepper is not None
             x = sample.features if sample.features is not None else self.policy.backend.features(obs)
             decay_rate = self.gamma * self.gae_lambda
-            squares, bad = stepper.step_stored(x, sample, buf, t, next_values, next_dones, self.gamma, decay_rate, adam_args)
+            frac = self._anneal_fraction() if planned else -1.0
+            squares, bad = stepper.step_stored(
+                x, sample, buf, t, next_values, next_dones, self.gamma, decay_rate, adam_args, frac
+            )
             self._refuse_bad_step(squares, bad)
             return
+        if planned:  # this step goes through the optimizer's own step, which reads the groups' rates
+            self._update_learning_rate()
         delta = buf.td_error(t, next_values, next_dones)
         decay = (self.gamma * self.gae_lambda * (1.0 - buf.episode_starts[t])).astype(np.float32)
         # the sample itself, not its copy in the buffer (the same values; the buffer's actions are floats)

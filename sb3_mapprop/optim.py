@@ -240,10 +240,26 @@ def online_td_step_logged(
 
 
 @njit(cache=True, inline="always")
-def _bundled_online_args(bundle, x, delta, decay, a_h, a_idx, a_val, c_h, c_out, c_before):
+def annealed_rates(lrs, plan, frac):
+    """Every parameter's rate at anneal fraction ``frac`` (``frac < 0``: the rates are left as they are), as
+    ``MAPProp._update_learning_rate`` sets them: ``base * (first + (last - first) * frac)``, the same float64
+    arithmetic (this function has no fast-math flags, so nothing is contracted or reordered).
+
+    :param plan: ``(base, first, last)``: the base rate (one-element array) and each parameter's scales
+    """
+    if frac >= 0.0:
+        base, first, last = plan
+        for a in range(lrs.size):
+            lrs[a] = base[0] * (first[a] + (last[a] - first[a]) * frac)
+
+
+@njit(cache=True, inline="always")
+def _bundled_online_args(bundle, x, delta, decay, a_h, a_idx, a_val, c_h, c_out, c_before, frac):
     """:func:`sb3_mapprop.kernel.online_update`'s arguments from a stepper's bundle (its constants, see
-    ``OnlineStepper``) and the step's own values; with the bundle's Adam arguments and ``n_actor``."""
-    head, a_static, a_layout, a_tail, c_static, c_layout, c_tail, adam_args, n_actor = bundle.items
+    ``OnlineStepper``) and the step's own values; with the bundle's Adam arguments and ``n_actor``. The Adam
+    arguments' rates are first brought to anneal fraction ``frac`` (:func:`annealed_rates`)."""
+    head, a_static, a_layout, a_tail, c_static, c_layout, c_tail, adam_args, n_actor, plan = bundle.items
+    annealed_rates(adam_args[5], plan, frac)
     online_args = (
         x, delta, decay, *head, *a_static, a_h, *a_layout, a_idx, a_val, *a_tail,
         *c_static, c_h, *c_layout, c_out, c_before, *c_tail,
@@ -252,23 +268,29 @@ def _bundled_online_args(bundle, x, delta, decay, a_h, a_idx, a_val, c_h, c_out,
 
 
 @njit(cache=True)
-def online_step_bundled(bundle, x, delta, decay, a_h, a_idx, a_val, c_h, c_out, c_before, stats):
-    """:func:`online_update_step_logged` with the constant arguments in one :class:`~sb3_mapprop.kernel.ArgBundle`.
+def online_step_bundled(bundle, x, delta, decay, a_h, a_idx, a_val, c_h, c_out, c_before, stats, frac):
+    """:func:`online_update_step_logged` with the constant arguments in one :class:`~sb3_mapprop.kernel.ArgBundle`
+    and the rates at anneal fraction ``frac`` (:func:`annealed_rates`; ``-1.0``: as they are).
 
     :return: ``(squared norms, bad)`` as :func:`online_update_step`'s
     """
-    online_args, adam_args, n_actor = _bundled_online_args(bundle, x, delta, decay, a_h, a_idx, a_val, c_h, c_out, c_before)
+    online_args, adam_args, n_actor = _bundled_online_args(
+        bundle, x, delta, decay, a_h, a_idx, a_val, c_h, c_out, c_before, frac
+    )
     return online_update_step_logged(online_args, adam_args, stats, n_actor)
 
 
 @njit(cache=True)
 def online_td_step_bundled(
     bundle, x, delta, decay, a_h, a_idx, a_val, c_h, c_out, c_before, stats, rewards, values, starts, t, next_values,
-    next_dones, gamma, decay_rate,
+    next_dones, gamma, decay_rate, frac,
 ):  # fmt: skip
     """:func:`online_td_step_logged` with the constant arguments in one :class:`~sb3_mapprop.kernel.ArgBundle`
-    (``delta`` is the buffer's ``advantages[t]``, written here)."""
-    online_args, adam_args, n_actor = _bundled_online_args(bundle, x, delta, decay, a_h, a_idx, a_val, c_h, c_out, c_before)
+    (``delta`` is the buffer's ``advantages[t]``, written here) and the rates at anneal fraction ``frac``
+    (:func:`annealed_rates`; ``-1.0``: as they are)."""
+    online_args, adam_args, n_actor = _bundled_online_args(
+        bundle, x, delta, decay, a_h, a_idx, a_val, c_h, c_out, c_before, frac
+    )
     return online_td_step_logged(
         online_args, adam_args, stats, n_actor, rewards, values, starts, t, next_values, next_dones, gamma, decay_rate
     )
@@ -515,6 +537,11 @@ class KernelAdam(th.optim.Adam):
                 self._rates = np.array(per_param, dtype=np.float64)
             self._rates_key = rates
         return self._rates
+
+    def rates_written(self) -> None:
+        """The rate array :meth:`step_arguments` returned was written by a compiled step (the algorithm's
+        planned rates): it is rewritten from the groups' ``lr`` at its next read."""
+        self._rates_key = None
 
     def refresh_rates(self) -> None:
         """Bring the rates in the arguments :meth:`step_arguments` returned up to the groups' current ``lr``."""

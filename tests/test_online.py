@@ -299,6 +299,38 @@ def test_fixed_rates_gather_the_optimizer_step_once_per_rollout_and_again_after_
         assert torch.equal(fast.policy.optimizer.state[a]["exp_avg"], general.policy.optimizer.state[b]["exp_avg"])
 
 
+def test_annealed_scales_are_set_in_the_compiled_step_as_python_sets_them(monkeypatch):
+    """A constant rate with the per-layer scales annealing: the compiled step sets the rates itself each step.
+    The weights and Adam moments end bit for bit as when Python sets the rates every step, over an anneal
+    that ends mid-rollout (and a callback that reloads the optimizer's state); afterwards the groups hold the
+    rates of the last step and the optimizer's rate array matches them."""
+    anneal = dict(
+        actor_lr_scales_end=[0.1, 1e-4, 1e-5], critic_lr_scales_end=[0.2, 2e-4, 2e-5], lr_anneal_steps=150, n_steps=64
+    )
+    models = []
+    for planned in (True, False):
+        if not planned:
+            monkeypatch.setattr(MAPProp, "_plan_rates", lambda self, stepper: None)
+        model = MAPProp("MlpPolicy", make_vec_env("CartPole-v1", n_envs=1, seed=0), seed=0, **anneal)
+        assert not model._rates_fixed()
+        model.learn(128, callback=_ReloadOptimizer(at=40))
+        stepper = model.policy.backend._stepper
+        assert stepper.planned_rates is planned
+        model.learn(128, reset_num_timesteps=False)  # the anneal ends at step 150, in this rollout
+        models.append(model)
+    fast, general = models
+    for a, b in zip(fast.policy.parameters(), general.policy.parameters(), strict=True):
+        assert torch.equal(a, b)
+        assert torch.equal(fast.policy.optimizer.state[a]["exp_avg_sq"], general.policy.optimizer.state[b]["exp_avg_sq"])
+    groups = fast.policy.optimizer.param_groups
+    assert [g["lr"] for g in groups] == [g["lr"] for g in general.policy.optimizer.param_groups]
+    expected = {name: fast.layer_learning_rates(name) for name in ("actor", "critic")}
+    assert [g["lr"] for g in groups] == [expected[g["network"]][g["layer"]] for g in groups]
+    assert fast._anneal_fraction() == 1.0  # the end scales
+    rates = fast.policy.optimizer.step_arguments()[5]
+    assert rates.tolist() == [g["lr"] for g in groups for _ in g["params"]]
+
+
 def test_a_rate_schedule_still_sets_the_rates_every_step():
     """A schedule that moves with progress is not fixed: the rates follow it step by step, as before."""
 
