@@ -535,7 +535,7 @@ class KernelAdam(th.optim.Adam):
                 kept[:] = per_param
             else:
                 self._rates = np.array(per_param, dtype=np.float64)
-            self._rates_key = rates
+            self._rates_key: list[float] | None = rates
         return self._rates
 
     def rates_written(self) -> None:
