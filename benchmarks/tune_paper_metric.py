@@ -172,7 +172,7 @@ def yaml_trial(task: str, output_variance: bool = False) -> dict:
         "lr": hp["learning_rate"], "lr_decay": scales[1] / scales[0], "lr_decay_out": scales[2] / scales[1],
         "critic_lr_mult": critic_scales[0] / scales[0],
         "n_settle_steps": hp["n_settle_steps"], "temperature": hp.get("temperature", 1.0),
-        "gae_lambda": hp["gae_lambda"], "gamma": hp["gamma"], "n_steps": 1, "n_envs": hp["n_envs"],
+        "gae_lambda": hp["gae_lambda"], "gamma": hp["gamma"], "n_envs": hp["n_envs"],
     }  # fmt: skip
 
 

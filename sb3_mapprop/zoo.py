@@ -153,9 +153,11 @@ def write_report(study: optuna.Study, log_path: str) -> str:
 def sample_mapprop_params(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
     """
     Sample what matters for MAP propagation: per-layer variances and learning rates, N, T, lambda,
-    gamma, n_steps and n_envs. Variances grow and rates shrink with depth (the paper's finding), so
+    gamma and n_envs. Variances grow and rates shrink with depth (the paper's finding), so
     both are sampled as a first-layer value and ratios between layers (the rates: one to the second
-    layer, one from it to the output layer).
+    layer, one from it to the output layer). ``n_steps`` is not sampled: the online mode learns the same
+    from every rollout length (it sets only when callbacks and logs run), so the entry's own or the
+    default (64 steps online) applies.
     """
     var1 = trial.suggest_float("var1", 1e-3, 0.3, log=True)
     var_ratio = trial.suggest_float("var_ratio", 1.0, 10.0, log=True)
@@ -180,7 +182,6 @@ def sample_mapprop_params(trial: optuna.Trial, n_actions: int, n_envs: int, addi
             "temperature": trial.suggest_float("temperature", 0.5, 8.0, log=True),
             "gae_lambda": trial.suggest_categorical("gae_lambda", [0.8, 0.9, 0.95, 0.97, 0.99]),
             "gamma": trial.suggest_categorical("gamma", [0.95, 0.98, 0.99, 0.995]),
-            "n_steps": trial.suggest_categorical("n_steps", [1, 2, 4, 8]),
             "n_envs": trial.suggest_categorical("n_envs", N_ENVS_CHOICES),
         }
     )

@@ -56,10 +56,9 @@ SEARCH_SPACE = {
     "temperature": FloatDistribution(0.5, 8.0, log=True),
     "gae_lambda": CategoricalDistribution([0.8, 0.9, 0.95, 0.97, 0.99]),
     "gamma": CategoricalDistribution([0.95, 0.98, 0.99, 0.995]),
-    "n_steps": CategoricalDistribution([1, 2, 4, 8]),
     "n_envs": CategoricalDistribution(N_ENVS_CHOICES),
 }
-PASSED_THROUGH = ("n_settle_steps", "temperature", "gae_lambda", "gamma", "n_steps")
+PASSED_THROUGH = ("n_settle_steps", "temperature", "gae_lambda", "gamma")
 
 
 def expected_kwargs(p):
@@ -82,7 +81,7 @@ def expected_kwargs(p):
 def test_sampler_kwargs_follow_the_sampled_values():
     values = {"var1": 0.02, "var_ratio": 3.0, "critic_var1": 0.005, "critic_var_ratio": 7.0, "lr": 0.01,
               "lr_decay": 0.05, "lr_decay_out": 0.2, "critic_lr_mult": 2.5, "n_settle_steps": 10, "temperature": 2.0,
-              "gae_lambda": 0.9, "gamma": 0.98, "n_steps": 4, "n_envs": 2}  # fmt: skip
+              "gae_lambda": 0.9, "gamma": 0.98, "n_envs": 2}  # fmt: skip
     kwargs = sample_mapprop_params(FixedTrial(values), n_actions=2, n_envs=1, additional_args={})
     assert set(kwargs) == set(expected_kwargs(values))  # the raw draws and n_envs (read by the zoo) do not reach MAPProp
     assert kwargs["actor_variances"] == pytest.approx([0.02, 0.06, 0.06])
@@ -101,7 +100,8 @@ def test_sampler_kwargs_follow_the_sampled_values():
     assert model.policy.critic.head.variance == pytest.approx(0.035)
     assert model.settle_step_sizes("critic") == pytest.approx([0.0025, 0.0175])
     assert model.policy.actor.head.temperature == 2.0
-    assert (model.n_settle_steps, model.gamma, model.gae_lambda, model.n_steps) == (10, 0.98, 0.9, 4)
+    # n_steps is not sampled: online it changes nothing learned, and the default rollout length applies
+    assert (model.n_settle_steps, model.gamma, model.gae_lambda, model.n_steps) == (10, 0.98, 0.9, 64)
 
 
 def test_sampler_in_a_real_study_draws_the_declared_space_and_converts_like_trial_loading():
@@ -239,7 +239,8 @@ def test_optimize_local_sqlite_by_default(tmp_path):
     assert all(t.state.is_finished() for t in study.trials)
     assert any(t.state == optuna.trial.TrialState.COMPLETE for t in study.trials)
     params = study.trials[0].params
-    assert {"var1", "lr", "n_settle_steps", "temperature", "gae_lambda", "gamma", "n_steps", "n_envs"} <= set(params)
+    assert {"var1", "lr", "n_settle_steps", "temperature", "gae_lambda", "gamma", "n_envs"} <= set(params)
+    assert "n_steps" not in params
 
 
 def test_diverging_trials_are_pruned_with_their_reason_and_the_study_goes_on(tmp_path):
