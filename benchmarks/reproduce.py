@@ -65,6 +65,9 @@ ALGOS = {
     # Table 3 value T 2 (the reference code uses 8)
     "mapprop_gamma995_t4": ("mapprop", {"gamma": 0.995, "temperature": 4.0}),
     "mapprop_gamma995_t2": ("mapprop", {"gamma": 0.995, "temperature": 2.0}),
+    # Acrobot-v1: the softmax temperature either side of the YAML's 4
+    "mapprop_t2": ("mapprop", {"temperature": 2.0}),
+    "mapprop_t6": ("mapprop", {"temperature": 6.0}),
     # Acrobot-v1: the critic's rates 4x (the best cell of the sensitivity sweep, 3 seeds)
     "mapprop_critic_x4": (
         "mapprop",
