@@ -527,6 +527,13 @@ class MAPProp(OnPolicyAlgorithm):
             return [float(a) for a in given]
         return defaults.settle_step_sizes(getattr(self.policy, network).hidden_variances)
 
+    def _update_current_progress_remaining(self, num_timesteps: int, total_timesteps: int) -> None:
+        """As SB3's, held at 0 past ``total_timesteps``: a ``learn`` runs whole rollouts, so its last one can go up
+        to ``n_steps - 1`` steps per env past the total, and online every one of those steps is an optimizer step,
+        where a schedule such as ``lambda p: lr * p`` would give a negative rate (an ascent step)."""
+        super()._update_current_progress_remaining(num_timesteps, total_timesteps)
+        self._current_progress_remaining = max(0.0, self._current_progress_remaining)
+
     def _anneal_fraction(self) -> float:
         """How far the per-layer scales are annealed: steps per env over ``lr_anneal_steps`` (every env
         steps once per update, so n envs anneal over as many updates as one)."""

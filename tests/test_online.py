@@ -347,6 +347,24 @@ def test_a_rate_schedule_still_sets_the_rates_every_step():
     assert len(seen) == 100 and all(later < earlier for earlier, later in itertools.pairwise(seen[1:]))
 
 
+def test_a_linear_schedule_never_gives_a_negative_rate_past_the_total():
+    """learn(100) with 64-step rollouts runs 128 steps: the 28 past the total learn at the schedule's end value
+    (progress held at 0), not at a negative rate."""
+
+    class Rates(BaseCallback):
+        def _on_step(self) -> bool:
+            seen.append(self.model.policy.optimizer.param_groups[0]["lr"])
+            return True
+
+    seen: list[float] = []
+    model = MAPProp("MlpPolicy", "CartPole-v1", seed=0, n_steps=64, learning_rate=lambda progress: 1e-3 * progress)
+    model.learn(100, callback=Rates())
+    assert model.num_timesteps == 128 and len(seen) == 128
+    assert min(seen) == 0.0 and seen[-1] == 0.0  # each step's rate is read at the next step's callback
+    assert seen[99] > 0.0 and all(rate == 0.0 for rate in seen[101:])
+    assert model._current_progress_remaining == 0.0
+
+
 def test_the_stepper_is_kept_across_rollouts_until_what_it_gathered_changes():
     """One stepper serves every rollout (its statistics back at zero each time) until the settle step sizes
     change."""
