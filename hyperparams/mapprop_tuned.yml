@@ -58,9 +58,10 @@ CartPole-v1:
 
 LunarLander-v3:
   # Tuned: hyperparams/mapprop.yml's entry with gamma 0.995 instead of 0.98 (the landing bonus weighs more from
-  # where a hovering lander is). Ten seeds, 2500 episodes: 126.28 (33.50) against 115.34 (30.42) with gamma 0.99
-  # (this entry before) and the YAML's 93.75 (30.88, 7 seeds); seeds 0-4 131.64, seeds 5-9 120.92. Three runs of
-  # ten still hover until the time limit in 52-66% of their last 1000 episodes.
+  # where a hovering lander is) and the softmax temperature 4 instead of 8 (the actor's upper layers barely learn,
+  # so T bounds how deterministic the policy gets near the pad). Ten seeds, 2500 episodes: 136.93 (35.26), against
+  # 126.28 (33.50) with gamma 0.995 at T 8 (this entry before), 115.34 (30.42) with gamma 0.99 and the YAML's
+  # 93.75 (30.88, 7 seeds). Four runs of ten still hover until the time limit in 51-59% of their last 1000 episodes.
   n_timesteps: !!float 2.5e6
   policy: 'MlpPolicy'
   n_envs: 1
@@ -69,7 +70,7 @@ LunarLander-v3:
   gae_lambda: 0.97
   n_settle_steps: 20
   critic_rule: reference
-  temperature: 8.0
+  temperature: 4.0
   actor_variances: [0.06, 0.2, 0.2]
   critic_variances: [0.003, 0.01, 0.01]
   learning_rate: !!float 1e-2
