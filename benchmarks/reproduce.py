@@ -65,6 +65,7 @@ ALGOS = {
     # Table 3 value T 2 (the reference code uses 8)
     "mapprop_gamma995_t4": ("mapprop", {"gamma": 0.995, "temperature": 4.0}),
     "mapprop_gamma995_t2": ("mapprop", {"gamma": 0.995, "temperature": 2.0}),
+    "mapprop_gamma995_t3": ("mapprop", {"gamma": 0.995, "temperature": 3.0}),
     # Acrobot-v1: the softmax temperature either side of the YAML's 4
     "mapprop_t2": ("mapprop", {"temperature": 2.0}),
     "mapprop_t6": ("mapprop", {"temperature": 6.0}),
