@@ -347,6 +347,36 @@ def test_a_rate_schedule_still_sets_the_rates_every_step():
     assert len(seen) == 100 and all(later < earlier for earlier, later in itertools.pairwise(seen[1:]))
 
 
+def test_a_step_refused_on_the_planned_rate_path_changes_no_weight_and_leaves_the_groups_synced():
+    """The compiled step that sets its own rates refuses a step that would make a weight non-finite as the other
+    paths do: the weights stay those before that step, and the optimizer's groups are brought to the rates the
+    algorithm computes (the rollout's ``finally``)."""
+    from sb3_mapprop import NonFiniteUpdateError
+
+    class Blow(BaseCallback):
+        """At step 70 (the second rollout), the plan's base rate becomes one that overflows the first layer."""
+
+        def _on_step(self) -> bool:
+            if self.num_timesteps == 70:
+                stepper = self.model.policy.backend._stepper
+                assert stepper.planned_rates
+                stepper._rate_plan[0][0] = 1e39  # past float32: the step would make weights infinite
+                saved.extend(p.detach().clone() for p in self.model.policy.parameters())
+            return True
+
+    saved: list[torch.Tensor] = []
+    model = MAPProp(
+        "MlpPolicy", "CartPole-v1", seed=0, n_steps=64, actor_lr_scales_end=[0.1, 1e-4, 1e-5], lr_anneal_steps=1000
+    )
+    with pytest.raises(NonFiniteUpdateError):
+        model.learn(256, callback=Blow())
+    assert model.num_timesteps == 70
+    assert all(torch.equal(a, b) for a, b in zip(saved, model.policy.parameters(), strict=True))
+    expected = {name: model.layer_learning_rates(name) for name in ("actor", "critic")}
+    groups = model.policy.optimizer.param_groups
+    assert [g["lr"] for g in groups] == [expected[g["network"]][g["layer"]] for g in groups]
+
+
 def test_a_linear_schedule_never_gives_a_negative_rate_past_the_total():
     """learn(100) with 64-step rollouts runs 128 steps: the 28 past the total learn at the schedule's end value
     (progress held at 0), not at a negative rate."""
