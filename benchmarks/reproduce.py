@@ -66,6 +66,12 @@ ALGOS = {
     "mapprop_gamma995_t4": ("mapprop", {"gamma": 0.995, "temperature": 4.0}),
     "mapprop_gamma995_t2": ("mapprop", {"gamma": 0.995, "temperature": 2.0}),
     "mapprop_gamma995_t3": ("mapprop", {"gamma": 0.995, "temperature": 3.0}),
+    # the same at T 4 with the actor's variances halved: less noise in the hidden layers, the other source of the
+    # policy's randomness near the pad (a hovering lander keeps firing its engines)
+    "mapprop_gamma995_t4_avar_half": (
+        "mapprop",
+        {"gamma": 0.995, "temperature": 4.0, "actor_variances": [0.03, 0.1, 0.1]},
+    ),
     # Acrobot-v1: the softmax temperature either side of the YAML's 4
     "mapprop_t2": ("mapprop", {"temperature": 2.0}),
     "mapprop_t6": ("mapprop", {"temperature": 6.0}),
