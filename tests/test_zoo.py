@@ -104,6 +104,23 @@ def test_sampler_kwargs_follow_the_sampled_values():
     assert (model.n_settle_steps, model.gamma, model.gae_lambda, model.n_steps) == (10, 0.98, 0.9, 64)
 
 
+def test_a_study_with_trials_that_drew_n_steps_goes_on_with_the_sampler():
+    """Studies made before n_steps left the sampler's space: TPE goes on from their trials (a parameter absent
+    from later trials is allowed), and the new trials do not draw it."""
+    study = optuna.create_study(sampler=optuna.samplers.TPESampler(n_startup_trials=2, seed=0), direction="maximize")
+    for value in range(4):  # trials as the earlier sampler made them
+        trial = study.ask()
+        sample_mapprop_params(trial, n_actions=2, n_envs=1, additional_args={})
+        trial.suggest_categorical("n_steps", [1, 2, 4, 8])
+        study.tell(trial, float(value))
+    for _ in range(3):
+        trial = study.ask()
+        kwargs = sample_mapprop_params(trial, n_actions=2, n_envs=1, additional_args={})
+        study.tell(trial, 1.0)
+        assert "n_steps" not in trial.params and "n_steps" not in kwargs
+    assert all(t.state == optuna.trial.TrialState.COMPLETE for t in study.trials)
+
+
 def test_sampler_in_a_real_study_draws_the_declared_space_and_converts_like_trial_loading():
     study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0), direction="maximize")
     for _ in range(40):
