@@ -1,6 +1,6 @@
 """Rewrites of three kernel loops tried against the kernels as they are, each timed in one process (alternating,
 best of the repeats) with an identical-output check: unsigned indices in the trace step and in Adam's loop (the
-change that made the settle's element-wise loops vectorise), and the weights' transposes written column-major.
+change that made the settle's element-wise loops vectorise), and the weights' transposes written row by row.
 
     python -m benchmarks.kernel_variants
 

@@ -299,6 +299,25 @@ def test_fixed_rates_gather_the_optimizer_step_once_per_rollout_and_again_after_
         assert torch.equal(fast.policy.optimizer.state[a]["exp_avg"], general.policy.optimizer.state[b]["exp_avg"])
 
 
+class _FirstRate(BaseCallback):
+    """Records the first parameter group's rate at every step (``rates``)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.rates: list[float] = []
+
+    def _on_step(self) -> bool:
+        self.rates.append(self.model.policy.optimizer.param_groups[0]["lr"])
+        return True
+
+
+def assert_groups_at_the_algorithms_rates(model):
+    """Every optimizer group holds the rate ``MAPProp.layer_learning_rates`` gives its layer now."""
+    expected = {name: model.layer_learning_rates(name) for name in ("actor", "critic")}
+    groups = model.policy.optimizer.param_groups
+    assert [g["lr"] for g in groups] == [expected[g["network"]][g["layer"]] for g in groups]
+
+
 def test_annealed_scales_are_set_in_the_compiled_step_as_python_sets_them(monkeypatch):
     """A constant rate with the per-layer scales annealing: the compiled step sets the rates itself each step.
     The weights and Adam moments end bit for bit as when Python sets the rates every step, over an anneal
@@ -324,8 +343,7 @@ def test_annealed_scales_are_set_in_the_compiled_step_as_python_sets_them(monkey
         assert torch.equal(fast.policy.optimizer.state[a]["exp_avg_sq"], general.policy.optimizer.state[b]["exp_avg_sq"])
     groups = fast.policy.optimizer.param_groups
     assert [g["lr"] for g in groups] == [g["lr"] for g in general.policy.optimizer.param_groups]
-    expected = {name: fast.layer_learning_rates(name) for name in ("actor", "critic")}
-    assert [g["lr"] for g in groups] == [expected[g["network"]][g["layer"]] for g in groups]
+    assert_groups_at_the_algorithms_rates(fast)
     assert fast._anneal_fraction() == 1.0  # the end scales
     rates = fast.policy.optimizer.step_arguments()[5]
     assert rates.tolist() == [g["lr"] for g in groups for _ in g["params"]]
@@ -334,15 +352,11 @@ def test_annealed_scales_are_set_in_the_compiled_step_as_python_sets_them(monkey
 def test_a_rate_schedule_still_sets_the_rates_every_step():
     """A schedule that moves with progress is not fixed: the rates follow it step by step, as before."""
 
-    class Rates(BaseCallback):
-        def _on_step(self) -> bool:
-            seen.append(self.model.policy.optimizer.param_groups[0]["lr"])
-            return True
-
-    seen: list[float] = []
     model = MAPProp("MlpPolicy", "CartPole-v1", seed=0, n_steps=50, learning_rate=lambda progress: 1e-3 * progress)
     assert not model._rates_fixed()
-    model.learn(100, callback=Rates())
+    recorder = _FirstRate()
+    model.learn(100, callback=recorder)
+    seen = recorder.rates
     # each step's update set the rate of its progress: a new rate at every step after the first update
     assert len(seen) == 100 and all(later < earlier for earlier, later in itertools.pairwise(seen[1:]))
 
@@ -372,23 +386,17 @@ def test_a_step_refused_on_the_planned_rate_path_changes_no_weight_and_leaves_th
         model.learn(256, callback=Blow())
     assert model.num_timesteps == 70
     assert all(torch.equal(a, b) for a, b in zip(saved, model.policy.parameters(), strict=True))
-    expected = {name: model.layer_learning_rates(name) for name in ("actor", "critic")}
-    groups = model.policy.optimizer.param_groups
-    assert [g["lr"] for g in groups] == [expected[g["network"]][g["layer"]] for g in groups]
+    assert_groups_at_the_algorithms_rates(model)
 
 
 def test_a_linear_schedule_never_gives_a_negative_rate_past_the_total():
     """learn(100) with 64-step rollouts runs 128 steps: the 28 past the total learn at the schedule's end value
     (progress held at 0), not at a negative rate."""
 
-    class Rates(BaseCallback):
-        def _on_step(self) -> bool:
-            seen.append(self.model.policy.optimizer.param_groups[0]["lr"])
-            return True
-
-    seen: list[float] = []
     model = MAPProp("MlpPolicy", "CartPole-v1", seed=0, n_steps=64, learning_rate=lambda progress: 1e-3 * progress)
-    model.learn(100, callback=Rates())
+    recorder = _FirstRate()
+    model.learn(100, callback=recorder)
+    seen = recorder.rates
     assert model.num_timesteps == 128 and len(seen) == 128
     assert min(seen) == 0.0 and seen[-1] == 0.0  # each step's rate is read at the next step's callback
     assert seen[99] > 0.0 and all(rate == 0.0 for rate in seen[101:])
