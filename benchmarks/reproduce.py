@@ -72,6 +72,16 @@ ALGOS = {
         "mapprop",
         {"gamma": 0.995, "temperature": 4.0, "actor_variances": [0.03, 0.1, 0.1]},
     ),
+    # LunarLander-v3: gamma 0.995 and T 4 with the actor's output layer learning (the reference's rate for it is
+    # 4e-8, so its weights stay near their initial values): 10x and 100x that rate
+    "mapprop_gamma995_t4_out10": (
+        "mapprop",
+        {"gamma": 0.995, "temperature": 4.0, "actor_lr_scales": [0.4, 4.0e-4, 4.0e-5]},
+    ),
+    "mapprop_gamma995_t4_out100": (
+        "mapprop",
+        {"gamma": 0.995, "temperature": 4.0, "actor_lr_scales": [0.4, 4.0e-4, 4.0e-4]},
+    ),
     # Acrobot-v1: the softmax temperature either side of the YAML's 4
     "mapprop_t2": ("mapprop", {"temperature": 2.0}),
     "mapprop_t6": ("mapprop", {"temperature": 6.0}),
@@ -102,6 +112,22 @@ ALGOS = {
     # where the car starts, over 100 steps away, weighs 0.13 at gamma 0.98, 0.37 at 0.99, 0.61 at 0.995)
     "mapprop_tuned_g99": ("mapprop_tuned", {"gamma": 0.99}),
     "mapprop_tuned_g995": ("mapprop_tuned", {"gamma": 0.995}),
+    # MountainCarContinuous-v0: hyperparams/mapprop_tuned.yml's entry with the goal's bonus clipped to 10 or 20
+    # instead of 5 (the reference clips every reward to +-5: the +100 at the goal counts as 5, against action
+    # costs of up to 0.1 a step), and with the zoo's running reward normalisation in place of the clip. The
+    # Monitor records the env's own rewards, so the metric is unchanged.
+    "mapprop_tuned_goal10": (
+        "mapprop_tuned",
+        {"env_wrapper": [{"gymnasium.wrappers.ClipReward": {"min_reward": -5.0, "max_reward": 10.0}}, *MC_RESCALED[1:]]},
+    ),
+    "mapprop_tuned_goal20": (
+        "mapprop_tuned",
+        {"env_wrapper": [{"gymnasium.wrappers.ClipReward": {"min_reward": -5.0, "max_reward": 20.0}}, *MC_RESCALED[1:]]},
+    ),
+    "mapprop_tuned_normrew": (
+        "mapprop_tuned",
+        {"env_wrapper": MC_RESCALED[1:], "normalize": "dict(norm_obs=False, norm_reward=True)"},
+    ),
     # asynchronous MAP propagation (Algorithm 3) with hyperparams/mapprop_async.yml (the paper's Table 4)
     "mapprop_async": ("mapprop_async", {}),
     # the same with the random schedule (each hidden layer updates at a tick with probability 0.5)
