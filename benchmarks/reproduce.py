@@ -94,6 +94,11 @@ ALGOS = {
     # episodes on seeds 100-103), values rounded to 3 digits: the CartPole entry of hyperparams/mapprop_tuned.yml,
     # run as the paper's runs are (one-step rollouts, the online mode's weights are those of any n_steps)
     "mapprop_local_cartpole_t11": ("mapprop_tuned", {"n_envs": 1, "n_steps": 1}),
+    # CartPole-v1: the tuned entry with what its local studies did not vary: N (the settling steps) halved and
+    # doubled, and hidden layers twice as wide
+    "mapprop_tuned_n10": ("mapprop_tuned", {"n_settle_steps": 10}),
+    "mapprop_tuned_n40": ("mapprop_tuned", {"n_settle_steps": 40}),
+    "mapprop_tuned_wide": ("mapprop_tuned", {"policy_kwargs": "dict(net_arch=[128, 64])"}),
     # MountainCarContinuous-v0: the best trial (6) of the local study around hyperparams/mapprop_tuned.yml's entry
     # (tune_paper_metric --around-yaml --yaml mapprop_tuned, 500 episodes on seeds 100-103), rounded to 3 digits:
     # actor rates 1.96x, critic rates 3.46x, actor variances 0.74x, critic variances 1.45x, gamma 0.99, lambda 0.9
