@@ -129,6 +129,12 @@ ALGOS = {
         "mapprop_tuned",
         {"env_wrapper": [{"gymnasium.wrappers.ClipReward": {"min_reward": -5.0, "max_reward": 20.0}}, *MC_RESCALED[1:]]},
     ),
+    # the same with the action costs clipped away (every reward below 0 counts as 0: the agent learns from the
+    # goal's bonus alone, so keeping still earns nothing)
+    "mapprop_tuned_nocost": (
+        "mapprop_tuned",
+        {"env_wrapper": [{"gymnasium.wrappers.ClipReward": {"min_reward": 0.0, "max_reward": 5.0}}, *MC_RESCALED[1:]]},
+    ),
     "mapprop_tuned_normrew": (
         "mapprop_tuned",
         {"env_wrapper": MC_RESCALED[1:], "normalize": "dict(norm_obs=False, norm_reward=True)"},
