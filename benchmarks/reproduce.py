@@ -135,6 +135,9 @@ ALGOS = {
         "mapprop_tuned",
         {"env_wrapper": [{"gymnasium.wrappers.ClipReward": {"min_reward": 0.0, "max_reward": 5.0}}, *MC_RESCALED[1:]]},
     ),
+    # the same entry with 2 and 4 envs: more tries at once before the goal is first found
+    "mapprop_tuned_2envs": ("mapprop_tuned", {"n_envs": 2}),
+    "mapprop_tuned_4envs": ("mapprop_tuned", {"n_envs": 4}),
     "mapprop_tuned_normrew": (
         "mapprop_tuned",
         {"env_wrapper": MC_RESCALED[1:], "normalize": "dict(norm_obs=False, norm_reward=True)"},
