@@ -138,6 +138,15 @@ ALGOS = {
     # the same entry with 2 and 4 envs: more tries at once before the goal is first found
     "mapprop_tuned_2envs": ("mapprop_tuned", {"n_envs": 2}),
     "mapprop_tuned_4envs": ("mapprop_tuned", {"n_envs": 4}),
+    "mapprop_tuned_3envs": ("mapprop_tuned", {"n_envs": 3}),
+    # 2 envs with the goal's bonus clipped to 20 (its runs' last 100 episodes were the highest in one env)
+    "mapprop_tuned_2envs_goal20": (
+        "mapprop_tuned",
+        {
+            "n_envs": 2,
+            "env_wrapper": [{"gymnasium.wrappers.ClipReward": {"min_reward": -5.0, "max_reward": 20.0}}, *MC_RESCALED[1:]],
+        },
+    ),
     "mapprop_tuned_normrew": (
         "mapprop_tuned",
         {"env_wrapper": MC_RESCALED[1:], "normalize": "dict(norm_obs=False, norm_reward=True)"},
