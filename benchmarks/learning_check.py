@@ -1,7 +1,7 @@
 """Short learning check: mean return over the first N CartPole-v1 episodes, MAPProp next to A2C.
 
-    python -m benchmarks.learning_check --algo mapprop --seeds 0 1 --episodes 1000 [--kwargs '{"critic_rule": "paper"}']
-    python -m benchmarks.learning_check --algo a2c --seeds 0 1 2 --episodes 1000
+python -m benchmarks.learning_check --algo mapprop --seeds 0 1 --episodes 1000 [--kwargs '{"critic_rule": "paper"}']
+python -m benchmarks.learning_check --algo a2c --seeds 0 1 2 --episodes 1000
 """
 
 from __future__ import annotations
@@ -37,8 +37,14 @@ def run(algo: str, seed: int, episodes: int, env_id: str, kwargs: dict) -> dict:
     wall = time.time() - start
     r = budget.returns
     return dict(
-        algo=algo, seed=seed, episodes=len(r), mean_return=float(np.mean(r)), last100=float(np.mean(r[-100:])),
-        steps=int(model.num_timesteps), wall_s=wall, steps_per_s=model.num_timesteps / wall,
+        algo=algo,
+        seed=seed,
+        episodes=len(r),
+        mean_return=float(np.mean(r)),
+        last100=float(np.mean(r[-100:])),
+        steps=int(model.num_timesteps),
+        wall_s=wall,
+        steps_per_s=model.num_timesteps / wall,
     )
 
 

@@ -147,6 +147,16 @@ ALGOS = {
             "env_wrapper": [{"gymnasium.wrappers.ClipReward": {"min_reward": -5.0, "max_reward": 20.0}}, *MC_RESCALED[1:]],
         },
     ),
+    # the same with a cost for every step (benchmarks.wrappers.StepPenalty, after the clip): the critic starts
+    # optimistic, and keeping still is not free
+    "mapprop_tuned_pen01": (
+        "mapprop_tuned",
+        {"env_wrapper": [*MC_RESCALED, {"benchmarks.wrappers.StepPenalty": {"penalty": 0.1}}]},
+    ),
+    "mapprop_tuned_pen05": (
+        "mapprop_tuned",
+        {"env_wrapper": [*MC_RESCALED, {"benchmarks.wrappers.StepPenalty": {"penalty": 0.5}}]},
+    ),
     "mapprop_tuned_normrew": (
         "mapprop_tuned",
         {"env_wrapper": MC_RESCALED[1:], "normalize": "dict(norm_obs=False, norm_reward=True)"},
