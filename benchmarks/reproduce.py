@@ -157,6 +157,12 @@ ALGOS = {
         "mapprop_tuned",
         {"env_wrapper": [*MC_RESCALED, {"benchmarks.wrappers.StepPenalty": {"penalty": 0.5}}]},
     ),
+    # probes of the first episodes (benchmarks/mc_discovery.py): the entry with learning all but off, with the
+    # actor's output variance 1 and 2 instead of 0.5, and with every rate 4x
+    "mapprop_tuned_frozen": ("mapprop_tuned", {"learning_rate": 1.0e-12}),
+    "mapprop_tuned_var1": ("mapprop_tuned", {"actor_variances": [0.03, 0.1, 1.0]}),
+    "mapprop_tuned_var2": ("mapprop_tuned", {"actor_variances": [0.03, 0.1, 2.0]}),
+    "mapprop_tuned_lr4": ("mapprop_tuned", {"learning_rate": 4.0e-2}),
     "mapprop_tuned_normrew": (
         "mapprop_tuned",
         {"env_wrapper": MC_RESCALED[1:], "normalize": "dict(norm_obs=False, norm_reward=True)"},
