@@ -73,7 +73,7 @@ ALGOS = {
         {"gamma": 0.995, "temperature": 4.0, "actor_variances": [0.03, 0.1, 0.1]},
     ),
     # LunarLander-v3: gamma 0.995 and T 4 with the actor's output layer learning (the reference's rate for it is
-    # 4e-8, so its weights stay near their initial values): 10x and 100x that rate
+    # 4e-8, so its weights stay near their initial values): 10x, 100x and 1000x that rate
     "mapprop_gamma995_t4_out10": (
         "mapprop",
         {"gamma": 0.995, "temperature": 4.0, "actor_lr_scales": [0.4, 4.0e-4, 4.0e-5]},
@@ -81,6 +81,10 @@ ALGOS = {
     "mapprop_gamma995_t4_out100": (
         "mapprop",
         {"gamma": 0.995, "temperature": 4.0, "actor_lr_scales": [0.4, 4.0e-4, 4.0e-4]},
+    ),
+    "mapprop_gamma995_t4_out1000": (
+        "mapprop",
+        {"gamma": 0.995, "temperature": 4.0, "actor_lr_scales": [0.4, 4.0e-4, 4.0e-3]},
     ),
     # Acrobot-v1: the softmax temperature either side of the YAML's 4
     "mapprop_t2": ("mapprop", {"temperature": 2.0}),
