@@ -594,6 +594,11 @@ def report(results: Path, figures: Path) -> str:
     return "\n".join(lines)
 
 
+def first_goal_episode(lengths: list[int], max_steps: int) -> int | None:
+    """The number (from 1) of a run's first episode that ended before the time limit, None if none did."""
+    return next((i + 1 for i, n in enumerate(lengths) if n < max_steps), None)
+
+
 def goal_table(table: dict[tuple[str, str], list[dict[str, Any]]], task: str = "MountainCarContinuous-v0") -> list[str]:
     """MountainCarContinuous: which runs reached the goal (an episode ending before the time limit), and when."""
     max_steps = gym.spec(task).max_episode_steps
@@ -605,7 +610,7 @@ def goal_table(table: dict[tuple[str, str], list[dict[str, Any]]], task: str = "
         runs = complete_runs(table, task, algo)
         if not runs:
             continue
-        firsts = [next((i + 1 for i, n in enumerate(r["lengths"]) if n < max_steps), None) for r in runs]
+        firsts = [first_goal_episode(r["lengths"], max_steps) for r in runs]
         share = np.mean([np.mean(np.array(r["lengths"]) < max_steps) for r in runs])
         rows.append(
             f"| {algo} | {sum(f is not None for f in firsts)} of {len(runs)} | "
