@@ -108,6 +108,30 @@ def batch_mean(values: np.ndarray) -> float:
     return float(values[0]) if values.size == 1 else float(values.mean())
 
 
+class HeldNoise:
+    """
+    The actor's forward-sample standard normals, drawn afresh every ``freq`` samples and reused in between
+    (``noise_sample_freq``). A redraw takes the generator's draw where an every-sample draw would.
+
+    :param freq: samples between two draws, >= 2
+    """
+
+    def __init__(self, freq: int) -> None:
+        self.freq = freq
+        self.count = 0
+        self.normal: np.ndarray | None = None
+
+    def fill(self, rng: np.random.Generator, out: np.ndarray) -> None:
+        """Write this sample's draws into ``out`` (float32, one row per env)."""
+        if self.normal is None or self.normal.shape != out.shape or self.count % self.freq == 0:
+            rng.standard_normal(None, np.float32, out)
+            self.normal = out.copy()
+            self.count = 0
+        else:
+            out[...] = self.normal
+        self.count += 1
+
+
 class Backend(ABC):
     """
     The arithmetic MAPProp needs, on the policy's networks and the optimizer's gradient buffers.
@@ -126,6 +150,8 @@ class Backend(ABC):
         for p in self.params:
             if p.grad is None:
                 p.grad = th.zeros_like(p)
+        freq = getattr(policy, "noise_sample_freq", 1)
+        self.held_noise = HeldNoise(freq) if freq > 1 else None
 
     @property
     def rng(self) -> np.random.Generator:
@@ -138,7 +164,11 @@ class Backend(ABC):
         net = self.networks[name]
         width = sum(net.hidden_sizes) + net.head.n_potentials
         n_uniform = net.head.n_uniform
-        normal = self.rng.standard_normal((n, width), dtype=np.float32)
+        if name == "actor" and self.held_noise is not None:
+            normal = np.empty((n, width), dtype=np.float32)
+            self.held_noise.fill(self.rng, normal)
+        else:
+            normal = self.rng.standard_normal((n, width), dtype=np.float32)
         return normal, self.rng.random(n if n_uniform <= 1 else (n, n_uniform), dtype=np.float32)
 
     def settle_noise(self, n_steps: int, n: int, name: str, noise_std: float) -> np.ndarray | None:
@@ -385,7 +415,8 @@ class KernelBackend(Backend):
 
     def _sample_into(self, x: np.ndarray, outputs: tuple[np.ndarray, ...]) -> PolicySample:
         rng = self.rng
-        if type(rng) is not np.random.Generator:  # a stand-in (a wrapper recording the draws): numba cannot hold it
+        # a stand-in generator (a wrapper recording the draws), which numba cannot hold, or held noise
+        if type(rng) is not np.random.Generator or self.held_noise is not None:
             self._sample_drawn_in_python(x, outputs, rng)
             return self._policy_sample(x, outputs)
         if self._sample_bundle is None or self._bundled_rng is not rng:  # a reseed makes a new generator
@@ -402,7 +433,10 @@ class KernelBackend(Backend):
         a, c = self.kernels["actor"], self.kernels["critic"]
         n, f32 = x.shape[0], np.float32
         draws = [np.empty(shape, dtype=f32) for shape in ((n, int(a.uoffs[-1])), (n,), (n, int(c.uoffs[-1])), (n,))]
-        rng.standard_normal(None, f32, draws[0])
+        if self.held_noise is not None:
+            self.held_noise.fill(rng, draws[0])
+        else:
+            rng.standard_normal(None, f32, draws[0])
         rng.random(None, f32, draws[1])
         rng.standard_normal(None, f32, draws[2])
         rng.random(None, f32, draws[3])

@@ -168,6 +168,9 @@ class MAPProp(OnPolicyAlgorithm):
         0.03 for the first hidden layer, 0.1 for every further layer (the reference's CartPole values)
     :param critic_variances: sigma^2 of each critic layer, output last; None: as for the actor
     :param temperature: T of the actor's softmax ``softmax(z / T)``
+    :param noise_sample_freq: draw the actor's sampling noise afresh every this many steps and reuse it in
+        between (exploration correlated in time, as gSDE's ``sde_sample_freq``); 1, the paper's, every step.
+        Online and gae modes
     :param actor_lr_scales: per actor layer, its rate as a multiple of ``learning_rate``; None: 1 for the
         first layer, 1e-3 for further hidden layers, 1e-4 for the output (Adam's step is about the rate, and
         the upper layers of these networks want far smaller steps: a plain A2C-style ``learning_rate=7e-4``
@@ -235,6 +238,7 @@ class MAPProp(OnPolicyAlgorithm):
         actor_variances: Sequence[float] | None = None,
         critic_variances: Sequence[float] | None = None,
         temperature: float = 2.0,
+        noise_sample_freq: int = 1,
         actor_lr_scales: Sequence[float] | None = None,
         critic_lr_scales: Sequence[float] | None = None,
         actor_lr_scales_end: Sequence[float] | None = None,
@@ -291,6 +295,7 @@ class MAPProp(OnPolicyAlgorithm):
         self.actor_variances = None if actor_variances is None else list(actor_variances)
         self.critic_variances = None if critic_variances is None else list(critic_variances)
         self.temperature = temperature
+        self.noise_sample_freq = noise_sample_freq
         self.actor_lr_scales = None if actor_lr_scales is None else list(actor_lr_scales)
         self.critic_lr_scales = None if critic_lr_scales is None else list(critic_lr_scales)
         self.actor_lr_scales_end = None if actor_lr_scales_end is None else list(actor_lr_scales_end)
@@ -321,11 +326,14 @@ class MAPProp(OnPolicyAlgorithm):
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
         kwargs = dict(self.policy_kwargs)
-        for key in ("actor_variances", "critic_variances", "temperature"):
+        for key in ("actor_variances", "critic_variances", "temperature", "noise_sample_freq"):
             if key in kwargs:
                 raise ValueError(f"pass {key} to MAPProp, not in policy_kwargs")
         kwargs.update(
-            actor_variances=self.actor_variances, critic_variances=self.critic_variances, temperature=self.temperature
+            actor_variances=self.actor_variances,
+            critic_variances=self.critic_variances,
+            temperature=self.temperature,
+            noise_sample_freq=getattr(self, "noise_sample_freq", 1),  # absent from models saved before it
         )
         if self.mode == "async":
             for key in ("async_settings", "async_step_sizes"):

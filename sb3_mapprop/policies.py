@@ -132,6 +132,9 @@ class MAPPropPolicy(BasePolicy):
         ``MAPProp(mode="async")``): ``predict`` then runs the actor's units as a Markov chain whose
         hidden values persist across calls (the state)
     :param async_step_sizes: alpha_h of each actor hidden layer for the asynchronous chain
+    :param noise_sample_freq: draw the actor's sampling noise (every hidden unit's and the output's) afresh every
+        this many samples and reuse it in between, so exploration is correlated in time (as gSDE's
+        ``sde_sample_freq``); 1, the paper's, draws it every sample. Not with ``async_settings``.
     :param use_sde: not supported, must be False
     """
 
@@ -153,10 +156,15 @@ class MAPPropPolicy(BasePolicy):
         use_fast_kernel: bool = True,
         async_settings: AsyncSettings | None = None,
         async_step_sizes: Sequence[float] | None = None,
+        noise_sample_freq: int = 1,
         use_sde: bool = False,
         **unsupported: Any,
     ) -> None:
         refuse_unsupported("MAPPropPolicy", unsupported, UNSUPPORTED_POLICY_ARGUMENTS)
+        if isinstance(noise_sample_freq, bool) or int(noise_sample_freq) != noise_sample_freq or noise_sample_freq < 1:
+            raise ValueError(f"noise_sample_freq must be an integer >= 1, got {noise_sample_freq!r}")
+        if noise_sample_freq > 1 and async_settings is not None:
+            raise ValueError("noise_sample_freq > 1 is not supported in the asynchronous mode (its units draw every tick)")
         if use_sde:
             raise ValueError("use_sde is not supported by MAPPropPolicy (exploration comes from its stochastic units)")
         if optimizer_kwargs is None:
@@ -193,6 +201,7 @@ class MAPPropPolicy(BasePolicy):
         self.activation_fn = activation_fn
         self.use_fast_kernel = use_fast_kernel
         self.async_settings = async_settings
+        self.noise_sample_freq = int(noise_sample_freq)
         self.async_step_sizes = (
             None if async_step_sizes is None else check_positive_list("async_step_sizes", async_step_sizes, len(pi_arch))
         )
@@ -245,6 +254,7 @@ class MAPPropPolicy(BasePolicy):
                 use_fast_kernel=self.use_fast_kernel,
                 async_settings=self.async_settings,
                 async_step_sizes=self.async_step_sizes,
+                noise_sample_freq=self.noise_sample_freq,
             )
         )
         return data
