@@ -167,9 +167,10 @@ ALGOS = {
     "mapprop_tuned_var1": ("mapprop_tuned", {"actor_variances": [0.03, 0.1, 1.0]}),
     "mapprop_tuned_var2": ("mapprop_tuned", {"actor_variances": [0.03, 0.1, 2.0]}),
     "mapprop_tuned_lr4": ("mapprop_tuned", {"learning_rate": 4.0e-2}),
-    # the actor's sampling noise held over 8 and 32 steps (noise_sample_freq; gSDE's sde_sample_freq plays the
+    # the actor's sampling noise held over 8, 16 and 32 steps (noise_sample_freq; gSDE's sde_sample_freq plays the
     # same part for the zoo's A2C and PPO here)
     "mapprop_tuned_nsf8": ("mapprop_tuned", {"noise_sample_freq": 8}),
+    "mapprop_tuned_nsf16": ("mapprop_tuned", {"noise_sample_freq": 16}),
     "mapprop_tuned_nsf32": ("mapprop_tuned", {"noise_sample_freq": 32}),
     "mapprop_tuned_normrew": (
         "mapprop_tuned",
