@@ -86,6 +86,8 @@ ALGOS = {
         "mapprop",
         {"gamma": 0.995, "temperature": 4.0, "actor_lr_scales": [0.4, 4.0e-4, 4.0e-3]},
     ),
+    # the tuned entry's settings with the actor's noise held over 8 steps (noise_sample_freq)
+    "mapprop_gamma995_t4_nsf8": ("mapprop", {"gamma": 0.995, "temperature": 4.0, "noise_sample_freq": 8}),
     # Acrobot-v1: the softmax temperature either side of the YAML's 4
     "mapprop_t2": ("mapprop", {"temperature": 2.0}),
     "mapprop_t6": ("mapprop", {"temperature": 6.0}),
@@ -169,6 +171,8 @@ ALGOS = {
     "mapprop_tuned_lr4": ("mapprop_tuned", {"learning_rate": 4.0e-2}),
     # the actor's sampling noise held over 8, 16 and 32 steps (noise_sample_freq; gSDE's sde_sample_freq plays the
     # same part for the zoo's A2C and PPO here)
+    "mapprop_tuned_nsf1": ("mapprop_tuned", {"noise_sample_freq": 1}),
+    "mapprop_tuned_nsf4": ("mapprop_tuned", {"noise_sample_freq": 4}),
     "mapprop_tuned_nsf8": ("mapprop_tuned", {"noise_sample_freq": 8}),
     "mapprop_tuned_nsf16": ("mapprop_tuned", {"noise_sample_freq": 16}),
     "mapprop_tuned_nsf32": ("mapprop_tuned", {"noise_sample_freq": 32}),
@@ -373,6 +377,16 @@ ALGOS = {
     "a2c": ("a2c", {}),
     "ppo": ("ppo", {}),
 }
+# MountainCarContinuous-v0's variants of hyperparams/mapprop_tuned.yml's entry, run before the entry held the actor's
+# noise over 16 steps: they keep the fresh noise of every step they were run with (mapprop_tuned_nsf1 is that entry)
+MC_FRESH_NOISE = [
+    "mapprop_local_mc_t6", "mapprop_tuned_g99", "mapprop_tuned_g995", "mapprop_tuned_goal10", "mapprop_tuned_goal20",
+    "mapprop_tuned_nocost", "mapprop_tuned_normrew", "mapprop_tuned_2envs", "mapprop_tuned_3envs",
+    "mapprop_tuned_4envs", "mapprop_tuned_2envs_goal20", "mapprop_tuned_pen01", "mapprop_tuned_pen05",
+    "mapprop_tuned_frozen", "mapprop_tuned_var1", "mapprop_tuned_var2", "mapprop_tuned_lr4",
+]  # fmt: skip
+for _name in MC_FRESH_NOISE:
+    ALGOS[_name][1].setdefault("noise_sample_freq", 1)
 DEFAULT_RESULTS = ROOT / "benchmarks" / "results"
 
 

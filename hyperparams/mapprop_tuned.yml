@@ -7,7 +7,10 @@ MountainCarContinuous-v0:
   # Tuned: hyperparams/mapprop.yml's entry with the observations rescaled to [-1, 1] from the space's bounds
   # (the velocity is within +-0.07, the position within [-1.2, 0.6]: unscaled, the velocity barely reaches
   # the first layer). A fixed map; the zoo's running normalisation (`normalize`) learned as fast when it
-  # learned, but 1 run in 5 never reached the goal.
+  # learned, but 1 run in 5 never reached the goal. And the actor's sampling noise held over 16 steps
+  # (noise_sample_freq, not in the paper): exploration correlated in time finds the goal in the first
+  # episodes. 90.88 over seeds 0-9 and 91.03 over seeds 10-19, against 81.75 (seeds 0-9) with fresh noise
+  # every step (docs/results.md, "MountainCarContinuous-v0: what decides the metric").
   n_timesteps: !!float 5e5
   policy: 'MlpPolicy'
   n_envs: 1
@@ -21,6 +24,7 @@ MountainCarContinuous-v0:
   learning_rate: !!float 1e-2
   actor_lr_scales: [0.4, 4.0e-4, 4.0e-6]
   critic_lr_scales: [1.0, 1.0e-3, 1.0e-4]
+  noise_sample_freq: 16
   env_wrapper:
     - gymnasium.wrappers.ClipReward:
         min_reward: -5.0
