@@ -1,11 +1,8 @@
-"""A probe of exploration noise held over several steps (as gSDE does for SB3's Gaussian policies), on
-MountainCarContinuous-v0 with ``hyperparams/mapprop_tuned.yml``'s entry: the actor's standard-normal draws (its
-hidden units' and its output's noise) are drawn afresh every ``hold`` steps and reused in between; the critic's are
-drawn every step. Each unit's value is still its mean plus sigma times a standard normal, so the updates are
-computed as ever; only the draws are correlated in time.
-
-Not a feature of the package: the draws go through the kernel backend's Python sampling path (the one it takes
-for a stand-in generator), patched here. Runs go through ``benchmarks.reproduce.run_one`` in this process.
+"""A probe of exploration noise held over several steps (``noise_sample_freq``, as gSDE's ``sde_sample_freq`` for
+SB3's Gaussian policies) on MountainCarContinuous-v0 with ``hyperparams/mapprop_tuned.yml``'s entry: the actor's
+standard-normal draws (its hidden units' and its output's noise) are drawn afresh every ``hold`` steps and reused in
+between; the critic's are drawn every step. Runs go through ``benchmarks.reproduce.run_one`` in this process, one
+variant ``mapprop_tuned_hold{k}`` per hold.
 
     python -m benchmarks.held_noise --holds 1 8 32 --seeds $(seq 200 229) --episodes 5
     python -m benchmarks.mc_discovery --results benchmarks/results/held_noise
@@ -16,49 +13,12 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any
-
 import numpy as np
 
 from benchmarks import reproduce
 
 TASK = "MountainCarContinuous-v0"
 RESULTS = reproduce.ROOT / "benchmarks" / "results" / "held_noise"
-
-
-class HeldNormal:
-    """A stand-in generator for one sample: the first standard-normal draw (the actor's) comes from a buffer
-    refreshed every ``hold`` samples; every other draw is the policy generator's own."""
-
-    def __init__(self, rng: np.random.Generator, state: dict[str, Any], hold: int) -> None:
-        self.rng, self.state, self.hold = rng, state, hold
-        self.first = True
-
-    def standard_normal(self, size: Any, dtype: Any, out: np.ndarray) -> None:
-        if not self.first:
-            self.rng.standard_normal(size, dtype, out)
-            return
-        self.first = False
-        held = self.state.get("normal")
-        if held is None or held.shape != out.shape or self.state["count"] % self.hold == 0:
-            held = self.state["normal"] = self.rng.standard_normal(out.shape, dtype=np.float32)
-        self.state["count"] += 1
-        out[...] = held
-
-    def random(self, size: Any, dtype: Any, out: np.ndarray) -> None:
-        self.rng.random(size, dtype, out)
-
-
-def patch(hold: int) -> None:
-    """Make every kernel-backend sample of this process draw the actor's noise through :class:`HeldNormal`."""
-    from sb3_mapprop import backends
-
-    def sample_into(self: Any, x: np.ndarray, outputs: tuple[np.ndarray, ...]) -> Any:
-        state = self.__dict__.setdefault("_held_noise", {"count": 0})
-        self._sample_drawn_in_python(x, outputs, HeldNormal(self.rng, state, hold))
-        return self._policy_sample(x, outputs)
-
-    backends.KernelBackend._sample_into = sample_into  # type: ignore[method-assign]
 
 
 def speed(steps: int, repeats: int = 3) -> None:
@@ -93,9 +53,8 @@ def main() -> None:
         speed(args.speed)
         return
     for hold in args.holds:
-        patch(hold)
         name = f"mapprop_tuned_hold{hold}"
-        reproduce.ALGOS[name] = ("mapprop_tuned", {})
+        reproduce.ALGOS[name] = ("mapprop_tuned", {"noise_sample_freq": hold})
         for seed in args.seeds:
             if reproduce.result_path(args.results, TASK, name, seed).exists():
                 continue

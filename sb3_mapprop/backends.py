@@ -123,7 +123,7 @@ class HeldNoise:
 
     def fill(self, rng: np.random.Generator, out: np.ndarray) -> None:
         """Write this sample's draws into ``out`` (float32, one row per env)."""
-        if self.normal is None or self.normal.shape != out.shape or self.count % self.freq == 0:
+        if self.normal is None or self.normal.shape != out.shape or self.count == self.freq:
             rng.standard_normal(None, np.float32, out)
             self.normal = out.copy()
             self.count = 0
@@ -150,8 +150,7 @@ class Backend(ABC):
         for p in self.params:
             if p.grad is None:
                 p.grad = th.zeros_like(p)
-        freq = getattr(policy, "noise_sample_freq", 1)
-        self.held_noise = HeldNoise(freq) if freq > 1 else None
+        self.held_noise = HeldNoise(policy.noise_sample_freq) if policy.noise_sample_freq > 1 else None
 
     @property
     def rng(self) -> np.random.Generator:

@@ -333,7 +333,7 @@ class MAPProp(OnPolicyAlgorithm):
             actor_variances=self.actor_variances,
             critic_variances=self.critic_variances,
             temperature=self.temperature,
-            noise_sample_freq=getattr(self, "noise_sample_freq", 1),  # absent from models saved before it
+            noise_sample_freq=self.noise_sample_freq,
         )
         if self.mode == "async":
             for key in ("async_settings", "async_step_sizes"):
