@@ -30,8 +30,8 @@ import time
 import numpy as np
 import torch as th
 
-from sb3_mapprop import kernel
-from sb3_mapprop.coagent import CategoricalHead, CoagentNetwork, GaussianHead
+from sb3_mapprop.common import kernel
+from sb3_mapprop.common.coagent import CategoricalHead, CoagentNetwork, GaussianHead
 
 N_SETTLE = 20
 
@@ -96,7 +96,7 @@ class Step:
     the trace step of both, squared norms of the 12 gradients, one Adam step over the 12 parameters."""
 
     def __init__(self, batch: int, seed: int = 0, kmod=kernel, omod=None) -> None:
-        import sb3_mapprop.optim as optim
+        import sb3_mapprop.common.optim as optim
 
         omod = omod or optim
         self.K, self.O = kmod, omod
@@ -172,7 +172,7 @@ class Step:
 
 
 def load_baseline(root: str):
-    """``sb3_mapprop/kernel.py`` and ``optim.py`` of another checkout, imported under other names."""
+    """``sb3_mapprop/common/kernel.py`` and ``optim.py`` of another checkout, imported under other names."""
     import importlib.util
 
     mods = []
@@ -240,8 +240,8 @@ def fused_step(batch: int):
     forward sample at the next observation (``sample_next``), then the rollout's ``OnlineStepper.step``
     (:meth:`KernelBackend.online_step` in a checkout without them)."""
     from sb3_mapprop import MAPProp
-    from sb3_mapprop.backends import KernelBackend, OnlineBatch
-    from sb3_mapprop.traces import EligibilityTraces
+    from sb3_mapprop.common.backends import KernelBackend, OnlineBatch
+    from sb3_mapprop.common.traces import EligibilityTraces
 
     model = MAPProp("MlpPolicy", "CartPole-v1", n_settle_steps=N_SETTLE, temperature=2.0, seed=0,
                     actor_variances=[0.03, 0.1, 0.1], critic_variances=[0.03, 0.1, 0.1])  # fmt: skip
@@ -301,7 +301,7 @@ def main() -> None:
     if args.baseline:
         steppers = {"baseline": load_baseline(args.baseline), "new": (kernel, None)}
         print(
-            f"baseline: sb3_mapprop/kernel.py and optim.py of {args.baseline}, "
+            f"baseline: sb3_mapprop/common/kernel.py and optim.py of {args.baseline}, "
             "timed in this process (batch by batch, baseline first)"
         )
     print()

@@ -18,15 +18,15 @@ from collections.abc import Callable
 import numpy as np
 from numba import njit
 
-from sb3_mapprop import kernel, optim
-from sb3_mapprop.kernel import _F1, _FM
+from sb3_mapprop.common import kernel, optim
+from sb3_mapprop.common.kernel import _F1, _FM
 
 SIZES = ((4, 64), (64, 32), (32, 2))  # CartPole's actor: 4 inputs, hidden [64, 32], 2 actions
 
 
 @njit(cache=True, fastmath=_FM, error_model="numpy")
 def trace_step_unsigned(x, h, offs, uoffs, sig, coef, decay, delta, Zw, Zb, Gw, Gb):
-    """:func:`sb3_mapprop.kernel.trace_step` with every index unsigned (the same arithmetic in the same order)."""
+    """:func:`sb3_mapprop.common.kernel.trace_step` with every index unsigned (the same arithmetic in the same order)."""
     n_layers = len(Zw)
     n_env = x.shape[0]
     inv_env = _F1 / np.float32(n_env)
@@ -65,7 +65,7 @@ def trace_step_unsigned(x, h, offs, uoffs, sig, coef, decay, delta, Zw, Zb, Gw, 
 
 @njit(cache=True, fastmath={"nsz", "contract"}, error_model="numpy")
 def adam_unsigned(p, g, m, v, beta1, beta2, step_size, bias2_sqrt, eps):
-    """:func:`sb3_mapprop.optim._adam_f32` with an unsigned index."""
+    """:func:`sb3_mapprop.common.optim._adam_f32` with an unsigned index."""
     one_m_b1 = np.float32(1.0 - beta1)
     b2 = np.float32(beta2)
     one_m_b2 = np.float32(1.0 - beta2)
@@ -88,7 +88,7 @@ def adam_unsigned(p, g, m, v, beta1, beta2, step_size, bias2_sqrt, eps):
 
 @njit(cache=True, fastmath=_FM, error_model="numpy")
 def transposed_columns(Ws, feedback):
-    """:func:`sb3_mapprop.kernel._transposed` writing each transpose row by row (unsigned indices)."""
+    """:func:`sb3_mapprop.common.kernel._transposed` writing each transpose row by row (unsigned indices)."""
     out = []
     for layer in range(len(Ws)):
         W = Ws[layer]

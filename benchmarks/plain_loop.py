@@ -19,7 +19,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from benchmarks.common import mapprop_kwargs
 from sb3_mapprop import LeanDummyVecEnv, MAPProp
-from sb3_mapprop.backends import OnlineBatch
+from sb3_mapprop.common.backends import OnlineBatch
 
 
 def make_model(env_id: str, seed: int, n_steps: int = 1, vec_env_cls: type[DummyVecEnv] = LeanDummyVecEnv) -> MAPProp:

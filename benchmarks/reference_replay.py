@@ -47,7 +47,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from benchmarks.common import mapprop_kwargs
 from sb3_mapprop import MAPProp
-from sb3_mapprop.traces import EligibilityTraces
+from sb3_mapprop.common.traces import EligibilityTraces
 
 NETS = ("actor", "critic")
 
@@ -157,11 +157,11 @@ class _Numpy64(types.ModuleType):
 FLOAT32_MODULES = (
     "stable_baselines3.common.buffers",
     "stable_baselines3.common.vec_env.dummy_vec_env",  # its reward buffer
-    "sb3_mapprop.buffers",
-    "sb3_mapprop.backends",
-    "sb3_mapprop.mapprop",
-    "sb3_mapprop.traces",
-    "sb3_mapprop.policies",
+    "sb3_mapprop.common.buffers",
+    "sb3_mapprop.common.backends",
+    "sb3_mapprop.mapprop.mapprop",
+    "sb3_mapprop.common.traces",
+    "sb3_mapprop.common.policies",
 )
 
 
@@ -170,7 +170,7 @@ def float64_everywhere():
     """Our side in float64 end to end while inside: every float32 of the learning path's modules becomes
     float64, and the policy's features are cast to float64 (the policy itself is cast with ``.double()``
     and runs on the torch backend). Everything is put back on exit."""
-    from sb3_mapprop.policies import MAPPropPolicy
+    from sb3_mapprop.common.policies import MAPPropPolicy
 
     modules = [importlib.import_module(name) for name in FLOAT32_MODULES]
     saved = [m.np for m in modules]

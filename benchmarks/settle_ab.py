@@ -4,7 +4,7 @@ whether the outputs are bit-identical, and the best microseconds per call of eac
     git worktree add /tmp/base HEAD~1
     python -m benchmarks.settle_ab --baseline /tmp/base --copy-dir /tmp/settle_ab
 
-The other checkout's ``sb3_mapprop/kernel.py`` is copied into ``--copy-dir`` and imported from there as a
+The other checkout's ``sb3_mapprop/common/kernel.py`` is copied into ``--copy-dir`` and imported from there as a
 module of its own (numba caches its compiled code next to the copy, so a rerun with the same directory
 skips the compilation). Networks: ``benchmarks.kernel_speed``'s CartPole actor and critic, N = 20.
 """
@@ -23,11 +23,11 @@ import numpy as np
 import torch as th
 
 from benchmarks.kernel_speed import N_SETTLE, networks
-from sb3_mapprop import kernel
+from sb3_mapprop.common import kernel
 
 
 def load_copy(root: str, copy_dir: str) -> ModuleType:
-    """``root``'s ``sb3_mapprop/kernel.py`` as the module ``kernel_baseline`` (copied into ``copy_dir``)."""
+    """``root``'s ``sb3_mapprop/common/kernel.py`` as the module ``kernel_baseline`` (copied into ``copy_dir``)."""
     target = Path(copy_dir)
     target.mkdir(parents=True, exist_ok=True)
     source = Path(root) / "sb3_mapprop" / "kernel.py"

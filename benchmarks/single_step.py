@@ -30,11 +30,11 @@ import numpy as np
 import torch as th
 
 from benchmarks.common import write_json_atomic
-from sb3_mapprop.coagent import CategoricalHead, CoagentNetwork, GaussianHead, weight_gradients
-from sb3_mapprop.defaults import ADAM_EPS, settle_step_sizes
+from sb3_mapprop.common.coagent import CategoricalHead, CoagentNetwork, GaussianHead, weight_gradients
+from sb3_mapprop.common.defaults import ADAM_EPS, settle_step_sizes
 from sb3_mapprop.envs import MultiplexerEnv, ScalarRegressionEnv
-from sb3_mapprop.kernel import KernelNetwork
-from sb3_mapprop.optim import KernelAdam
+from sb3_mapprop.common.kernel import KernelNetwork
+from sb3_mapprop.common.optim import KernelAdam
 from sb3_mapprop.regression import MAPPropRegressor
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -24,7 +24,7 @@ import torch as th
 from numba import njit
 
 from benchmarks.plain_loop import make_model, plain_loop
-from sb3_mapprop.backends import OnlineBatch, OnlineStepper
+from sb3_mapprop.common.backends import OnlineBatch, OnlineStepper
 
 totals: collections.Counter[str] = collections.Counter()
 

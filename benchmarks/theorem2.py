@@ -26,9 +26,9 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 
-from sb3_mapprop.asynchronous import UnitState
-from sb3_mapprop.coagent import AsyncSettings
-from sb3_mapprop.policies import MAPPropPolicy
+from sb3_mapprop.async_mapprop.state import UnitState
+from sb3_mapprop.common.coagent import AsyncSettings
+from sb3_mapprop.common.policies import MAPPropPolicy
 
 N_ACTIONS = 3
 STATES = (np.array([0.5, -1.0], dtype=np.float32), np.array([1.0, 1.0], dtype=np.float32))

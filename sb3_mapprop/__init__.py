@@ -2,8 +2,8 @@
 
 from sb3_mapprop.envs import register_envs
 from sb3_mapprop.mapprop import MAPProp, NonFiniteUpdateError
-from sb3_mapprop.policies import MAPPropPolicy, MlpPolicy
-from sb3_mapprop.vec_env import LeanDummyVecEnv
+from sb3_mapprop.common.policies import MAPPropPolicy, MlpPolicy
+from sb3_mapprop.common.vec_env import LeanDummyVecEnv
 
 __version__ = "0.1.0"
 

@@ -12,7 +12,7 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
 
-from sb3_mapprop.coagent import GaussianHead, per_sample_weight_gradients
+from sb3_mapprop.common.coagent import GaussianHead, per_sample_weight_gradients
 from sb3_mapprop.diagnostics import compare, true_gradient_from_actions
 from sb3_mapprop.mapprop import MAPProp
 

@@ -15,8 +15,8 @@ from dataclasses import dataclass
 
 import torch
 
-from sb3_mapprop.coagent import CoagentNetwork, activation, per_sample_weight_gradients
-from sb3_mapprop.defaults import settle_step_sizes
+from sb3_mapprop.common.coagent import CoagentNetwork, activation, per_sample_weight_gradients
+from sb3_mapprop.common.defaults import settle_step_sizes
 
 
 @dataclass

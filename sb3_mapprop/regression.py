@@ -13,10 +13,10 @@ from collections.abc import Sequence
 import numpy as np
 import torch as th
 
-from sb3_mapprop.coagent import CoagentNetwork, GaussianHead, critic_weight_gradients, weight_gradients
-from sb3_mapprop.defaults import ADAM_EPS, settle_step_sizes
-from sb3_mapprop.optim import KernelAdam
-from sb3_mapprop.policies import check_positive_list
+from sb3_mapprop.common.coagent import CoagentNetwork, GaussianHead, critic_weight_gradients, weight_gradients
+from sb3_mapprop.common.defaults import ADAM_EPS, settle_step_sizes
+from sb3_mapprop.common.optim import KernelAdam
+from sb3_mapprop.common.policies import check_positive_list
 
 SIGNALS = ("eq16", "reward")
 

@@ -20,7 +20,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_mapprop import MAPProp
-from sb3_mapprop.coagent import critic_coefficients
+from sb3_mapprop.common.coagent import critic_coefficients
 
 GAMMA, LAMBDA = 0.9, 0.8
 

@@ -13,11 +13,11 @@ import pytest
 import torch as th
 from gymnasium import spaces
 
-from sb3_mapprop.asynchronous import QUEUE_CAPACITY, UnitState
-from sb3_mapprop.backends import Backend, KernelBackend, torch_async_phase
-from sb3_mapprop.coagent import AsyncSettings
-from sb3_mapprop.policies import MAPPropPolicy
-from sb3_mapprop.traces import EligibilityTraces
+from sb3_mapprop.async_mapprop.state import QUEUE_CAPACITY, UnitState
+from sb3_mapprop.common.backends import Backend, KernelBackend, torch_async_phase
+from sb3_mapprop.common.coagent import AsyncSettings
+from sb3_mapprop.common.policies import MAPPropPolicy
+from sb3_mapprop.common.traces import EligibilityTraces
 
 ACTION_SPACES = {"discrete": spaces.Discrete(3), "box": spaces.Box(-1, 1, (2,), np.float32)}
 UNIT_KEYS = ("hidden", "output", "sampled", "momentum", "queue", "queue_len")

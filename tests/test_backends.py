@@ -11,11 +11,11 @@ from gymnasium import spaces
 from stable_baselines3.common.logger import Logger
 
 from sb3_mapprop import MAPProp
-from sb3_mapprop.backends import Backend, KernelBackend, OnlineBatch, PolicySample, TorchBackend, make_backend
-from sb3_mapprop.coagent import critic_coefficients
-from sb3_mapprop.optim import KernelAdam
-from sb3_mapprop.policies import MAPPropPolicy
-from sb3_mapprop.traces import EligibilityTraces
+from sb3_mapprop.common.backends import Backend, KernelBackend, OnlineBatch, PolicySample, TorchBackend, make_backend
+from sb3_mapprop.common.coagent import critic_coefficients
+from sb3_mapprop.common.optim import KernelAdam
+from sb3_mapprop.common.policies import MAPPropPolicy
+from sb3_mapprop.common.traces import EligibilityTraces
 
 ACTION_SPACES = {"discrete": spaces.Discrete(3), "box": spaces.Box(-1, 1, (2,), np.float32)}
 

@@ -130,7 +130,7 @@ def test_reference_replay_records_what_the_replay_needs(tmp_path):
 def test_reference_replay_float64_records_in_float64_and_restores_numpy():
     """``--float64``: our side learns in float64 (weights, draws), and the float32 modules are put back."""
     from benchmarks import reference_replay
-    from sb3_mapprop import buffers, policies
+    from sb3_mapprop.common import buffers, policies
 
     model, _, _, _, draws, snaps = reference_replay.record("CartPole-v1", 12, 0, False, set(), float64=True)
     assert model.policy.actor.weights[0].dtype == th.float64

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from sb3_mapprop.coagent import (
+from sb3_mapprop.common.coagent import (
     BernoulliHead,
     CategoricalHead,
     CoagentNetwork,

@@ -6,7 +6,7 @@ from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_mapprop import MAPProp
 from sb3_mapprop.callbacks import GradientDiagnosticsCallback
-from sb3_mapprop.coagent import CategoricalHead, CoagentNetwork
+from sb3_mapprop.common.coagent import CategoricalHead, CoagentNetwork
 from sb3_mapprop.diagnostics import compare, map_updates, true_gradient_discrete, true_gradient_from_actions
 
 

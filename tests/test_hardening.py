@@ -11,7 +11,7 @@ from stable_baselines3 import A2C
 from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_mapprop import MAPProp, NonFiniteUpdateError
-from sb3_mapprop.policies import MAPPropPolicy
+from sb3_mapprop.common.policies import MAPPropPolicy
 
 
 @pytest.mark.parametrize(

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from sb3_mapprop import kernel
-from sb3_mapprop.coagent import CategoricalHead, CoagentNetwork, GaussianHead, activation, per_sample_weight_gradients
+from sb3_mapprop.common import kernel
+from sb3_mapprop.common.coagent import CategoricalHead, CoagentNetwork, GaussianHead, activation, per_sample_weight_gradients
 
 CASES = [
     ("categorical", (64, 32), "softplus"),
@@ -209,7 +209,7 @@ def test_squared_norms_overflow_and_non_finite():
 
 
 def test_adam_step_flushes_tiny_moments_and_still_equals_torch_adam():
-    from sb3_mapprop.optim import KernelAdam
+    from sb3_mapprop.common.optim import KernelAdam
 
     torch.manual_seed(1)
     params_a = [torch.nn.Parameter(torch.randn(16, 8)), torch.nn.Parameter(torch.randn(8))]

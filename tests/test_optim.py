@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from sb3_mapprop import MAPProp
-from sb3_mapprop.optim import KernelAdam
+from sb3_mapprop.common.optim import KernelAdam
 
 
 def test_kernel_adam_equals_torch_adam():

@@ -2,7 +2,7 @@
 
 :class:`KernelBackend` runs it as compiled numba calls on numpy views of the CPU float32 parameters
 (the per-step algorithm is dispatch-bound in torch); :class:`TorchBackend` runs the torch mathematics
-of :mod:`sb3_mapprop.coagent` on any device and for every output head. :func:`make_backend` picks one
+of :mod:`sb3_mapprop.common.coagent` on any device and for every output head. :func:`make_backend` picks one
 when the policy is built; nothing else asks which one is in use. Both draw their noise from the
 policy's numpy generator in the same layout, so given the same seed they sample the same values.
 """
@@ -19,9 +19,9 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs
 
-from sb3_mapprop import async_kernel, kernel
-from sb3_mapprop.asynchronous import UnitState
-from sb3_mapprop.coagent import (
+from sb3_mapprop.common import async_kernel, kernel
+from sb3_mapprop.async_mapprop.state import UnitState
+from sb3_mapprop.common.coagent import (
     AsyncSettings,
     CategoricalHead,
     CoagentNetwork,
@@ -35,11 +35,11 @@ from sb3_mapprop.coagent import (
     unit_momentum,
     weight_gradients,
 )
-from sb3_mapprop.optim import flat_zeros_like, online_step_bundled, online_td_step_bundled, online_update_step
-from sb3_mapprop.traces import EligibilityTraces
+from sb3_mapprop.common.optim import flat_zeros_like, online_step_bundled, online_td_step_bundled, online_update_step
+from sb3_mapprop.common.traces import EligibilityTraces
 
 if TYPE_CHECKING:
-    from sb3_mapprop.policies import MAPPropPolicy
+    from sb3_mapprop.common.policies import MAPPropPolicy
 
 NETWORKS = ("actor", "critic")
 
@@ -332,7 +332,7 @@ class Backend(ABC):
         :param batch: the step's forward sample and TD error
         :param n_steps: N, the settling steps
         :param step_sizes: alpha_h per hidden layer of each network
-        :param critic_rule: the critic's factor (:func:`sb3_mapprop.coagent.critic_coefficients`)
+        :param critic_rule: the critic's factor (:func:`sb3_mapprop.common.coagent.critic_coefficients`)
         :param traces: the eligibility traces
         :param noise_std: the settle noise's std (``settle_noise``)
         """
@@ -354,7 +354,7 @@ class Backend(ABC):
 
 
 class KernelBackend(Backend):
-    """The compiled CPU kernels of :mod:`sb3_mapprop.kernel` on numpy views of float32 CPU parameters."""
+    """The compiled CPU kernels of :mod:`sb3_mapprop.common.kernel` on numpy views of float32 CPU parameters."""
 
     def __init__(self, policy: MAPPropPolicy) -> None:
         super().__init__(policy)
@@ -403,7 +403,7 @@ class KernelBackend(Backend):
         return self._sample_into(x, outputs)
 
     def _sample_outputs(self, n: int) -> tuple[np.ndarray, ...]:
-        """Arrays for :func:`sb3_mapprop.kernel.sample_pair_into`'s outputs at batch ``n``."""
+        """Arrays for :func:`sb3_mapprop.common.kernel.sample_pair_into`'s outputs at batch ``n``."""
         a, c = self.kernels["actor"], self.kernels["critic"]
         n_out = int(a.uoffs[-1] - a.offs[-1])
         return (
@@ -427,7 +427,7 @@ class KernelBackend(Backend):
         return self._policy_sample(x, outputs)
 
     def _sample_drawn_in_python(self, x: np.ndarray, outputs: tuple[np.ndarray, ...], rng: Any) -> None:
-        """:func:`sb3_mapprop.kernel.sample_pair_into` with the noise drawn here from ``rng``, by the same calls in
+        """:func:`sb3_mapprop.common.kernel.sample_pair_into` with the noise drawn here from ``rng``, by the same calls in
         the same order (actor normal, actor uniform, critic normal, critic uniform; float32)."""
         a, c = self.kernels["actor"], self.kernels["critic"]
         n, f32 = x.shape[0], np.float32
@@ -447,7 +447,7 @@ class KernelBackend(Backend):
             out[...] = value
 
     def _sample_constants(self) -> tuple[tuple, tuple]:
-        """:func:`sb3_mapprop.kernel.sample_pair`'s fixed arguments: the actor's (after ``x``, before its draws),
+        """:func:`sb3_mapprop.common.kernel.sample_pair`'s fixed arguments: the actor's (after ``x``, before its draws),
         then the critic's (before its draws); the compiled sample's bundle holds them after the generator."""
         a, c = self.kernels["actor"], self.kernels["critic"]
         return (
@@ -547,7 +547,7 @@ class KernelBackend(Backend):
         deterministic: bool = False,
         rng: np.random.Generator | None = None,
     ) -> np.ndarray:
-        """:meth:`Backend.async_phase` as one compiled call (:func:`sb3_mapprop.async_kernel.async_phase`)."""
+        """:meth:`Backend.async_phase` as one compiled call (:func:`sb3_mapprop.common.async_kernel.async_phase`)."""
         k = self.kernels[name]
         x = np.ascontiguousarray(x, dtype=np.float32)
         n = x.shape[0]
@@ -609,7 +609,7 @@ class KernelBackend(Backend):
         layers: str,
         units: UnitState | None = None,
     ) -> None:
-        """:meth:`Backend.async_deliver` as one compiled call (:func:`sb3_mapprop.async_kernel.deliver`)."""
+        """:meth:`Backend.async_deliver` as one compiled call (:func:`sb3_mapprop.common.async_kernel.deliver`)."""
         k = self.kernels[name]
         weight = np.where(envs, deltas, 0.0).astype(np.float32)
         gw, gb, _, _ = self._async_arrays(name)
@@ -632,7 +632,7 @@ class KernelBackend(Backend):
         traces: EligibilityTraces,
         noise_std: float = 0.0,
     ) -> OnlineResult:
-        """:meth:`Backend.online_update` as one compiled call (:func:`sb3_mapprop.kernel.online_update`)."""
+        """:meth:`Backend.online_update` as one compiled call (:func:`sb3_mapprop.common.kernel.online_update`)."""
         if noise_std > 0:  # the settle noise is drawn in Python
             return super().online_update(x, batch, n_steps, step_sizes, critic_rule, traces, noise_std)
         return OnlineResult(*kernel.online_update(*self._online_args(x, batch, n_steps, step_sizes, critic_rule, traces)))
@@ -647,9 +647,10 @@ class KernelBackend(Backend):
         traces: EligibilityTraces,
         adam_args: tuple,
     ) -> tuple[OnlineResult, int]:
-        """:meth:`online_update` and the checked Adam step in one compiled call (:func:`sb3_mapprop.optim.online_update_step`).
+        """:meth:`online_update` and the checked Adam step in one compiled call
+        (:func:`sb3_mapprop.common.optim.online_update_step`).
 
-        :param adam_args: :meth:`sb3_mapprop.optim.KernelAdam.step_arguments`
+        :param adam_args: :meth:`sb3_mapprop.common.optim.KernelAdam.step_arguments`
         :return: the update's result, and -1 when the step was taken, -2 when a gradient was not finite
             (no step), else the index of the first parameter the step would have made non-finite (no step)
         """
@@ -679,7 +680,7 @@ class KernelBackend(Backend):
         critic_rule: str,
         traces: EligibilityTraces,
     ) -> tuple:
-        """:func:`sb3_mapprop.kernel.online_update`'s arguments."""
+        """:func:`sb3_mapprop.common.kernel.online_update`'s arguments."""
         a, c = self.kernels["actor"], self.kernels["critic"]
         assert c.head == kernel.HEAD_GAUSSIAN, "the critic's head is a Gaussian value"
         n = x.shape[0]
@@ -715,7 +716,7 @@ class OnlineStepper:
     The online update of one env step and its checked Adam step as one compiled call, with the arguments
     that stay the same within a rollout (weights, traces, gradients, layouts, settle step sizes) gathered
     once: per step only the sample, the TD error and the traces' decay are new. The update's statistics
-    accumulate in :attr:`stats` (:func:`sb3_mapprop.optim.online_update_step_logged`'s order).
+    accumulate in :attr:`stats` (:func:`sb3_mapprop.common.optim.online_update_step_logged`'s order).
 
     Made by :meth:`KernelBackend.online_stepper` for one rollout; the same arithmetic as
     :meth:`KernelBackend.online_step`.
@@ -799,7 +800,7 @@ class OnlineStepper:
         return (n_steps, critic_rule, *map(id, self._sources_of(step_sizes, traces))) == self._key
 
     def _bundle(self, adam_args: tuple) -> kernel.ArgBundle:
-        """The constant arguments with ``adam_args`` as one :class:`~sb3_mapprop.kernel.ArgBundle`, made again only
+        """The constant arguments with ``adam_args`` as one :class:`~sb3_mapprop.common.kernel.ArgBundle`, made again only
         when ``adam_args`` holds other objects (they are gathered every rollout, mostly the same ones)."""
         kept = self._bundled_adam
         if self._bundled is None or kept is None or not _same_objects(kept, adam_args):
@@ -857,7 +858,7 @@ class OnlineStepper:
 
 
 class TorchBackend(Backend):
-    """The torch mathematics of :mod:`sb3_mapprop.coagent`: any device, dtype and output head."""
+    """The torch mathematics of :mod:`sb3_mapprop.common.coagent`: any device, dtype and output head."""
 
     @property
     def device(self) -> th.device:

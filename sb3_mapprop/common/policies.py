@@ -16,10 +16,10 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, Combine
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs
 
-from sb3_mapprop import defaults
-from sb3_mapprop.backends import Backend, PolicySample, make_backend
-from sb3_mapprop.asynchronous import UnitState
-from sb3_mapprop.coagent import (
+from sb3_mapprop.common import defaults
+from sb3_mapprop.common.backends import Backend, PolicySample, make_backend
+from sb3_mapprop.async_mapprop.state import UnitState
+from sb3_mapprop.common.coagent import (
     ACTIVATIONS,
     AsyncSettings,
     BernoulliHead,
@@ -29,8 +29,8 @@ from sb3_mapprop.coagent import (
     MultiCategoricalHead,
     OutputHead,
 )
-from sb3_mapprop.optim import KernelAdam, StepGuard
-from sb3_mapprop.utils import check_positive_list, refuse_unsupported
+from sb3_mapprop.common.optim import KernelAdam, StepGuard
+from sb3_mapprop.common.utils import check_positive_list, refuse_unsupported
 
 SUPPORTED_ACTION_SPACES = (spaces.Discrete, spaces.Box, spaces.MultiDiscrete, spaces.MultiBinary)
 

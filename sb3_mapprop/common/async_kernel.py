@@ -1,13 +1,13 @@
 """Compiled CPU kernels of asynchronous MAP propagation (Algorithm 3): a whole phase of N' ticks as one call.
 
-:func:`async_phase` is :func:`sb3_mapprop.backends.torch_async_phase` (the specification) in numba, on
-numpy views: the :class:`~sb3_mapprop.asynchronous.UnitState` arrays, the traces, the optimizer's
+:func:`async_phase` is :func:`sb3_mapprop.common.backends.torch_async_phase` (the specification) in numba, on
+numpy views: the :class:`~sb3_mapprop.async_mapprop.state.UnitState` arrays, the traces, the optimizer's
 gradients and the parameters are all updated in place, float32 throughout. Envs are independent
 except for the gradients they add to, so each env runs its N' ticks in turn. :func:`deliver` is
-:meth:`sb3_mapprop.backends.Backend.async_deliver` likewise. ``tests/test_async_kernel.py`` holds
+:meth:`sb3_mapprop.common.backends.Backend.async_deliver` likewise. ``tests/test_async_kernel.py`` holds
 the two implementations equal.
 
-Layout as in :mod:`sb3_mapprop.kernel`: ``h[:, offs[l]:offs[l+1]]`` is ``H^{l+1}``; the potentials and
+Layout as in :mod:`sb3_mapprop.common.kernel`: ``h[:, offs[l]:offs[l+1]]`` is ``H^{l+1}``; the potentials and
 unit signals of every layer (output last) are concatenated with ``uoffs``.
 """
 
@@ -16,9 +16,9 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from sb3_mapprop.kernel import _exp_nonpos, _softplus, _transposed
+from sb3_mapprop.common.kernel import _exp_nonpos, _softplus, _transposed
 
-HEAD_CATEGORICAL = 0  # as sb3_mapprop.kernel's codes
+HEAD_CATEGORICAL = 0  # as sb3_mapprop.common.kernel's codes
 ACT_SOFTPLUS = 0
 
 _F0 = np.float32(0.0)
@@ -259,7 +259,7 @@ def async_phase(
     n_envs,
 ):
     """
-    N' ticks of Algorithm 3 on every env, in place (see :meth:`sb3_mapprop.backends.Backend.async_phase`).
+    N' ticks of Algorithm 3 on every env, in place (see :meth:`sb3_mapprop.common.backends.Backend.async_phase`).
 
     :param hidden, output, sampled, momentum, queue, queue_len: the :class:`UnitState` arrays
     :param normal: ``(ticks, n, potentials)`` standard normal draws of a sampled Gaussian output, else empty
@@ -380,7 +380,7 @@ def _deliver_weights(weight, queue, envs, with_queue, layer, per_env):
 @_jit
 def deliver(weight, Zw, Zb, Gw, Gb, events, first, queue, queue_len, envs, with_queue, n_envs):
     """
-    :meth:`sb3_mapprop.backends.Backend.async_deliver` in place: for layers ``first..L-1``, ``G -= sum_env
+    :meth:`sb3_mapprop.common.backends.Backend.async_deliver` in place: for layers ``first..L-1``, ``G -= sum_env
     (w / n_envs) z`` with ``w`` the env's TD error (``weight``, 0 where it does not take one) plus, with
     ``with_queue`` and for a hidden layer, the sum of that layer's queue; a layer whose every ``w`` is 0 is
     skipped. With ``with_queue`` the chosen envs' queues are emptied afterwards.

@@ -1,4 +1,4 @@
-"""MAPProp: the SB3 glue around :mod:`sb3_mapprop.coagent` (collect, settle, local updates, logging)."""
+"""MAPProp: the SB3 glue around :mod:`sb3_mapprop.common.coagent` (collect, settle, local updates, logging)."""
 
 from __future__ import annotations
 
@@ -20,11 +20,12 @@ from stable_baselines3.common.utils import ConstantSchedule, FloatSchedule
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs
 
-from sb3_mapprop import defaults
-from sb3_mapprop.asynchronous import AsyncRun
-from sb3_mapprop.backends import NETWORKS, KernelBackend, OnlineBatch, OnlineResult, OnlineStepper, PolicySample
-from sb3_mapprop.buffers import MAPPropDictRolloutBuffer, MAPPropRolloutBuffer
-from sb3_mapprop.coagent import (
+from sb3_mapprop.common import defaults
+from sb3_mapprop.async_mapprop.state import AsyncRun
+from sb3_mapprop.common.backends import NETWORKS, KernelBackend, OnlineBatch, OnlineResult, OnlineStepper, PolicySample
+from sb3_mapprop.common.compat import legacy_modules
+from sb3_mapprop.common.buffers import MAPPropDictRolloutBuffer, MAPPropRolloutBuffer
+from sb3_mapprop.common.coagent import (
     SCHEDULES,
     AsyncSettings,
     CategoricalHead,
@@ -33,12 +34,18 @@ from sb3_mapprop.coagent import (
     critic_coefficients,
     gaussian_log_prob,
 )
-from sb3_mapprop.kernel import all_finite
-from sb3_mapprop.optim import KernelAdam
-from sb3_mapprop.policies import SUPPORTED_ACTION_SPACES, CnnPolicy, MAPPropPolicy, MultiInputPolicy
-from sb3_mapprop.traces import EligibilityTraces
-from sb3_mapprop.vec_env import wrap_env
-from sb3_mapprop.utils import WindowedExplainedVariance, check_integer, check_positive_list, check_real, refuse_unsupported
+from sb3_mapprop.common.kernel import all_finite
+from sb3_mapprop.common.optim import KernelAdam
+from sb3_mapprop.common.policies import SUPPORTED_ACTION_SPACES, CnnPolicy, MAPPropPolicy, MultiInputPolicy
+from sb3_mapprop.common.traces import EligibilityTraces
+from sb3_mapprop.common.vec_env import wrap_env
+from sb3_mapprop.common.utils import (
+    WindowedExplainedVariance,
+    check_integer,
+    check_positive_list,
+    check_real,
+    refuse_unsupported,
+)
 
 SelfMAPProp = TypeVar("SelfMAPProp", bound="MAPProp")
 
@@ -317,7 +324,7 @@ class MAPProp(OnPolicyAlgorithm):
     # ------------------------------------------------------------------ setup
     @staticmethod
     def _wrap_env(env: GymEnv, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:
-        """SB3's wrapping, with a :class:`~sb3_mapprop.vec_env.LeanDummyVecEnv` for an env that is not a
+        """SB3's wrapping, with a :class:`~sb3_mapprop.common.vec_env.LeanDummyVecEnv` for an env that is not a
         VecEnv (the same steps with cheaper per-step copies; a VecEnv passed in is kept as it is)."""
         return OnPolicyAlgorithm._wrap_env(wrap_env(env, verbose, monitor_wrapper), verbose, monitor_wrapper)
 
@@ -1179,6 +1186,20 @@ class MAPProp(OnPolicyAlgorithm):
             f"lower learning_rate or {network}_lr_scales[{layer - 1}], or the settle step sizes "
             f"({network}_settle_lr, default 0.5 * variance), or raise {network}_variances"
         )
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfMAPProp], path: Any, env: GymEnv | None = None, device: th.device | str = "auto", **kwargs: Any
+    ) -> SelfMAPProp:
+        """SB3's load, also for zips saved by sb3-mapprop 0.1.0 (whose pickles name its flat module layout).
+
+        :param path: the saved zip (a path or a file object)
+        :param env: the environment to learn with (SB3's ``env``)
+        :param device: torch device
+        :param kwargs: SB3's ``load`` arguments (``custom_objects``, ``force_reset``...)
+        """
+        with legacy_modules():
+            return super().load(path, env=env, device=device, **kwargs)
 
     def learn(
         self: SelfMAPProp,

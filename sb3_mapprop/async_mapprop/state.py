@@ -4,7 +4,7 @@ In Algorithm 3 the hidden units never stop: they keep updating by eq. 8 while th
 and while it is clamped, so their values, the momentum of those values (eq. 12), the traces (eq. 13)
 and the TD errors waiting in each layer's queue persist across time steps within an episode, and
 are reset to zero at its start (line 18). This module holds that state as numpy arrays, one row per
-env; the arithmetic of a phase is the backends' (:meth:`sb3_mapprop.backends.Backend.async_phase`).
+env; the arithmetic of a phase is the backends' (:meth:`sb3_mapprop.common.backends.Backend.async_phase`).
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sb3_mapprop.coagent import CoagentNetwork, output_units
+from sb3_mapprop.common.coagent import CoagentNetwork, output_units
 
 # TD errors one hidden layer can hold before it next updates; on overflow the newest two are summed
 QUEUE_CAPACITY = 16

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 import torch as th
 
-from sb3_mapprop.coagent import CoagentNetwork
+from sb3_mapprop.common.coagent import CoagentNetwork
 
 
 class EligibilityTraces:

@@ -1,4 +1,4 @@
-"""A lean CPU kernel for tiny batches: the same mathematics as :mod:`sb3_mapprop.coagent`, compiled.
+"""A lean CPU kernel for tiny batches: the same mathematics as :mod:`sb3_mapprop.common.coagent`, compiled.
 
 The paper's online algorithm updates after every environment step (batch 1). There the cost of the
 torch version is not arithmetic (about 0.4 MFLOP per step for two [64, 32] networks at N = 20) but the
@@ -1213,7 +1213,7 @@ def online_update(
     One online update (Algorithm 2, lines 12-19) of actor and critic in one call, for the per-step
     algorithm, where Python's glue between the calls costs as much as a settle: :func:`settle` of
     both (``a_h``/``c_h`` in place, outputs clamped), the critic's factor
-    (:func:`sb3_mapprop.coagent.critic_coefficients`, same arithmetic), :func:`trace_step` of both,
+    (:func:`sb3_mapprop.common.coagent.critic_coefficients`, same arithmetic), :func:`trace_step` of both,
     and the gradients' :func:`squared_norms`. The critic has a Gaussian head with one output.
 
     :param reference_rule: the critic's ``"reference"`` factor (else ``"paper"``'s ``A - A_bar``)
@@ -1332,7 +1332,7 @@ def sample_pair_into(bundle, x, out):
 
 class KernelNetwork:
     """
-    Numpy views of a :class:`~sb3_mapprop.coagent.CoagentNetwork`'s parameters, and the calls above.
+    Numpy views of a :class:`~sb3_mapprop.common.coagent.CoagentNetwork`'s parameters, and the calls above.
 
     The views share memory with the torch parameters (CPU only), so an optimizer step or a
     ``load_state_dict`` is seen here without copying.
@@ -1341,7 +1341,7 @@ class KernelNetwork:
     """
 
     def __init__(self, net) -> None:
-        from sb3_mapprop.coagent import CategoricalHead
+        from sb3_mapprop.common.coagent import CategoricalHead
 
         self.net = net
         self.Ws = tuple(w.detach().numpy() for w in net.weights)
@@ -1371,7 +1371,7 @@ class KernelNetwork:
         """Whether the kernel implements this network (CPU float32, softmax or Gaussian head)."""
         import torch
 
-        from sb3_mapprop.coagent import CategoricalHead, GaussianHead
+        from sb3_mapprop.common.coagent import CategoricalHead, GaussianHead
 
         return (
             isinstance(net.head, (CategoricalHead, GaussianHead))

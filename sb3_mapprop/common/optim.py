@@ -13,8 +13,8 @@ import torch as th
 from numba import njit
 from torch.optim import optimizer as torch_optimizer
 
-from sb3_mapprop import kernel
-from sb3_mapprop.buffers import _td_errors
+from sb3_mapprop.common import kernel
+from sb3_mapprop.common.buffers import _td_errors
 
 
 # moments below this are flushed to zero: with zero gradients exp_avg decays by beta1 per step into
@@ -173,11 +173,11 @@ def adam_step(params, g, m, v, steps, lrs, offs, beta1, beta2, eps, masters, che
 # optimised again there, so every wrapper level compiled on its own re-optimised the whole update (seconds each).
 @njit(cache=True, inline="always")
 def online_update_step(online_args, adam_args):
-    """:func:`sb3_mapprop.kernel.online_update` and, when every gradient it wrote is finite, the checked
+    """:func:`sb3_mapprop.common.kernel.online_update` and, when every gradient it wrote is finite, the checked
     :func:`adam_step`: the whole per-step update in one call (Python's glue between the two cost as much
     as the Adam step itself).
 
-    :param online_args: the arguments of :func:`sb3_mapprop.kernel.online_update`, in order
+    :param online_args: the arguments of :func:`sb3_mapprop.common.kernel.online_update`, in order
     :param adam_args: those of :func:`adam_step` without ``check``
     :return: ``(actor residual, critic residual, squared norms, bad)``: ``bad`` is -1 when the step was
         taken, -2 when a gradient was not finite (no step), else :func:`adam_step`'s refusal
@@ -255,7 +255,7 @@ def annealed_rates(lrs, plan, frac):
 
 @njit(cache=True, inline="always")
 def _bundled_online_args(bundle, x, delta, decay, a_h, a_idx, a_val, c_h, c_out, c_before, frac):
-    """:func:`sb3_mapprop.kernel.online_update`'s arguments from a stepper's bundle (its constants, see
+    """:func:`sb3_mapprop.common.kernel.online_update`'s arguments from a stepper's bundle (its constants, see
     ``OnlineStepper``) and the step's own values; with the bundle's Adam arguments and ``n_actor``. The Adam
     arguments' rates are first brought to anneal fraction ``frac`` (:func:`annealed_rates`)."""
     head, a_static, a_layout, a_tail, c_static, c_layout, c_tail, adam_args, n_actor, plan = bundle.items
@@ -269,7 +269,7 @@ def _bundled_online_args(bundle, x, delta, decay, a_h, a_idx, a_val, c_h, c_out,
 
 @njit(cache=True)
 def online_step_bundled(bundle, x, delta, decay, a_h, a_idx, a_val, c_h, c_out, c_before, stats, frac):
-    """:func:`online_update_step_logged` with the constant arguments in one :class:`~sb3_mapprop.kernel.ArgBundle`
+    """:func:`online_update_step_logged` with the constant arguments in one :class:`~sb3_mapprop.common.kernel.ArgBundle`
     and the rates at anneal fraction ``frac`` (:func:`annealed_rates`; ``-1.0``: as they are).
 
     :return: ``(squared norms, bad)`` as :func:`online_update_step`'s
@@ -285,7 +285,7 @@ def online_td_step_bundled(
     bundle, x, delta, decay, a_h, a_idx, a_val, c_h, c_out, c_before, stats, rewards, values, starts, t, next_values,
     next_dones, gamma, decay_rate, frac,
 ):  # fmt: skip
-    """:func:`online_td_step_logged` with the constant arguments in one :class:`~sb3_mapprop.kernel.ArgBundle`
+    """:func:`online_td_step_logged` with the constant arguments in one :class:`~sb3_mapprop.common.kernel.ArgBundle`
     (``delta`` is the buffer's ``advantages[t]``, written here) and the rates at anneal fraction ``frac``
     (:func:`annealed_rates`; ``-1.0``: as they are)."""
     online_args, adam_args, n_actor = _bundled_online_args(
