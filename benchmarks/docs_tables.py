@@ -1,74 +1,132 @@
-"""Rewrite the RL tables of ``docs/results.md`` from ``python -m benchmarks.reproduce --report``.
+"""The docs' result tables, generated from the stored result files in ``benchmarks/results/``.
 
-The tables follow the lines marked "*Generated* by `python -m benchmarks.reproduce --report`"; each such
-table (its consecutive lines starting with ``|``) is replaced, in order, by the report's next table.
+Each table is one file in ``docs/tables/`` that a page includes; nothing in it is typed by hand.
 
-    python -m benchmarks.docs_tables            # rewrite docs/results.md
-    python -m benchmarks.docs_tables --check    # exit 1 if the docs' tables differ from the report
+    python -m benchmarks.docs_tables            # write docs/tables/*.md
+    python -m benchmarks.docs_tables --check    # exit 1 if a table in docs/tables/ differs from the results
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
-import io
+import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
-from benchmarks import reproduce
+import numpy as np
 
-DOCS = Path(__file__).resolve().parent.parent / "docs" / "results.md"
-MARKER = "*Generated* by `python -m benchmarks.reproduce --report`"
+from benchmarks.common import paper_metric
 
-
-def tables(lines: list[str]) -> list[list[str]]:
-    """The blocks of consecutive lines starting with ``|``."""
-    out: list[list[str]] = []
-    block: list[str] = []
-    for line in [*lines, ""]:
-        if line.startswith("|"):
-            block.append(line)
-        elif block:
-            out.append(block)
-            block = []
-    return out
+ROOT = Path(__file__).resolve().parent.parent
+RESULTS = ROOT / "benchmarks" / "results"
+TABLES = ROOT / "docs" / "tables"
+TASKS = ["CartPole-v1", "Acrobot-v1", "LunarLander-v3", "MountainCarContinuous-v0"]
+MAX_STEPS = {"MountainCarContinuous-v0": 999, "LunarLander-v3": 1000}
 
 
-def rewrite(doc: list[str], new_tables: list[list[str]]) -> list[str]:
-    """``doc`` with the table after each marker replaced by the next of ``new_tables`` (a marker followed by
-    a code block, not a table, is left as it is)."""
-    out, pending, i = [], list(new_tables), 0
-    while i < len(doc):
-        line = doc[i]
-        out.append(line)
-        i += 1
-        if line.startswith(MARKER) and pending:
-            j = i
-            while j < len(doc) and not doc[j].startswith(("|", "```", "#")):  # the marker's own lines
-                j += 1
-            if j == len(doc) or not doc[j].startswith("|"):
-                continue
-            out.extend(doc[i:j])
-            i = j
-            while i < len(doc) and doc[i].startswith("|"):  # the old table
-                i += 1
-            out.extend(pending.pop(0))
-    return out
+def runs(task: str, algo: str, results: Path = RESULTS) -> list[dict[str, Any]]:
+    """The finished runs of one task and algorithm (``results/<task>/<algo>_seed<k>.json``), in seed order."""
+    found = [json.loads(p.read_text()) for p in (results / task).glob(f"{algo}_seed*.json")]
+    return sorted((r for r in found if r["complete"] and r["algo"] == algo), key=lambda r: r["seed"])
+
+
+def rl_table(rows: list[tuple[str, str]], results: Path = RESULTS, per_run: bool = False) -> list[str]:
+    """The paper's metric (mean over runs of each run's mean return over all its episodes, population std)
+    for each (task, algorithm) that has runs."""
+    head = "| task | algorithm | runs | mean return over all episodes, mean (std) |"
+    head += " per run (seed order) |" if per_run else ""
+    lines = [head + " final-100 mean | env steps per run |", "|---" * (6 + per_run) + "|"]
+    for task, algo in rows:
+        done = runs(task, algo, results)
+        if not done:
+            continue
+        mean, std = paper_metric([r["returns"] for r in done])
+        cells = [task, algo, str(len(done)), f"{mean:.2f} ({std:.2f})"]
+        if per_run:
+            cells.append(", ".join(f"{np.mean(r['returns']):.1f}" for r in done))
+        cells += [f"{np.mean([np.mean(r['returns'][-100:]) for r in done]):.2f}", f"{np.mean([r['steps'] for r in done]):.0f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def goal_table(algos: list[str], results: Path = RESULTS, task: str = "MountainCarContinuous-v0") -> list[str]:
+    """Which runs reached the goal (an episode that ended before the time limit), first when, and how often."""
+    limit = MAX_STEPS[task]
+    lines = ["| algorithm | runs that reached it | first episode at the goal, per run | share of episodes at the goal |",
+             "|---|---|---|---|"]  # fmt: skip
+    for algo in algos:
+        done = runs(task, algo, results)
+        if done:
+            firsts = [next((i + 1 for i, n in enumerate(r["lengths"]) if n < limit), None) for r in done]
+            share = np.mean([np.mean(np.array(r["lengths"]) < limit) for r in done])
+            lines.append(
+                f"| {algo} | {sum(f is not None for f in firsts)} of {len(done)} | "
+                f"{', '.join('never' if f is None else str(f) for f in firsts)} | {share:.0%} |"
+            )
+    return lines
+
+
+def time_limit_table(algos: list[str], results: Path = RESULTS, task: str = "LunarLander-v3", last: int = 1000) -> list[str]:
+    """How many of each run's last ``last`` episodes ran to the time limit (a lander that hovers)."""
+    lines = ["| algorithm | per run (seed order) | mean |", "|---|---|---|"]
+    for algo in algos:
+        done = runs(task, algo, results)
+        if done:
+            shares = [float(np.mean(np.array(r["lengths"][-last:]) >= MAX_STEPS[task])) for r in done]
+            lines.append(f"| {algo} | {', '.join(f'{s:.0%}' for s in shares)} | {np.mean(shares):.0%} |")
+    return lines
+
+
+PAPER = ["mapprop", "mapprop_n0", "a2c", "ppo"]
+TUNED = [
+    ("CartPole-v1", "mapprop_local_cartpole_t11"),
+    ("LunarLander-v3", "mapprop_gamma995_t4"),
+    ("MountainCarContinuous-v0", "mapprop_tuned"),
+]
+SETTINGS = [
+    ("CartPole-v1", "mapprop_4envs"),
+    ("Acrobot-v1", "mapprop_2envs"),
+    ("LunarLander-v3", "mapprop_f64"),
+    ("MountainCarContinuous-v0", "mapprop_identity"),
+]
+GENERATORS: dict[str, Callable[[], list[str]]] = {
+    "rl_results": lambda: rl_table([(t, a) for t in TASKS for a in PAPER]),
+    "rl_per_run": lambda: rl_table([(t, a) for t in TASKS for a in PAPER], per_run=True),
+    "rl_settings": lambda: rl_table(SETTINGS, per_run=True),
+    "rl_tuned": lambda: rl_table(
+        [*TUNED, *(("MountainCarContinuous-v0", f"mapprop_tuned_nsf{k}") for k in (1, 8, 32))], per_run=True
+    ),
+    "rl_goal": lambda: goal_table(["mapprop", "mapprop_identity", "mapprop_tuned", "mapprop_async", "a2c", "ppo"]),
+    "rl_time_limit": lambda: time_limit_table(["mapprop", "mapprop_gamma995_t4", "mapprop_async", "a2c", "ppo"]),
+    "async_results": lambda: rl_table(
+        [*((t, "mapprop_async") for t in TASKS), ("MountainCarContinuous-v0", "mapprop_async_rescale")], per_run=True
+    ),
+}
+
+
+def render(name: str) -> str:
+    return "\n".join(GENERATORS[name]()) + "\n"
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--check", action="store_true")
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--check", action="store_true", help="compare, write nothing")
     args = parser.parse_args()
-    buffer = io.StringIO()
-    with contextlib.redirect_stdout(buffer):
-        sys.argv = ["reproduce", "--report"]
-        reproduce.main()
-    doc = DOCS.read_text().split("\n")
-    new = rewrite(doc, tables(buffer.getvalue().split("\n")))
-    if args.check:
-        sys.exit(int(new != doc))
-    DOCS.write_text("\n".join(new))
+    stale = []
+    for name in GENERATORS:
+        path = TABLES / f"{name}.md"
+        text = render(name)
+        if args.check:
+            if not path.exists() or path.read_text() != text:
+                stale.append(str(path.relative_to(ROOT)))
+        else:
+            TABLES.mkdir(parents=True, exist_ok=True)
+            path.write_text(text)
+    if stale:
+        print("out of date (run python -m benchmarks.docs_tables):", *stale, sep="\n  ")
+        sys.exit(1)
 
 
 if __name__ == "__main__":

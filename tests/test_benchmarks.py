@@ -204,3 +204,11 @@ def test_step_penalty_takes_a_constant_off_every_reward_and_refuses_a_negative_o
     assert reward == pytest.approx(-0.1 - 0.5)  # the env's own cost of a full push is 0.1 a step
     with pytest.raises(ValueError, match="penalty must be >= 0"):
         StepPenalty(gym.make("MountainCarContinuous-v0"), penalty=-1.0)
+
+
+def test_the_docs_tables_are_those_the_stored_result_files_give():
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-m", "benchmarks.docs_tables", "--check"], capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout + done.stderr
