@@ -103,3 +103,56 @@ def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
         json.dump(data, f)
     os.chmod(tmp, 0o644)
     os.replace(tmp, path)
+
+
+class EpisodeLog(BaseCallback):
+    """
+    Records every finished training episode's return and length (from the Monitor wrapper) of a run with a
+    step budget (``learn``'s total_timesteps stops it), and offers a checkpoint every ``every`` env steps.
+
+    :param on_checkpoint: called with this callback at the first rollout start at least ``every`` steps
+        after the previous call (after the update: a clean point to save the model)
+    :param every: env steps between two checkpoints
+    :param returns: returns of episodes already run (a resumed run)
+    :param lengths: lengths of those episodes
+    """
+
+    def __init__(
+        self,
+        on_checkpoint: Callable[[EpisodeLog], None] | None = None,
+        every: int = 100_000,
+        returns: list[float] | None = None,
+        lengths: list[int] | None = None,
+    ) -> None:
+        super().__init__()
+        self.on_checkpoint = on_checkpoint
+        self.every = every
+        self.returns: list[float] = list(returns or [])
+        self.lengths: list[int] = list(lengths or [])
+        if len(self.returns) != len(self.lengths):
+            raise ValueError(f"returns and lengths must have the same length, got {len(self.returns)} and {len(self.lengths)}")
+        self._next_checkpoint = 0
+
+    def _on_training_start(self) -> None:
+        self._next_checkpoint = self.num_timesteps + self.every
+
+    def _on_rollout_start(self) -> None:
+        if self.on_checkpoint is not None and self.num_timesteps >= self._next_checkpoint:
+            self.on_checkpoint(self)
+            self._next_checkpoint = self.num_timesteps + self.every
+
+    def _on_step(self) -> bool:
+        # ARS steps its envs inside evaluate_policy, which hands the callback no infos
+        for info in self.locals.get("infos", ()):
+            episode = info.get("episode")
+            if episode is not None:
+                self.returns.append(float(episode["r"]))
+                self.lengths.append(int(episode["l"]))
+        return True
+
+    def _on_rollout_end(self) -> None:
+        if "infos" not in self.locals:
+            # ARS: one iteration's episodes (of its perturbed policies), the Monitor's returns
+            for episode in self.model.ep_info_buffer:
+                self.returns.append(float(episode["r"]))
+                self.lengths.append(int(episode["l"]))

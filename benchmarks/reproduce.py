@@ -12,7 +12,9 @@ when the command is run again, so it can be interrupted and resumed.
 from __future__ import annotations
 
 import argparse
+import copy
 import multiprocessing as mp
+import pickle
 import tempfile
 import time
 from pathlib import Path
@@ -21,10 +23,17 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from benchmarks.common import EpisodeBudget, host, paper_metric, write_json_atomic
+from benchmarks.common import EpisodeBudget, EpisodeLog, host, paper_metric, write_json_atomic
 
 ROOT = Path(__file__).resolve().parent.parent
 EPISODES = {"CartPole-v1": 1000, "Acrobot-v1": 500, "LunarLander-v3": 2500, "MountainCarContinuous-v0": 500}
+# continuous control beyond the paper: a budget in env steps, the final model evaluated deterministically
+STEPS = {"Pendulum-v1": 1_000_000, "Swimmer-v4": 1_000_000, "Hopper-v4": 1_000_000, "HalfCheetah-v4": 1_000_000,
+         "Walker2d-v4": 1_000_000}  # fmt: skip
+TASKS = [*EPISODES, *STEPS]
+EVAL_EPISODES = 10
+EVAL_SEED_OFFSET = 10_000  # evaluation episodes start from other seeds than the training envs'
+STEP_CHECKPOINT_EVERY = 100_000  # env steps between two checkpoints of a step-budget run
 # MountainCarContinuous-v0's wrappers in both YAMLs (reward clipping, the reference's action map), then the
 # observations rescaled to [-1, 1] from the space's bounds (a fixed map, no running statistics)
 MC_RESCALED = [
@@ -376,6 +385,7 @@ ALGOS = {
     "mapprop_tuned": ("mapprop_tuned", {}),
     "a2c": ("a2c", {}),
     "ppo": ("ppo", {}),
+    "ars": ("ars", {}),
 }
 # MountainCarContinuous-v0's variants of hyperparams/mapprop_tuned.yml's entry, run before the entry held the actor's
 # noise over 16 steps: they keep the fresh noise of every step they were run with (mapprop_tuned_nsf1 is that entry)
@@ -400,6 +410,8 @@ def run_one(task: str, algo: str, seed: int, results: str, episodes: int | None 
     A single-env run without observation normalisation (every MAPProp run) also keeps a model
     checkpoint every 100 episodes and, when started again after being cut short, goes on from it.
     """
+    if task in STEPS:
+        return run_steps(task, algo, seed, results, steps=episodes)
     import torch as th
 
     from sb3_mapprop.zoo import register
@@ -468,11 +480,103 @@ def run_one(task: str, algo: str, seed: int, results: str, episodes: int | None 
     return run_summary(path)
 
 
+def run_steps(task: str, algo: str, seed: int, results: str, steps: int | None = None) -> str:
+    """Train one run to its budget in env steps, evaluate the final model and write its result file.
+
+    Every run keeps a checkpoint (weights, optimizer state, normalisation statistics) every
+    ``STEP_CHECKPOINT_EVERY`` steps and, when started again after being cut short, goes on from it
+    with fresh episodes.
+    """
+    import torch as th
+
+    th.set_num_threads(1)
+    zoo_algo, overrides = ALGOS[algo]
+    if zoo_algo.startswith("mapprop"):
+        from sb3_mapprop.zoo import register
+
+        register()
+    import rl_zoo3.train
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    budget = steps or STEPS[task]
+    path = result_path(Path(results), task, algo, seed)
+    state = load_checkpoint(path)
+    resumed_at = [] if state is None else [*state.get("resumed_at", []), state["num_timesteps"]]
+
+    def checkpoint(log: EpisodeLog) -> None:
+        save_checkpoint(model, log, path, time.time() - start, resumed_at, norm=model.get_vec_normalize_env())
+        write_json_atomic(path, record(log, complete=False))
+
+    def record(log: EpisodeLog, complete: bool, **extra: Any) -> dict[str, Any]:
+        return dict(task=task, algo=algo, seed=seed, budget_steps=budget, steps=int(model.num_timesteps), returns=log.returns,
+                    lengths=log.lengths, wall_s=time.time() - start, complete=complete, resumed_at=resumed_at, host=host(),
+                    **extra)  # fmt: skip
+
+    log = EpisodeLog(checkpoint, every=STEP_CHECKPOINT_EVERY, returns=None if state is None else state["returns"],
+                     lengths=None if state is None else state["lengths"])  # fmt: skip
+    with tempfile.TemporaryDirectory() as log_folder:
+        args = argparse.Namespace(algo=zoo_algo, env=task, seed=seed)
+        config = str(ROOT / "hyperparams" / f"{zoo_algo}.yml") if zoo_algo.startswith("mapprop") else None
+        # n_timesteps: the zoo's schedules span the budget
+        manager = rl_zoo3.train.ExperimentManager(
+            args, zoo_algo, task, log_folder, n_timesteps=budget, eval_freq=-1, seed=seed, verbose=0, device="cpu",
+            config=config, hyperparams=dict(overrides), log_interval=-2,
+        )  # fmt: skip
+        model, _ = manager.setup_experiment()
+        if state is not None:
+            model.set_parameters(th.load(path.parent / CHECKPOINTS / state["model"]), exact_match=True, device="cpu")
+            if hasattr(model, "weights"):  # ARS steps from its own copy of the policy's weights
+                model.weights = th.nn.utils.parameters_to_vector(model.policy.parameters()).detach()
+            norm = model.get_vec_normalize_env()
+            if norm is not None:
+                with open(path.parent / CHECKPOINTS / state["norm"], "rb") as f:
+                    norm.obs_rms, norm.ret_rms = pickle.load(f)
+            model.num_timesteps = state["num_timesteps"]
+            model.set_random_seed(seed + 1000 * len(resumed_at))  # fresh noise and episodes, not a replay
+        model._update_current_progress_remaining = lambda num, total: setattr(  # type: ignore[method-assign]
+            model, "_current_progress_remaining", max(0.0, 1.0 - num / budget)
+        )
+        manager.callbacks.append(log)
+        start = time.time() - (0.0 if state is None else state["wall_s"])
+        try:
+            # not manager.learn: a resumed run keeps its step count (the schedules)
+            model.learn(budget - model.num_timesteps, callback=manager.callbacks, log_interval=None,
+                        reset_num_timesteps=state is None)  # fmt: skip
+            train_wall_s = time.time() - start
+            # the final model, deterministic, the training envs' normalisation statistics frozen
+            manager.seed = seed + EVAL_SEED_OFFSET
+            eval_env = manager.create_envs(1, eval_env=True, no_log=True)
+            norm = model.get_vec_normalize_env()
+            if norm is not None:
+                assert isinstance(eval_env, VecNormalize), "the eval env has no normalisation to take the statistics"
+                eval_env.obs_rms, eval_env.ret_rms = copy.deepcopy((norm.obs_rms, norm.ret_rms))
+                eval_env.training, eval_env.norm_reward = False, False
+            eval_start = time.time()
+            eval_returns, _ = evaluate_policy(model, eval_env, n_eval_episodes=EVAL_EPISODES, deterministic=True,
+                                              return_episode_rewards=True)  # fmt: skip
+            eval_env.close()
+        finally:
+            model.env.close()  # type: ignore[union-attr]
+    result = record(log, complete=True, final_eval=float(np.mean(eval_returns)), final_eval_std=float(np.std(eval_returns)),
+                    final_eval_returns=[float(r) for r in eval_returns], eval_wall_s=time.time() - eval_start)  # fmt: skip
+    result["wall_s"] = train_wall_s
+    write_json_atomic(path, result)
+    remove_checkpoint(path)
+    return run_summary(path)
+
+
 def run_summary(path: Path) -> str:
     """One run's paper metric (the mean of all its episode returns), final-100 mean, steps and wall time."""
     import json
 
     r = json.loads(path.read_text())
+    if "budget_steps" in r:
+        return (
+            f"{r['task']} {r['algo']} seed {r['seed']}: final eval {r.get('final_eval', float('nan')):.2f}, "
+            f"{len(r['returns'])} training episodes (last 100: {np.mean(r['returns'][-100:]):.2f}), {r['steps']} env steps, "
+            f"{r['wall_s']:.0f} s ({r['steps'] / max(r['wall_s'], 1e-9):.0f} steps/s) -> {path}"
+        )
     state = "" if r["complete"] else f" (cut short: {len(r['returns'])} of {r['budget']} episodes)"
     return (
         f"{r['task']} {r['algo']} seed {r['seed']}: mean return {np.mean(r['returns']):.2f}, "
@@ -488,7 +592,9 @@ def _checkpoint_meta(path: Path) -> Path:
     return path.parent / CHECKPOINTS / f"{path.stem}.json"
 
 
-def save_checkpoint(model: Any, budget: EpisodeBudget, path: Path, wall_s: float, resumed_at: list[int]) -> None:
+def save_checkpoint(
+    model: Any, budget: EpisodeBudget | EpisodeLog, path: Path, wall_s: float, resumed_at: list[int], norm: Any = None
+) -> None:
     """Save the model's parameters (weights and optimizer state) and the episodes run so far, both atomically.
 
     The metadata file names the model file it goes with, so a crash between the two writes leaves the
@@ -499,20 +605,27 @@ def save_checkpoint(model: Any, budget: EpisodeBudget, path: Path, wall_s: float
 
     folder = path.parent / CHECKPOINTS
     folder.mkdir(parents=True, exist_ok=True)
-    name = f"{path.stem}_ep{len(budget.returns)}.pt"
+    tag = f"ep{len(budget.returns)}" if isinstance(budget, EpisodeBudget) else f"t{model.num_timesteps}"
+    name = f"{path.stem}_{tag}.pt"
     fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
     with open(fd, "wb") as f:
         # the parameters only: the model object holds its envs (open Monitor files), which do not pickle
         th.save(model.get_parameters(), f)
     Path(tmp).replace(folder / name)
+    meta = dict(model=name, returns=budget.returns, lengths=budget.lengths, num_timesteps=int(model.num_timesteps),
+                wall_s=wall_s, resumed_at=resumed_at)  # fmt: skip
+    if norm is not None:
+        meta["norm"] = f"{path.stem}_{tag}_norm.pkl"
+        fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
+        with open(fd, "wb") as f:
+            pickle.dump((norm.obs_rms, norm.ret_rms), f)
+        Path(tmp).replace(folder / meta["norm"])
     old = load_checkpoint(path)
-    write_json_atomic(
-        _checkpoint_meta(path),
-        dict(model=name, returns=budget.returns, lengths=budget.lengths, num_timesteps=int(model.num_timesteps), wall_s=wall_s,
-             resumed_at=resumed_at),
-    )  # fmt: skip
-    if old is not None and old["model"] != name:
-        (folder / old["model"]).unlink(missing_ok=True)
+    write_json_atomic(_checkpoint_meta(path), meta)
+    if old is not None:
+        for key in ("model", "norm"):
+            if key in old and old[key] != meta.get(key):
+                (folder / old[key]).unlink(missing_ok=True)
 
 
 def load_checkpoint(path: Path) -> dict[str, Any] | None:
@@ -529,7 +642,9 @@ def load_checkpoint(path: Path) -> dict[str, Any] | None:
 def remove_checkpoint(path: Path) -> None:
     state = load_checkpoint(path)
     if state is not None:
-        (path.parent / CHECKPOINTS / state["model"]).unlink(missing_ok=True)
+        for key in ("model", "norm"):
+            if key in state:
+                (path.parent / CHECKPOINTS / state[key]).unlink(missing_ok=True)
     _checkpoint_meta(path).unlink(missing_ok=True)
 
 
@@ -670,11 +785,12 @@ def running_mean(values: list[float], window: int) -> np.ndarray:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--tasks", nargs="+", default=list(EPISODES), choices=list(EPISODES))
+    parser.add_argument("--tasks", nargs="+", default=list(EPISODES), choices=TASKS)
     parser.add_argument("--algos", nargs="+", default=list(ALGOS), choices=list(ALGOS))
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--episodes", type=int, default=None, help="override the paper's budget (smoke tests)")
+    parser.add_argument("--steps", type=int, default=None, help="override the step budget of the continuous-control tasks")
     parser.add_argument("--results", type=Path, default=DEFAULT_RESULTS)
     parser.add_argument("--report", action="store_true", help="print the table and write the plots, run nothing")
     parser.add_argument("--figures", type=Path, default=ROOT / "docs" / "figures")
@@ -683,7 +799,7 @@ def main() -> None:
         print(report(args.results, args.figures))
         return
     jobs = [
-        (task, algo, seed, str(args.results), args.episodes)
+        (task, algo, seed, str(args.results), args.steps if task in STEPS else args.episodes)
         for task in args.tasks
         for seed in args.seeds
         for algo in args.algos
