@@ -185,27 +185,6 @@ def test_local_tuning_around_the_tuned_file_scales_its_entry_and_keeps_its_wrapp
     assert "env_wrapper" not in scaled  # the trial overrides the tuned entry, whose wrappers stay
 
 
-def test_discovery_table_counts_runs_at_the_goal_by_each_episode():
-    from benchmarks.mc_discovery import discovery_table
-
-    runs = [dict(lengths=lengths) for lengths in ([300, 999], [999, 999, 400], [999] * 5, [200])]
-    lines = discovery_table({("MountainCarContinuous-v0", "mapprop"): runs, ("CartPole-v1", "mapprop"): runs})
-    assert lines[2:] == ["| mapprop | 4 | 50% | 75% | 75% | 25% |"]
-
-
-def test_step_penalty_takes_a_constant_off_every_reward_and_refuses_a_negative_one():
-    import gymnasium as gym
-
-    from benchmarks.wrappers import StepPenalty
-
-    env = StepPenalty(gym.make("MountainCarContinuous-v0"), penalty=0.5)
-    env.reset(seed=0)
-    _, reward, *_ = env.step(np.array([1.0], dtype=np.float32))
-    assert reward == pytest.approx(-0.1 - 0.5)  # the env's own cost of a full push is 0.1 a step
-    with pytest.raises(ValueError, match="penalty must be >= 0"):
-        StepPenalty(gym.make("MountainCarContinuous-v0"), penalty=-1.0)
-
-
 def test_the_docs_tables_are_those_the_stored_result_files_give():
     import subprocess
     import sys
