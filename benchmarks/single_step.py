@@ -15,7 +15,20 @@ Scalar regression (batch 128):
     python -m benchmarks.single_step --task regression --settings table2 --samples 1000000 --log-every 250 \
         --results benchmarks/results/single_step_table2
     python -m benchmarks.single_step --settings table2 --settle-check 0.05 0.04 0.03 0.025
+    python -m benchmarks.single_step --variance 0 256000 1024000   # the update against the true gradient
+    python -m benchmarks.single_step --theorem2                     # Theorem 2's action chain
 Results go to benchmarks/results/single_step/ (one file per run, kept and skipped on rerun).
+
+``--variance``: a MAP training run on the multiplexer paused at the given sample counts; at each, every
+estimator's (N = 0, 1, 5, 20) mean update against the true gradient (backprop through the
+re-parameterised network, exact over the two actions) and its per-sample variance.
+
+``--theorem2``: on a tiny network (2 inputs, 4 hidden Gaussian units, a softmax over 3 actions) and two
+fixed states, the total-variation distance to the feed-forward sampler's ``P(A | S)`` of: the exact
+chain of eq. 10 (``H`` drawn from ``Pr(H | S, A = a)`` by importance resampling of forward samples, then
+``A ~ pi_L(H)``), which by Theorem 2 matches it up to sampling error; the MAP chain of eq. 11 as
+Algorithm 3's units run it (one output sample per tick); the actions ``predict`` returns at the state
+with its state carried; and the mean-field policy (hidden units at their means), for scale.
 """
 
 from __future__ import annotations
@@ -28,13 +41,17 @@ from pathlib import Path
 
 import numpy as np
 import torch as th
+from gymnasium import spaces
 
 from benchmarks.common import write_json_atomic
-from sb3_mapprop.common.coagent import CategoricalHead, CoagentNetwork, GaussianHead, weight_gradients
+from sb3_mapprop.async_mapprop.state import UnitState
+from sb3_mapprop.common.coagent import AsyncSettings, CategoricalHead, CoagentNetwork, GaussianHead, weight_gradients
 from sb3_mapprop.common.defaults import ADAM_EPS, settle_step_sizes
 from sb3_mapprop.envs import MultiplexerEnv, ScalarRegressionEnv
 from sb3_mapprop.common.kernel import KernelNetwork
 from sb3_mapprop.common.optim import KernelAdam
+from sb3_mapprop.common.policies import MAPPropPolicy
+from sb3_mapprop.diagnostics import compare, map_updates, true_gradient_discrete
 from sb3_mapprop.regression import MAPPropRegressor
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -229,9 +246,176 @@ def report(figures: Path, results: Path = RESULTS) -> str:
         ax.set_title(task)
         ax.legend()
         fig.tight_layout()
-        fig.savefig(figures / f"single_step_{task}{'' if results == RESULTS else '_' + results.name}.png", dpi=100)
+        name = task if results == RESULTS else results.name if results.name.startswith(task) else f"{task}_{results.name}"
+        fig.savefig(figures / f"single_step_{name}.png", dpi=100)
         plt.close(fig)
     return "\n".join(lines)
+
+
+# ------------------------------------------------------------------ the update against the true gradient
+VARIANCE_NS = (0, 1, 5, 20)
+
+
+def variance_at(net, n_states: int, repeats: int, n_draws: int, seed: int) -> dict:
+    env = MultiplexerEnv(5)
+    rng = np.random.default_rng(1000 + seed)
+    states = np.concatenate([multiplexer_batch(env, rng)[0] for _ in range(n_states // 128)])
+    answers = th.tensor([env.answer(s) for s in states])
+    rewards = th.stack([(answers == a).float() * 2 - 1 for a in (0, 1)], dim=1)  # R(s, a), (states, 2)
+    states_t = th.from_numpy(states)
+    true = true_gradient_discrete(net, states_t, rewards, n_draws=n_draws)
+    obs = states_t.repeat(repeats, 1)
+    table = rewards.repeat(repeats, 1)
+    signal = lambda actions: table.gather(1, actions.long().reshape(-1, 1)).squeeze(1)  # noqa: E731
+    out = {}
+    for n in VARIANCE_NS:
+        stats = compare(map_updates(net, obs, signal, n), true)
+        out[str(n)] = dict(cosine=stats.cosine, layer_cosines=stats.layer_cosines, variance=stats.variance)
+        layers = np.round(stats.layer_cosines, 3)
+        print(f"  N={n:2d} cosine {stats.cosine:.3f} layers {layers} variance {stats.variance:.3g}", flush=True)
+    return out
+
+
+def variance_run(seed: int, points: list[int], n_states: int = 256, repeats: int = 32, n_draws: int = 512) -> dict:
+    results: dict[str, dict] = {}
+
+    def hook(net, samples_seen):
+        print(f"after {samples_seen} training samples:", flush=True)
+        results[str(samples_seen)] = variance_at(net, n_states, repeats, n_draws, seed)
+
+    run_multiplexer("map", seed, max(points) + BATCH, 10**9, hook=hook, hook_at=set(points))
+    args = dict(seed=seed, points=sorted(points), states=n_states, repeats=repeats, draws=n_draws)
+    return {"args": args, "points": results}
+
+
+# ------------------------------------------------------------------------------------------ Theorem 2
+N_ACTIONS = 3
+STATES = (np.array([0.5, -1.0], dtype=np.float32), np.array([1.0, 1.0], dtype=np.float32))
+HIDDEN_VARIANCE = 1.0
+
+
+def tiny_policy(seed: int = 0, use_fast_kernel: bool = True) -> MAPPropPolicy:
+    """The test network: weights and noise large enough that the hidden units' noise changes the action's
+    distribution (the mean-field policy is 0.1-0.2 away in total variation)."""
+    th.manual_seed(seed)
+    policy = MAPPropPolicy(
+        spaces.Box(-2.0, 2.0, (2,), np.float32),
+        spaces.Discrete(N_ACTIONS),
+        lambda _: 1e-3,
+        net_arch=[4],
+        actor_variances=[HIDDEN_VARIANCE, 1.0],
+        temperature=1.0,
+        use_fast_kernel=use_fast_kernel,
+        async_settings=AsyncSettings(n_ticks=20),
+    )
+    generator = th.Generator().manual_seed(seed)
+    with th.no_grad():
+        policy.actor.weights[0].copy_(th.randn(policy.actor.weights[0].shape, generator=generator))
+        policy.actor.biases[0].copy_(0.5 * th.randn(policy.actor.biases[0].shape, generator=generator))
+        policy.actor.weights[1].copy_(1.5 * th.randn(policy.actor.weights[1].shape, generator=generator))
+    return policy
+
+
+def total_variation(p: np.ndarray, q: np.ndarray) -> float:
+    return 0.5 * float(np.abs(p - q).sum())
+
+
+def histogram(actions: np.ndarray) -> np.ndarray:
+    return np.bincount(actions, minlength=N_ACTIONS) / len(actions)
+
+
+def forward_probs(policy: MAPPropPolicy, state: np.ndarray, n: int, seed: int) -> np.ndarray:
+    """``pi_L(h_i, .)`` for ``n`` forward samples ``h_i ~ Pr(H | S)``, ``(n, actions)``."""
+    th.manual_seed(seed)
+    net = policy.actor
+    with th.no_grad():
+        _, _, potential = net.sample(th.as_tensor(np.tile(state, (n, 1))))
+        return net.head.probs(potential).double().numpy()  # type: ignore[attr-defined]
+
+
+def feedforward_distribution(policy: MAPPropPolicy, state: np.ndarray, n: int, seed: int) -> np.ndarray:
+    """``P(A | S)`` from ``n`` forward samples of the whole network (hidden units and action)."""
+    th.manual_seed(seed)
+    with th.no_grad():
+        _, actions, _ = policy.actor.sample(th.as_tensor(np.tile(state, (n, 1))))
+    return histogram(actions.numpy())
+
+
+def mean_field_distribution(policy: MAPPropPolicy, state: np.ndarray) -> np.ndarray:
+    """The softmax at the hidden units' means (no hidden noise): not ``P(A | S)``."""
+    net = policy.actor
+    with th.no_grad():
+        _, _, potential = net.sample(th.as_tensor(state[None]), deterministic=True)
+        return net.head.probs(potential)[0].double().numpy()  # type: ignore[attr-defined]
+
+
+def exact_chain(
+    policy: MAPPropPolicy, state: np.ndarray, n_steps: int, pool: int, seed: int, burn_in: int = 500
+) -> np.ndarray:
+    """The chain of eq. 10, ``E[pi_L(H, a') | S, A = a]`` by importance resampling; its histogram after burn-in."""
+    probs = forward_probs(policy, state, pool, seed)
+    rng = np.random.default_rng(seed)
+    # Pr(H = h_i | S, A = a) over the pool is proportional to pi_L(h_i, a)
+    cumulative = np.cumsum(probs, axis=0)
+    cumulative /= cumulative[-1]
+    action, visits = 0, []
+    for step in range(n_steps + burn_in):
+        i = int(np.searchsorted(cumulative[:, action], rng.random()))
+        action = int(np.searchsorted(np.cumsum(probs[i]), rng.random() * probs[i].sum()))
+        action = min(action, N_ACTIONS - 1)
+        if step >= burn_in:
+            visits.append(action)
+    return histogram(np.array(visits))
+
+
+def map_chain_ticks(policy: MAPPropPolicy, state: np.ndarray, n_ticks: int, seed: int, burn_in: int = 200) -> np.ndarray:
+    """Algorithm 3's sampled phase run for ``n_ticks`` ticks at one state (eq. 11's chain): the histogram
+    of the output's samples, one per tick, after burn-in."""
+    rng = np.random.default_rng(seed)
+    units = UnitState.zeros(policy.actor, 1)
+    one_tick = AsyncSettings(n_ticks=1)
+    events = np.zeros(policy.actor.n_layers, dtype=bool)
+    steps = list(policy.async_step_sizes or [])
+    x = state[None].astype(np.float32)
+    visits = []
+    for tick in range(n_ticks + burn_in):
+        policy.backend.async_phase("actor", x, units, one_tick, steps, False, 0.0, None, events, rng=rng)
+        if tick >= burn_in:
+            visits.append(int(units.output[0, 0]))
+    return histogram(np.array(visits))
+
+
+def acting_distribution(policy: MAPPropPolicy, state: np.ndarray, n_calls: int, seed: int, burn_in: int = 20) -> np.ndarray:
+    """The actions ``predict`` returns when called again and again at one state, its state carried."""
+    th.manual_seed(seed)
+    hidden = None
+    visits = []
+    for call in range(n_calls + burn_in):
+        action, hidden = policy.predict(state, hidden)
+        if call >= burn_in:
+            visits.append(int(action))
+    return histogram(np.array(visits))
+
+
+def theorem2_rows(
+    n_forward: int = 400_000, n_chain: int = 40_000, pool: int = 100_000, n_ticks: int = 40_000, n_calls: int = 4_000
+) -> list[dict[str, float]]:
+    """Total-variation distances to ``P(A | S)`` for every state (see the module docstring)."""
+    policy = tiny_policy()
+    rows = []
+    for index, state in enumerate(STATES):
+        target = feedforward_distribution(policy, state, n_forward, seed=100 + index)
+        rows.append(
+            dict(
+                state=index,
+                p=target.round(4).tolist(),  # type: ignore[dict-item]
+                exact_chain=total_variation(exact_chain(policy, state, n_chain, pool, seed=200 + index), target),
+                map_chain=total_variation(map_chain_ticks(policy, state, n_ticks, seed=300 + index), target),
+                acting=total_variation(acting_distribution(policy, state, n_calls, seed=400 + index), target),
+                mean_field=total_variation(mean_field_distribution(policy, state), target),
+            )
+        )
+    return rows
 
 
 def main() -> None:
@@ -258,7 +442,21 @@ def main() -> None:
         metavar="ALPHA_H",
         help="regression: print the settling residual at initialisation for these alpha_h and exit",
     )
+    parser.add_argument("--variance", type=int, nargs="+", metavar="SAMPLES", help="the variance check at these points")
+    parser.add_argument("--theorem2", action="store_true", help="print Theorem 2's table and exit")
     args = parser.parse_args()
+    if args.theorem2:
+        print("| state | P(A given S), forward samples | exact chain (eq. 10) | MAP chain (eq. 11), per tick "
+              "| predict, state carried | mean-field policy |\n|---|---|---|---|---|---|")  # fmt: skip
+        for row in theorem2_rows():
+            cells = [row["state"], row["p"], *(f"{row[k]:.4f}" for k in ("exact_chain", "map_chain", "acting", "mean_field"))]
+            print("| " + " | ".join(map(str, cells)) + " |")
+        return
+    if args.variance:
+        th.set_num_threads(1)
+        seed = args.seeds[0]
+        write_json_atomic(args.results / f"variance_seed{seed}.json", variance_run(seed, args.variance))
+        return
     if args.settle_check:
         print(settle_check(args.settings, args.seeds, args.settle_check))
         return

@@ -12,7 +12,7 @@ import yaml
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 
-from benchmarks import theorem2
+from benchmarks import single_step as theorem2
 from benchmarks.common import mapprop_kwargs
 from sb3_mapprop import MAPProp
 

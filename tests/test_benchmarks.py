@@ -191,3 +191,12 @@ def test_the_docs_tables_are_those_the_stored_result_files_give():
 
     done = subprocess.run([sys.executable, "-m", "benchmarks.docs_tables", "--check"], capture_output=True, text=True)
     assert done.returncode == 0, done.stdout + done.stderr
+
+
+def test_the_variance_check_compares_every_settling_depth_with_the_true_gradient():
+    from benchmarks import single_step
+
+    out = single_step.variance_run(0, [0], n_states=128, repeats=2, n_draws=4)
+    assert out["args"]["points"] == [0] and set(out["points"]["0"]) == {"0", "1", "5", "20"}
+    stats = out["points"]["0"]["20"]
+    assert len(stats["layer_cosines"]) == 3 and -1 <= stats["cosine"] <= 1 and stats["variance"] > 0
