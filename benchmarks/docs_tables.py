@@ -79,6 +79,72 @@ def time_limit_table(algos: list[str], results: Path = RESULTS, task: str = "Lun
     return lines
 
 
+def load(folder: Path, pattern: str = "*.json") -> list[dict[str, Any]]:
+    return [json.loads(p.read_text()) for p in sorted(folder.glob(pattern))]
+
+
+def single_step_table(folders: dict[str, str]) -> list[str]:
+    """Final value (the multiplexer's mean reward, the regression's test MSE) per method, mean (std) over
+    seeds, for each labelled folder of ``results/single_step/``."""
+    lines = ["| runs of | task | method | runs | samples | final value, mean (std) |", "|---|---|---|---|---|---|"]
+    for label, sub in folders.items():
+        runs_ = [r for r in load(RESULTS / "single_step" / sub) if "curve" in r]
+        for task, method in dict.fromkeys((r["task"], r["method"]) for r in runs_):
+            done = [r for r in runs_ if (r["task"], r["method"]) == (task, method)]
+            final = np.array([r["curve"][-1][1] for r in done])
+            value = f"{final[0]:.4g}" if len(done) == 1 else f"{final.mean():.4g} ({final.std():.2g})"
+            lines.append(f"| {label} | {task} | {method} | {len(done)} | {done[0]['curve'][-1][0]} | {value} |")
+    return lines
+
+
+def variance_table(seed: int = 0) -> list[str]:
+    data = json.loads((RESULTS / "single_step" / f"variance_seed{seed}.json").read_text())
+    lines = ["| training samples | N | cosine, all layers | cosine, layer 1 / 2 / 3 | per-sample variance |",
+             "|---|---|---|---|---|"]  # fmt: skip
+    for point, by_n in data["points"].items():
+        for n, st in by_n.items():
+            layers = " / ".join(f"{c:.3f}" for c in st["layer_cosines"])
+            lines.append(f"| {int(point):,} | {n} | {st['cosine']:.3f} | {layers} | {st['variance']:.3g} |")
+    return lines
+
+
+def time_to_solve_table(folder: str) -> list[str]:
+    """Median seconds, steps and episodes to solve per task and algorithm, and MAPProp's seconds over the
+    fastest of A2C and PPO."""
+    rows = load(RESULTS / folder)
+    lines = ["| task | algorithm | envs | runs | solved | median seconds | median steps | median episodes "
+             "| seconds / fastest of A2C, PPO |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for task in dict.fromkeys(r["task"] for r in rows):
+        by_algo: dict[str, list[dict[str, Any]]] = {}
+        for r in rows:
+            if r["task"] == task:
+                by_algo.setdefault(r["algo"], []).append(r)
+        median = {a: float(np.median([r["seconds"] for r in rs])) for a, rs in by_algo.items()}
+        fastest = min(v for a, v in median.items() if a in ("a2c", "ppo"))
+        for algo, rs in sorted(by_algo.items(), key=lambda kv: (not kv[0].startswith("mapprop"), kv[0])):
+            ratio = f"{median[algo] / fastest:.2f}" if algo.startswith("mapprop") else ""
+            lines.append(
+                f"| {task} | {algo} | {rs[0]['n_envs']} | {len(rs)} | {sum(r['solved'] for r in rs)} | {median[algo]:.1f} "
+                f"| {np.median([r['steps'] for r in rs]):.0f} | {np.median([r['episodes'] for r in rs]):.0f} | {ratio} |"
+            )
+    return lines
+
+
+def reference_run_table(task: str = "LunarLander-v3", block: int = 500) -> list[str]:
+    """The authors' code (``results/reference_run/``) beside this package's ``mapprop`` runs, by blocks of
+    episodes: mean return, and for ours the mean (min, max) over runs."""
+    ref = json.loads((RESULTS / "reference_run" / f"{task}_seed0.json").read_text())
+    ours = runs(task, "mapprop")
+    lines = [f"| episodes | the authors' code, seed 0 | mapprop, {len(ours)} runs, mean (min, max) |", "|---|---|---|"]
+    for start in range(0, len(ref["returns"]), block):
+        means = [np.mean(r["returns"][start : start + block]) for r in ours]
+        cell = f"{np.mean(means):.1f} ({min(means):.1f}, {max(means):.1f})"
+        lines.append(f"| {start + 1}-{start + block} | {np.mean(ref['returns'][start : start + block]):.1f} | {cell} |")
+    mean, std = paper_metric([r["returns"] for r in ours])
+    lines.append(f"| all (the paper's metric) | {np.mean(ref['returns']):.2f} | {mean:.2f} (std {std:.2f}) |")
+    return lines
+
+
 PAPER = ["mapprop", "mapprop_n0", "a2c", "ppo"]
 TUNED = [
     ("CartPole-v1", "mapprop_local_cartpole_t11"),
@@ -100,6 +166,14 @@ GENERATORS: dict[str, Callable[[], list[str]]] = {
     ),
     "rl_goal": lambda: goal_table(["mapprop", "mapprop_identity", "mapprop_tuned", "mapprop_async", "a2c", "ppo"]),
     "rl_time_limit": lambda: time_limit_table(["mapprop", "mapprop_gamma995_t4", "mapprop_async", "a2c", "ppo"]),
+    "single_step": lambda: single_step_table({"Fig. 1, 1M samples": ".", "Fig. 1, 2M samples": "multiplexer_2m"}),
+    "single_step_table2": lambda: single_step_table(
+        {"Table 2": "table2", "Table 2, 100k samples": "table2_100k", "Table 2, alpha_h = 2.5e-2": "table2_half_step"}
+    ),
+    "single_step_variance": variance_table,
+    "time_to_solve": lambda: time_to_solve_table("time_to_solve"),
+    "time_to_solve_env_counts": lambda: time_to_solve_table("time_to_solve_env_counts"),
+    "reference_run": reference_run_table,
     "async_results": lambda: rl_table(
         [*((t, "mapprop_async") for t in TASKS), ("MountainCarContinuous-v0", "mapprop_async_rescale")], per_run=True
     ),

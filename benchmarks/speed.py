@@ -4,6 +4,11 @@ the ratio. The table is printed and written to ``benchmarks/results/speed/<env>.
 
     python -m benchmarks.speed                          # CartPole-v1
     python -m benchmarks.speed --n-steps-online 64      # also online MAPProp in rollouts of 64 steps
+    python -m benchmarks.speed --cold-start --modes online async   # the first learn on a new install
+
+``--cold-start``: the first ``learn`` in a process whose numba cache is empty (what a new install pays
+once), then in a second process loading that cache, and the compiled functions the time goes to (their
+own compile time, callees excluded); written to ``benchmarks/results/compile_time/<env>.json``.
 
 Online, ``n_steps`` only sets the rollout length (every step is learned from as it is taken), so the
 ``--n-steps-online`` rows are the same algorithm as n_steps 1, paying SB3's per-rollout cost once per
@@ -14,8 +19,14 @@ rollout; they are compared with the baselines at n_steps 1.
 from __future__ import annotations
 
 import argparse
+import json
 import math
+import os
+import subprocess
+import sys
+import tempfile
 import time
+from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +37,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from benchmarks.common import host, write_json_atomic
 from sb3_mapprop import MAPProp
 
-RESULTS = Path(__file__).resolve().parent / "results" / "speed"
+RESULTS = Path(__file__).resolve().parent / "results"
 BASELINES = {"a2c": A2C, "ppo": PPO}
 
 TORCH = {"use_fast_kernel": False}
@@ -80,6 +91,52 @@ def versus_baselines(env_id: str, seconds: float, repeats: int, n_steps_online: 
     return rows
 
 
+def first_learn(env_id: str, modes: list[str], steps: int) -> dict:
+    """Seconds of each mode's first ``learn`` in this process, and each compiled function's own compile time."""
+    from numba.core import event
+
+    own: dict[str, float] = defaultdict(float)
+    stack: list[list] = []  # [name, start, time spent in nested compilations]
+
+    class Listener(event.Listener):
+        def on_start(self, ev: event.Event) -> None:
+            stack.append([ev.data["dispatcher"].py_func.__qualname__, time.perf_counter(), 0.0])
+
+        def on_end(self, ev: event.Event) -> None:
+            name, start, nested = stack.pop()
+            took = time.perf_counter() - start
+            own[name] += took - nested
+            if stack:
+                stack[-1][2] += took
+
+    seconds = {}
+    with event.install_listener("numba:compile", Listener()):
+        for mode in modes:
+            start = time.perf_counter()
+            MAPProp("MlpPolicy", env_id, mode=mode, seed=0).learn(steps)
+            seconds[mode] = time.perf_counter() - start
+    return {"seconds": seconds, "compile_s_by_function": dict(own)}
+
+
+def cold_start(env_id: str, modes: list[str], steps: int) -> dict:
+    command = [sys.executable, "-m", "benchmarks.speed", "--first-learn", "--env", env_id, "--steps", str(steps)]
+    command += ["--modes", *modes]
+    with tempfile.TemporaryDirectory() as cache:  # empty: every kernel compiles, then the second run loads them
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache)
+        cold, warm = (
+            json.loads(subprocess.run(command, env=env, check=True, capture_output=True, text=True).stdout.splitlines()[-1])
+            for _ in range(2)
+        )
+    for mode in modes:
+        cold_s, warm_s = cold["seconds"][mode], warm["seconds"][mode]
+        print(f"{env_id} {mode}: first learn({steps}) {cold_s:.1f} s cold, {warm_s:.2f} s cached")
+    total = sum(cold["compile_s_by_function"].values())
+    print(f"compile time {total:.1f} s; by function (own time):")
+    for fn, took in sorted(cold["compile_s_by_function"].items(), key=lambda kv: -kv[1])[:10]:
+        print(f"  {took:7.1f} s  {100 * took / total:5.1f}%  {fn}")
+    return {"env": env_id, "steps": steps, "cold": cold, "warm": warm, "host": host()}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="CartPole-v1")
@@ -89,13 +146,24 @@ def main() -> None:
         "--n-steps-online", type=int, nargs="*", default=[], metavar="N",
         help="also 1-env online MAPProp with rollouts of N steps (the same algorithm)",
     )  # fmt: skip
-    parser.add_argument("--out", type=Path, default=None, help="default: benchmarks/results/speed/<env>.json")
+    parser.add_argument("--out", type=Path, default=None, help="default: benchmarks/results/{speed,compile_time}/<env>.json")
+    parser.add_argument("--cold-start", action="store_true", help="time the first learn with an empty numba cache")
+    parser.add_argument("--modes", nargs="+", default=["online"], help="with --cold-start: MAPProp's modes, in order")
+    parser.add_argument("--steps", type=int, default=200, help="with --cold-start: steps of each first learn")
+    parser.add_argument("--first-learn", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.first_learn:  # the child of --cold-start
+        print(json.dumps(first_learn(args.env, args.modes, args.steps)))
+        return
+    if args.cold_start:
+        out = args.out or RESULTS / "compile_time" / f"{args.env}.json"
+        write_json_atomic(out, cold_start(args.env, args.modes, args.steps))
+        return
     th.set_num_threads(1)
     print(f"torch {th.__version__}, {args.env}, N = 20, hidden [64, 32], {args.repeats} alternating repeats")
     rows = versus_baselines(args.env, args.seconds, args.repeats, args.n_steps_online)
     meta = {"env": args.env, "repeats": args.repeats, "seconds": args.seconds, "torch": th.__version__, "host": host()}
-    write_json_atomic(args.out or RESULTS / f"{args.env}.json", {**meta, "rows": rows})
+    write_json_atomic(args.out or RESULTS / "speed" / f"{args.env}.json", {**meta, "rows": rows})
 
 
 if __name__ == "__main__":
