@@ -1,5 +1,5 @@
 """A fingerprint of MAPProp's learning: episode returns and a hash of the final weights for a few short,
-seeded runs (kernel and torch paths, online and GAE modes, both critic rules).
+seeded runs (kernel and torch paths, one and several envs, both critic rules).
 
 A refactor that claims to change nothing must print the same lines before and after:
 
@@ -25,7 +25,6 @@ CASES = [
     ("cartpole yaml online kernel", "CartPole-v1", 1, 3000, {}),
     ("cartpole yaml online torch", "CartPole-v1", 1, 600, {"policy_kwargs": {"use_fast_kernel": False}}),
     ("cartpole online 4 envs n_steps 5 paper rule", "CartPole-v1", 4, 2000, {"n_steps": 5, "critic_rule": "paper"}),
-    ("cartpole gae 4 envs n_steps 8", "CartPole-v1", 4, 2000, {"mode": "gae", "n_steps": 8, "n_epochs": 2, "batch_size": 16}),
     ("pendulum yaml-free online kernel", "Pendulum-v1", 1, 1000, {"yaml": False}),
 ]
 

@@ -1,8 +1,8 @@
-# Asynchronous MAP propagation (MAPProp mode: async, Algorithm 3), RL-Zoo format: the paper's Table 4.
+# Asynchronous MAP propagation (AsyncMAPProp, Algorithm 3), RL-Zoo format: the paper's Table 4.
 # gamma 0.98, N' 20 ticks per phase, no batching (n_envs 1, n_steps 1), lambda 0.997 (the traces decay
-# by lambda at every unit update, 2 N' times per env step, and by gamma once per env step: MAPProp's
+# by lambda at every unit update, 2 N' times per env step, and by gamma once per env step: AsyncMAPProp's
 # default async_trace_discount), the appendix's trace constants (async_beta 0.7, async_alpha 1e3,
-# async_eps 1e-5: MAPProp's defaults). Per-layer rates are learning_rate * *_lr_scales; the paper anneals
+# async_eps 1e-5: AsyncMAPProp's defaults). Per-layer rates are learning_rate * *_lr_scales; the paper anneals
 # them linearly to a tenth over 50k (CartPole) and 100k (Acrobot) steps and not on LunarLander and
 # MountainCar. Hidden layers [64, 32] (the default). Select with `--algo mapprop_async`.
 # n_timesteps is an upper bound; benchmarks/reproduce.py stops at the paper's episode budgets.
@@ -12,7 +12,6 @@
 CartPole-v1:
   n_timesteps: !!float 5e5
   policy: 'MlpPolicy'
-  mode: async
   n_envs: 1
   n_steps: 1
   gamma: 0.98
@@ -25,8 +24,8 @@ CartPole-v1:
   actor_lr_scales: [1.0, 1.0e-3, 1.0e-4]
   # Better setting, marked: the actor's output layer anneals to 1/100 (the reference code's CartPole end
   # value), not to the tenth the paper's text gives every layer. With a tenth, 2 of 5 runs learned to 500
-  # and then collapsed to about 140 after episode 600 (docs/results.md: mapprop_async_tenth, 376.70 over
-  # 5 seeds); with 1/100 none did (421.54).
+  # and then collapsed to about 140 after episode 600 (376.70 over 5 seeds); with 1/100 none did (421.53,
+  # the mapprop_async row of docs/reproduction.md).
   actor_lr_scales_end: [0.1, 1.0e-4, 1.0e-6]
   critic_lr_scales: [2.0, 2.0e-3, 2.0e-4]
   critic_lr_scales_end: [0.2, 2.0e-4, 2.0e-5]
@@ -35,7 +34,6 @@ CartPole-v1:
 Acrobot-v1:
   n_timesteps: !!float 2.5e5
   policy: 'MlpPolicy'
-  mode: async
   n_envs: 1
   n_steps: 1
   gamma: 0.98
@@ -54,13 +52,12 @@ Acrobot-v1:
 LunarLander-v3:
   n_timesteps: !!float 2.5e6
   policy: 'MlpPolicy'
-  mode: async
   n_envs: 1
   n_steps: 1
   gamma: 0.98
   # Better setting, marked: lambda per tick such that the traces decay per env step (2 N' = 40 updates)
   # as the synchronous mode's do, 0.999239^40 = 0.97 (Table 4's 0.997 per tick gives 0.887 per step).
-  # 10 seeds: 85.22 (seeds 0-4: 76.27 against -13.79 with 0.997; docs/results.md, mapprop_async_table4lam).
+  # 10 seeds: 85.22 (the mapprop_async row of docs/reproduction.md); seeds 0-4: 76.27 against -13.79 with 0.997.
   gae_lambda: 0.999239
   n_settle_steps: 20
   temperature: 2.0
@@ -73,7 +70,6 @@ LunarLander-v3:
 MountainCarContinuous-v0:
   n_timesteps: !!float 5e5
   policy: 'MlpPolicy'
-  mode: async
   n_envs: 1
   n_steps: 1
   gamma: 0.98
@@ -81,7 +77,7 @@ MountainCarContinuous-v0:
   n_settle_steps: 20
   # Better setting, marked: the actor's output variance 0.5 (Table 3's, the synchronous settings), not
   # Table 4's 1. With 1, two runs of ten reached the goal early and then seldom for hundreds of episodes:
-  # 30.92 over 10 seeds against 48.87 with 0.5 (docs/results.md, mapprop_async_table4var).
+  # 30.92 over 10 seeds against 48.87 with 0.5 (the mapprop_async row of docs/reproduction.md).
   actor_variances: [0.06, 0.2, 0.5]
   critic_variances: [0.003, 0.01, 0.05]
   learning_rate: !!float 1e-2

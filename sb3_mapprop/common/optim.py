@@ -652,3 +652,24 @@ class StepGuard:
                 self.optimizer.load_state_dict(saved_state)
                 return index
         return -1
+
+    def step_layers(self, flags: np.ndarray) -> int:
+        """:meth:`step` on the parameter groups (layers) whose flag is set: the others keep their weights and
+        Adam's moments (torch's step skips a parameter without a gradient).
+
+        :param flags: one bool per optimizer group
+        :return: as :meth:`step`'s
+        """
+        optimizer = self.optimizer
+        if flags.all():
+            unhooked = isinstance(optimizer, KernelAdam) and not optimizer.has_step_hooks()
+            return self.step(optimizer.step_unhooked if isinstance(optimizer, KernelAdam) and unhooked else optimizer.step)
+        groups = optimizer.param_groups
+        saved = [(p, p.grad) for group, on in zip(groups, flags, strict=True) if not on for p in group["params"]]
+        for p, _ in saved:
+            p.grad = None
+        try:
+            return self.step(optimizer.step)
+        finally:
+            for p, grad in saved:
+                p.grad = grad

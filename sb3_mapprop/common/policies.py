@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import itertools
 import warnings
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -18,10 +17,8 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs
 
 from sb3_mapprop.common import defaults
 from sb3_mapprop.common.backends import Backend, PolicySample, make_backend
-from sb3_mapprop.async_mapprop.state import UnitState
 from sb3_mapprop.common.coagent import (
     ACTIVATIONS,
-    AsyncSettings,
     BernoulliHead,
     CategoricalHead,
     CoagentNetwork,
@@ -128,13 +125,9 @@ class MAPPropPolicy(BasePolicy):
     :param optimizer_class: the optimizer that applies the local updates (Adam, with a compiled CPU step)
     :param optimizer_kwargs: its keyword arguments
     :param use_fast_kernel: use the compiled CPU kernel when the networks allow it
-    :param async_settings: Algorithm 3's constants when the policy is asynchronous (set by
-        ``MAPProp(mode="async")``): ``predict`` then runs the actor's units as a Markov chain whose
-        hidden values persist across calls (the state)
-    :param async_step_sizes: alpha_h of each actor hidden layer for the asynchronous chain
     :param noise_sample_freq: draw the actor's sampling noise (every hidden unit's and the output's) afresh every
         this many samples and reuse it in between, so exploration is correlated in time (as gSDE's
-        ``sde_sample_freq``); 1, the paper's, draws it every sample. Not with ``async_settings``.
+        ``sde_sample_freq``); 1, the paper's, draws it every sample
     :param use_sde: not supported, must be False
     """
 
@@ -154,8 +147,6 @@ class MAPPropPolicy(BasePolicy):
         optimizer_class: type[th.optim.Optimizer] = KernelAdam,
         optimizer_kwargs: dict[str, Any] | None = None,
         use_fast_kernel: bool = True,
-        async_settings: AsyncSettings | None = None,
-        async_step_sizes: Sequence[float] | None = None,
         noise_sample_freq: int = 1,
         use_sde: bool = False,
         **unsupported: Any,
@@ -163,8 +154,6 @@ class MAPPropPolicy(BasePolicy):
         refuse_unsupported("MAPPropPolicy", unsupported, UNSUPPORTED_POLICY_ARGUMENTS)
         if isinstance(noise_sample_freq, bool) or int(noise_sample_freq) != noise_sample_freq or noise_sample_freq < 1:
             raise ValueError(f"noise_sample_freq must be an integer >= 1, got {noise_sample_freq!r}")
-        if noise_sample_freq > 1 and async_settings is not None:
-            raise ValueError("noise_sample_freq > 1 is not supported in the asynchronous mode (its units draw every tick)")
         if use_sde:
             raise ValueError("use_sde is not supported by MAPPropPolicy (exploration comes from its stochastic units)")
         if optimizer_kwargs is None:
@@ -200,13 +189,7 @@ class MAPPropPolicy(BasePolicy):
         self.temperature = float(temperature)
         self.activation_fn = activation_fn
         self.use_fast_kernel = use_fast_kernel
-        self.async_settings = async_settings
         self.noise_sample_freq = int(noise_sample_freq)
-        self.async_step_sizes = (
-            None if async_step_sizes is None else check_positive_list("async_step_sizes", async_step_sizes, len(pi_arch))
-        )
-        if async_settings is not None and self.async_step_sizes is None:
-            self.async_step_sizes = defaults.settle_step_sizes(self.actor_variances[:-1])
 
         self.features_extractor = self.make_features_extractor().eval()
         self.features_dim = self.features_extractor.features_dim
@@ -252,8 +235,6 @@ class MAPPropPolicy(BasePolicy):
                 temperature=self.temperature,
                 activation_fn=self.activation_fn,
                 use_fast_kernel=self.use_fast_kernel,
-                async_settings=self.async_settings,
-                async_step_sizes=self.async_step_sizes,
                 noise_sample_freq=self.noise_sample_freq,
             )
         )
@@ -339,67 +320,6 @@ class MAPPropPolicy(BasePolicy):
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
         _, action, _ = self.actor.sample(self.features(observation), deterministic=deterministic)  # type: ignore[arg-type]
         return action
-
-    @property
-    def is_stateful(self) -> bool:
-        """Whether :meth:`predict` carries the hidden values from call to call (the asynchronous mode)."""
-        return self.async_settings is not None
-
-    def predict(
-        self,
-        observation: np.ndarray | dict[str, np.ndarray],
-        state: tuple[np.ndarray, ...] | None = None,
-        episode_start: np.ndarray | None = None,
-        deterministic: bool = False,
-    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
-        """
-        The action for an observation, as every SB3 policy. An asynchronous policy is stateful, as
-        sb3-contrib's recurrent policies: ``state`` holds the actor's hidden values (one array per hidden
-        layer, one row per env), ``None`` or ``episode_start`` True starts from zero; each call runs N'
-        ticks with the output sampled (its mode with ``deterministic``), then N' with it clamped at the
-        chosen action (Algorithm 3, no learning), and returns the new state.
-
-        :param observation: the observation(s)
-        :param state: the last hidden values (asynchronous policy), else passed through
-        :param episode_start: per env, whether an episode starts (its state is reset)
-        :param deterministic: take the output's mode instead of sampling it
-        :return: the action(s) and the next state
-        """
-        if self.async_settings is None:
-            return super().predict(observation, state, episode_start, deterministic)
-        obs_tensor, vectorized = self.obs_to_tensor(observation)
-        with th.no_grad():
-            x = self.features(obs_tensor)
-        n = x.shape[0]
-        units = UnitState.zeros(self.actor, n)
-        if state is not None:
-            if len(state) != len(self.actor.hidden_sizes) or any(
-                np.shape(h) != (n, w) for h, w in zip(state, self.actor.hidden_sizes, strict=True)
-            ):
-                raise ValueError(
-                    f"state must be the hidden values {[(n, w) for w in self.actor.hidden_sizes]} that predict returned "
-                    f"(one array per hidden layer), got shapes {[np.shape(h) for h in state]}"
-                )
-            if state:
-                units.hidden[:] = np.concatenate(state, axis=1)
-        if episode_start is not None:
-            units.reset(np.flatnonzero(np.asarray(episode_start, dtype=bool).reshape(-1)[:n]))
-        # draws from a generator seeded by torch's, so predicting never moves the training's noise stream
-        rng = np.random.default_rng(int(th.randint(0, 2**31 - 1, (1,)).item()))
-        events = np.zeros(self.actor.n_layers, dtype=bool)
-        x_in = x.cpu().numpy().astype(np.float32)
-        for clamped in (False, True):
-            self.backend.async_phase(
-                "actor", x_in, units, self.async_settings, list(self.async_step_sizes or []), clamped, 0.0, None, events,
-                deterministic=deterministic, rng=rng,
-            )  # fmt: skip
-        actions = self.output_actions(units.output)
-        if isinstance(self.action_space, spaces.Box):
-            actions = np.clip(actions, self.action_space.low, self.action_space.high)
-        if not vectorized:
-            actions = actions.squeeze(axis=0)
-        bounds = itertools.pairwise(np.cumsum([0, *self.actor.hidden_sizes]))
-        return actions, tuple(units.hidden[:, a:b].copy() for a, b in bounds)
 
     def output_actions(self, values: np.ndarray) -> np.ndarray:
         """The actor output's stored values (``(n, values)`` floats) as actions of the action space."""

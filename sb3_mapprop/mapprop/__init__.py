@@ -1,3 +1,3 @@
-from sb3_mapprop.mapprop.mapprop import MAPProp, NonFiniteUpdateError
+from sb3_mapprop.mapprop.mapprop import MAPProp
 
-__all__ = ["MAPProp", "NonFiniteUpdateError"]
+__all__ = ["MAPProp"]
