@@ -1,9 +1,9 @@
 # MAPProp hyperparameters, RL-Zoo format. Taken from the paper (Table 3) and the authors' reference
-# code (../shared/paper/NOTES.md): gamma 0.98, N 20, batch 1 (one env, online traces).
+# code (stephen-chung-mh/map_prop): gamma 0.98, N 20, batch 1 (one env, online traces).
 # The online mode learns from every env step as it is taken (Algorithm 2), whatever n_steps is: n_steps 64
 # only sets how often the rollout callbacks and the logs run (the weights are those of n_steps 1, bit for
 # bit), and pays SB3's per-rollout cost once per 64 steps instead of every step.
-# n_envs: the paper ran one env. CartPole solves fastest in seconds with 4 (docs/results.md, wall-clock
+# n_envs: the paper ran one env. CartPole solves fastest in seconds with 4 (docs/performance.md, wall-clock
 # time to solve); every env steps once per update, and lr_anneal_steps counts steps per env. Acrobot's
 # 2 envs were not reliably faster and learn less per episode: it keeps one. benchmarks/reproduce.py
 # runs the paper's single env.
@@ -86,7 +86,7 @@ MountainCarContinuous-v0:
         max_reward: 5.0
     # Better setting, marked: the reference code's action map clip(2a + 1, -1, 1), a quirk that is not
     # in the paper. The agent acts in [-1, 0] (SB3 clips to it) and the env gets 2a + 1, so the
-    # initial policy pushes right. Measured ahead of the paper's plain clipping (docs/results.md,
+    # initial policy pushes right. Measured ahead of the paper's plain clipping (docs/reproduction.md,
     # `mapprop` against `mapprop_identity`); drop this wrapper for the paper's handling.
     - gymnasium.wrappers.RescaleAction:
         min_action: -1.0

@@ -1,7 +1,7 @@
-# MAPProp with settings found here to do better than the paper's (hyperparams/mapprop.yml keeps those),
+# MAPProp with settings beyond the paper's that measured better (hyperparams/mapprop.yml keeps the paper's),
 # RL-Zoo format: `python train.py --algo mapprop_tuned --env MountainCarContinuous-v0` (or CartPole-v1,
 # LunarLander-v3). Each entry says what it changes against hyperparams/mapprop.yml and what that measured
-# (docs/results.md, "Beyond the paper's settings" and "Tuning with MAPProp's own sampler").
+# (docs/reproduction.md, the settings beyond the paper's).
 
 MountainCarContinuous-v0:
   # Tuned: hyperparams/mapprop.yml's entry with the observations rescaled to [-1, 1] from the space's bounds
@@ -10,7 +10,7 @@ MountainCarContinuous-v0:
   # learned, but 1 run in 5 never reached the goal. And the actor's sampling noise held over 16 steps
   # (noise_sample_freq, not in the paper): exploration correlated in time finds the goal in the first
   # episodes. 90.88 over seeds 0-9 and 91.03 over seeds 10-19, against 81.75 (seeds 0-9) with fresh noise
-  # every step (docs/results.md, "MountainCarContinuous-v0: what decides the metric").
+  # every step (docs/reproduction.md: mapprop_tuned against mapprop_tuned_nsf1).
   n_timesteps: !!float 5e5
   policy: 'MlpPolicy'
   n_envs: 1
@@ -64,7 +64,7 @@ LunarLander-v3:
   # Tuned: hyperparams/mapprop.yml's entry with gamma 0.995 instead of 0.98 (the landing bonus weighs more from
   # where a hovering lander is) and the softmax temperature 4 instead of 8 (the actor's upper layers barely learn,
   # so T bounds how deterministic the policy gets near the pad). Ten seeds, 2500 episodes: 136.93 (35.26), against
-  # 126.28 (33.50) with gamma 0.995 at T 8 (this entry before), 115.34 (30.42) with gamma 0.99 and the YAML's
+  # 126.28 (33.50) with gamma 0.995 at T 8, 115.34 (30.42) with gamma 0.99 and hyperparams/mapprop.yml's
   # 93.75 (30.88, 7 seeds). Four runs of ten still hover until the time limit in 51-59% of their last 1000 episodes.
   n_timesteps: !!float 2.5e6
   policy: 'MlpPolicy'

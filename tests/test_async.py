@@ -42,7 +42,7 @@ def test_the_exact_chain_of_theorem_2_samples_the_feedforward_distribution(index
 
 def test_the_map_chain_the_algorithm_runs_stays_near_the_feedforward_distribution():
     """Eq. 11's MAP chain (Algorithm 3's sampled phase) only approximates P(A | S): measured 0.08-0.15 in
-    total variation on this network (docs/results.md); a loose sanity bound of 0.3."""
+    total variation on this network (docs/reproduction.md); a loose sanity bound of 0.3."""
     policy = theorem2.tiny_policy()
     for index, state in enumerate(theorem2.STATES):
         target = theorem2.feedforward_distribution(policy, state, 100_000, seed=100 + index)

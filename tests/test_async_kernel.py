@@ -75,9 +75,9 @@ def close(actual, expected, what: str, rtol: float = 2e-4, scaled: float = 1e-5)
 
 
 # The traces grow from N(0, 0.1) to ~1e3 within these phases (the appendix's trace constants, alpha 1e3), so
-# float32 rounding is amplified 1e4-fold, and the two implementations round differently on different CPUs:
-# on an AMD EPYC host entries differed by up to 6e-4 of the largest (with both paths as they were on the
-# hosts where 2e-4 / 1e-5 held). A sign or factor error is off by far more than 1e-3.
+# float32 rounding is amplified 1e4-fold, and the two implementations round differently from one CPU to
+# another: entries differ by up to 6e-4 of the largest on some CPUs where others hold 2e-4 / 1e-5. A sign or
+# factor error is off by far more than 1e-3.
 TRACE_TOL = {"rtol": 1e-3, "scaled": 1e-3}
 
 

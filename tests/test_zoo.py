@@ -105,10 +105,10 @@ def test_sampler_kwargs_follow_the_sampled_values():
 
 
 def test_a_study_with_trials_that_drew_n_steps_goes_on_with_the_sampler():
-    """Studies made before n_steps left the sampler's space: TPE goes on from their trials (a parameter absent
+    """Studies whose trials drew n_steps (0.1.0's sampler): TPE goes on from their trials (a parameter absent
     from later trials is allowed), and the new trials do not draw it."""
     study = optuna.create_study(sampler=optuna.samplers.TPESampler(n_startup_trials=2, seed=0), direction="maximize")
-    for value in range(4):  # trials as the earlier sampler made them
+    for value in range(4):  # trials as 0.1.0's sampler made them
         trial = study.ask()
         sample_mapprop_params(trial, n_actions=2, n_envs=1, additional_args={})
         trial.suggest_categorical("n_steps", [1, 2, 4, 8])
