@@ -24,8 +24,8 @@ CartPole-v1:
   actor_lr_scales: [1.0, 1.0e-3, 1.0e-4]
   # Better setting, marked: the actor's output layer anneals to 1/100 (the reference code's CartPole end
   # value), not to the tenth the paper's text gives every layer. With a tenth, 2 of 5 runs learned to 500
-  # and then collapsed to about 140 after episode 600 (376.70 over 5 seeds); with 1/100 none did (421.53,
-  # the mapprop_async row of docs/reproduction.md).
+  # and then collapsed to about 140 after episode 600 (docs/reproduction.md: mapprop_async_tenth, 376.70
+  # over 5 seeds); with 1/100 none did (mapprop_async, 421.53).
   actor_lr_scales_end: [0.1, 1.0e-4, 1.0e-6]
   critic_lr_scales: [2.0, 2.0e-3, 2.0e-4]
   critic_lr_scales_end: [0.2, 2.0e-4, 2.0e-5]
@@ -57,7 +57,8 @@ LunarLander-v3:
   gamma: 0.98
   # Better setting, marked: lambda per tick such that the traces decay per env step (2 N' = 40 updates)
   # as the synchronous mode's do, 0.999239^40 = 0.97 (Table 4's 0.997 per tick gives 0.887 per step).
-  # 10 seeds: 85.22 (the mapprop_async row of docs/reproduction.md); seeds 0-4: 76.27 against -13.79 with 0.997.
+  # 10 seeds: 85.22 (docs/reproduction.md: mapprop_async); seeds 0-4: 76.27 against -13.79 with 0.997
+  # (mapprop_async_table4lam).
   gae_lambda: 0.999239
   n_settle_steps: 20
   temperature: 2.0
@@ -77,7 +78,7 @@ MountainCarContinuous-v0:
   n_settle_steps: 20
   # Better setting, marked: the actor's output variance 0.5 (Table 3's, the synchronous settings), not
   # Table 4's 1. With 1, two runs of ten reached the goal early and then seldom for hundreds of episodes:
-  # 30.92 over 10 seeds against 48.87 with 0.5 (the mapprop_async row of docs/reproduction.md).
+  # 31.53 over 10 seeds against 48.87 with 0.5 (docs/reproduction.md: mapprop_async_table4var, mapprop_async).
   actor_variances: [0.06, 0.2, 0.5]
   critic_variances: [0.003, 0.01, 0.05]
   learning_rate: !!float 1e-2

@@ -1,7 +1,7 @@
 # MAPProp with settings beyond the paper's that measured better (hyperparams/mapprop.yml keeps the paper's),
 # RL-Zoo format: `python train.py --algo mapprop_tuned --env MountainCarContinuous-v0` (or CartPole-v1,
 # LunarLander-v3). Each entry says what it changes against hyperparams/mapprop.yml and what that measured
-# (docs/reproduction.md, the settings beyond the paper's).
+# (docs/reproduction.md, "Tuning on the paper's metric").
 
 MountainCarContinuous-v0:
   # Tuned: hyperparams/mapprop.yml's entry with the observations rescaled to [-1, 1] from the space's bounds
