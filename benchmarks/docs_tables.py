@@ -145,11 +145,51 @@ def reference_run_table(task: str = "LunarLander-v3", block: int = 500) -> list[
     return lines
 
 
+def tuning_table() -> list[str]:
+    """Every study in ``results/tuning/``: the zoo's tuner (``train.py -optimize``: an evaluation at the end of
+    a short budget) and ``benchmarks.tune_paper_metric`` (the paper's metric over the full episode budget)."""
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    lines = ["| task | study | scored by | trials (complete, pruned) | best trial: score (per seed) | trial 0 |",
+             "|---|---|---|---|---|---|"]  # fmt: skip
+    for db in sorted((RESULTS / "tuning").glob("**/*.db")):
+        url = f"sqlite:///{db}"
+        zoo = db.parent.parent.name == "zoo"
+        for summary in optuna.get_all_study_summaries(url):
+            trials = optuna.load_study(study_name=summary.study_name, storage=url).trials
+            states = [t.state.name for t in trials]
+            done = [t for t in trials if t.state.name == "COMPLETE"]
+            best = max(done, key=lambda t: t.value or -np.inf)
+            per_seed = ", ".join(f"{v:.1f}" for v in best.user_attrs.get("per_seed", []))
+            first = f"{trials[0].value:.2f}" if trials[0].state.name == "COMPLETE" else trials[0].state.name.lower()
+            lines.append(
+                f"| {db.parent.name} | {summary.study_name} | {'end evaluation' if zoo else 'paper metric'} "
+                f"| {len(trials)} ({states.count('COMPLETE')}, {states.count('PRUNED')}) | {best.number}: {best.value:.2f}"
+                f"{f' ({per_seed})' if per_seed else ''} | {first} |"
+            )
+    return lines
+
+
 PAPER = ["mapprop", "mapprop_n0", "a2c", "ppo"]
 TUNED = [
     ("CartPole-v1", "mapprop_local_cartpole_t11"),
     ("LunarLander-v3", "mapprop_gamma995_t4"),
     ("MountainCarContinuous-v0", "mapprop_tuned"),
+]
+# the best trials of the zoo's tuner (an evaluation at the end of a short budget), then of the paper-metric tuner
+ZOO_TUNED = [
+    ("CartPole-v1", "mapprop_tuned_cartpole_t0"),
+    ("CartPole-v1", "mapprop_tuned_cartpole_t9"),
+    ("Acrobot-v1", "mapprop_tuned_acrobot"),
+    ("MountainCarContinuous-v0", "mapprop_tuned_mc"),
+    ("Acrobot-v1", "mapprop_tuned_acrobot_pm"),
+]
+# Table 4's settings where hyperparams/mapprop_async.yml differs
+ASYNC_TABLE4 = [
+    ("CartPole-v1", "mapprop_async_tenth"),
+    ("LunarLander-v3", "mapprop_async_table4lam"),
+    ("MountainCarContinuous-v0", "mapprop_async_table4var"),
 ]
 SETTINGS = [
     ("CartPole-v1", "mapprop_4envs"),
@@ -174,6 +214,9 @@ GENERATORS: dict[str, Callable[[], list[str]]] = {
     "time_to_solve": lambda: time_to_solve_table("time_to_solve"),
     "time_to_solve_env_counts": lambda: time_to_solve_table("time_to_solve_env_counts"),
     "reference_run": reference_run_table,
+    "tuning_studies": tuning_table,
+    "rl_zoo_tuned": lambda: rl_table(ZOO_TUNED, per_run=True),
+    "async_table4": lambda: rl_table(ASYNC_TABLE4, per_run=True),
     "async_results": lambda: rl_table(
         [*((t, "mapprop_async") for t in TASKS), ("MountainCarContinuous-v0", "mapprop_async_rescale")], per_run=True
     ),

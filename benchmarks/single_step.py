@@ -13,7 +13,7 @@ Scalar regression (batch 128):
     python -m benchmarks.single_step --task regression --samples 1000000 --seeds 0 1 2
     python -m benchmarks.single_step --report
     python -m benchmarks.single_step --task regression --settings table2 --samples 1000000 --log-every 250 \
-        --results benchmarks/results/single_step_table2
+        --results benchmarks/results/single_step/table2
     python -m benchmarks.single_step --settings table2 --settle-check 0.05 0.04 0.03 0.025
     python -m benchmarks.single_step --variance 0 256000 1024000   # the update against the true gradient
     python -m benchmarks.single_step --theorem2                     # Theorem 2's action chain
@@ -239,6 +239,9 @@ def report(figures: Path, results: Path = RESULTS) -> str:
             lines.append(f"| {task} | {method} | {len(runs)} | {x[-1]} | {final.mean():.4f} ({final.std():.4f}) |")
             ax.plot(x, y.mean(0), label=f"{method} ({len(runs)} runs)")
             ax.fill_between(x, y.mean(0) - y.std(0), y.mean(0) + y.std(0), alpha=0.2)
+        if not ax.lines:  # no runs of this task in the folder
+            plt.close(fig)
+            continue
         ax.set_xlabel("training samples")
         ax.set_ylabel("mean reward" if task == "multiplexer" else "test MSE")
         if task == "regression":
