@@ -1,12 +1,18 @@
 """Reproduce the paper's RL results (Table 1, Fig. 2): MAPProp against its N = 0 REINFORCE
-baseline and SB3's A2C and PPO with the RL Zoo's tuned hyperparameters, at the paper's episode budgets.
+baseline and SB3's A2C and PPO with the RL Zoo's tuned hyperparameters, at the paper's episode budgets;
+and continuous control beyond the paper (Pendulum-v1, Swimmer, Hopper, HalfCheetah, Walker2d) against
+the zoo's tuned ARS, A2C and PPO at a budget of 1M env steps, the final model evaluated deterministically.
 
 Every run goes through the RL Zoo's ExperimentManager (so the zoo's env wrappers, normalisation and
-schedules apply) and stops at the episode budget. Finished runs are kept in ``--results`` and skipped
-when the command is run again, so it can be interrupted and resumed.
+schedules apply). The runs are named by the variants file (``--variants``, default
+benchmarks/variants/reproduce.yml: each name's zoo algorithm, its overrides and its stored runs).
+Finished runs are kept in ``--results`` and skipped when the command is run again, so it can be
+interrupted and resumed.
 
+    python -m benchmarks.reproduce                 # every stored run of the variants file, the missing ones
     python -m benchmarks.reproduce --tasks CartPole-v1 Acrobot-v1 --algos mapprop a2c ppo --seeds 0 1 2 3 4
-    python -m benchmarks.reproduce --report   # table (markdown) and learning-curve PNGs
+    python -m benchmarks.reproduce --algos ars a2c ppo --tasks Hopper-v4 --seeds 0 1
+    python -m benchmarks.reproduce --report        # tables (markdown) and learning-curve PNGs
 """
 
 from __future__ import annotations
@@ -34,369 +40,32 @@ TASKS = [*EPISODES, *STEPS]
 EVAL_EPISODES = 10
 EVAL_SEED_OFFSET = 10_000  # evaluation episodes start from other seeds than the training envs'
 STEP_CHECKPOINT_EVERY = 100_000  # env steps between two checkpoints of a step-budget run
-# MountainCarContinuous-v0's wrappers in both YAMLs (reward clipping, the reference's action map), then the
-# observations rescaled to [-1, 1] from the space's bounds (a fixed map, no running statistics)
-MC_RESCALED = [
-    {"gymnasium.wrappers.ClipReward": {"min_reward": -5.0, "max_reward": 5.0}},
-    {"gymnasium.wrappers.RescaleAction": {"min_action": -1.0, "max_action": 0.0}},
-    {"gymnasium.wrappers.RescaleObservation": {"min_obs": -1.0, "max_obs": 1.0}},
-]
-ALGOS = {
-    # name: (zoo algo, hyperparameter overrides)
-    "mapprop": ("mapprop", {}),
-    "mapprop_n0": ("mapprop", {"n_settle_steps": 0}),
-    # MountainCarContinuous only: the paper's action handling (actions clipped to [-1, 1]) instead of
-    # the YAML's reference-code map clip(2a + 1, -1, 1)
-    "mapprop_identity": (
-        "mapprop",
-        {
-            "env_wrapper": [
-                {"gymnasium.wrappers.ClipReward": {"min_reward": -5.0, "max_reward": 5.0}},
-            ]
-        },
-    ),
-    # the YAML's settings with Adam's steps accumulated in float64 master weights (the reference runs in float64)
-    "mapprop_f64": ("mapprop", {"policy_kwargs": "dict(optimizer_kwargs=dict(eps=1e-9, master_weights=True))"}),
-    # LunarLander-v3: a longer horizon than the reference's gamma 0.98 (the zoo's A2C / PPO use 0.99 / 0.999), against
-    # the runs that hover until the time limit
-    "mapprop_gamma99": ("mapprop", {"gamma": 0.99}),
-    # the same with the softmax temperature 4 instead of 8: the output layer barely learns (rate 4e-8), so at T 8 the
-    # policy stays too random to come to rest on the pad (runs that hover until the time limit)
-    "mapprop_gamma99_t4": ("mapprop", {"gamma": 0.99, "temperature": 4.0}),
-    # gamma 0.995: a longer horizon still (the landing bonus from where a hovering lander is weighs more); also
-    # run on Acrobot-v1 (-1 a step until the goal: the same question of horizon)
-    "mapprop_gamma995": ("mapprop", {"gamma": 0.995}),
-    # LunarLander-v3: the zoo's PPO horizon (0.999), the next step of 0.98 -> 0.99 -> 0.995
-    "mapprop_gamma999": ("mapprop", {"gamma": 0.999}),
-    # LunarLander-v3: gamma 0.995 with a lower softmax temperature. The actor's upper layers barely learn (rates
-    # 4e-6 and 4e-8), so T bounds how deterministic the policy can become; a run that hovers is one whose lander
-    # reaches the pad and keeps firing its engines, never coming to rest for the +100. T 4, and the paper's
-    # Table 3 value T 2 (the reference code uses 8)
-    "mapprop_gamma995_t4": ("mapprop", {"gamma": 0.995, "temperature": 4.0}),
-    "mapprop_gamma995_t2": ("mapprop", {"gamma": 0.995, "temperature": 2.0}),
-    "mapprop_gamma995_t3": ("mapprop", {"gamma": 0.995, "temperature": 3.0}),
-    # the same at T 4 with the actor's variances halved: less noise in the hidden layers, the other source of the
-    # policy's randomness near the pad (a hovering lander keeps firing its engines)
-    "mapprop_gamma995_t4_avar_half": (
-        "mapprop",
-        {"gamma": 0.995, "temperature": 4.0, "actor_variances": [0.03, 0.1, 0.1]},
-    ),
-    # LunarLander-v3: gamma 0.995 and T 4 with the actor's output layer learning (the reference's rate for it is
-    # 4e-8, so its weights stay near their initial values): 10x, 100x and 1000x that rate
-    "mapprop_gamma995_t4_out10": (
-        "mapprop",
-        {"gamma": 0.995, "temperature": 4.0, "actor_lr_scales": [0.4, 4.0e-4, 4.0e-5]},
-    ),
-    "mapprop_gamma995_t4_out100": (
-        "mapprop",
-        {"gamma": 0.995, "temperature": 4.0, "actor_lr_scales": [0.4, 4.0e-4, 4.0e-4]},
-    ),
-    "mapprop_gamma995_t4_out1000": (
-        "mapprop",
-        {"gamma": 0.995, "temperature": 4.0, "actor_lr_scales": [0.4, 4.0e-4, 4.0e-3]},
-    ),
-    # the tuned entry's settings with the actor's noise held over 8 steps (noise_sample_freq)
-    "mapprop_gamma995_t4_nsf8": ("mapprop", {"gamma": 0.995, "temperature": 4.0, "noise_sample_freq": 8}),
-    # Acrobot-v1: the softmax temperature either side of the YAML's 4
-    "mapprop_t2": ("mapprop", {"temperature": 2.0}),
-    "mapprop_t6": ("mapprop", {"temperature": 6.0}),
-    # Acrobot-v1: the critic's rates 4x (the best cell of the sensitivity sweep, 3 seeds)
-    "mapprop_critic_x4": (
-        "mapprop",
-        {"critic_lr_scales": [8.0, 8.0e-3, 8.0e-4], "critic_lr_scales_end": [0.8, 8.0e-4, 8.0e-5]},
-    ),
-    # CartPole-v1: the best trial (11) of the local study around the YAML (tune_paper_metric --around-yaml, 300
-    # episodes on seeds 100-103), values rounded to 3 digits: the CartPole entry of hyperparams/mapprop_tuned.yml,
-    # run as the paper's runs are (one-step rollouts, the online mode's weights are those of any n_steps)
-    "mapprop_local_cartpole_t11": ("mapprop_tuned", {"n_envs": 1, "n_steps": 1}),
-    # CartPole-v1: the tuned entry with what its local studies did not vary: N (the settling steps) halved and
-    # doubled, and hidden layers twice as wide
-    "mapprop_tuned_n10": ("mapprop_tuned", {"n_settle_steps": 10}),
-    "mapprop_tuned_n40": ("mapprop_tuned", {"n_settle_steps": 40}),
-    "mapprop_tuned_wide": ("mapprop_tuned", {"policy_kwargs": "dict(net_arch=[128, 64])"}),
-    # MountainCarContinuous-v0: the best trial (6) of the local study around hyperparams/mapprop_tuned.yml's entry
-    # (tune_paper_metric --around-yaml --yaml mapprop_tuned, 500 episodes on seeds 100-103), rounded to 3 digits:
-    # actor rates 1.96x, critic rates 3.46x, actor variances 0.74x, critic variances 1.45x, gamma 0.99, lambda 0.9
-    "mapprop_local_mc_t6": (
-        "mapprop_tuned",
-        {
-            "gamma": 0.99,
-            "gae_lambda": 0.9,
-            "learning_rate": 0.0196,
-            "critic_lr_scales": [1.77, 1.77e-3, 1.77e-4],
-            "actor_variances": [0.0221, 0.0737, 0.368],
-            "critic_variances": [0.00436, 0.0145, 0.0726],
-        },
-    ),
-    # MountainCarContinuous-v0: hyperparams/mapprop_tuned.yml's entry with a longer horizon (the goal's bonus from
-    # where the car starts, over 100 steps away, weighs 0.13 at gamma 0.98, 0.37 at 0.99, 0.61 at 0.995)
-    "mapprop_tuned_g99": ("mapprop_tuned", {"gamma": 0.99}),
-    "mapprop_tuned_g995": ("mapprop_tuned", {"gamma": 0.995}),
-    # MountainCarContinuous-v0: hyperparams/mapprop_tuned.yml's entry with the goal's bonus clipped to 10 or 20
-    # instead of 5 (the reference clips every reward to +-5: the +100 at the goal counts as 5, against action
-    # costs of up to 0.1 a step), and with the zoo's running reward normalisation in place of the clip. The
-    # Monitor records the env's own rewards, so the metric is unchanged.
-    "mapprop_tuned_goal10": (
-        "mapprop_tuned",
-        {"env_wrapper": [{"gymnasium.wrappers.ClipReward": {"min_reward": -5.0, "max_reward": 10.0}}, *MC_RESCALED[1:]]},
-    ),
-    "mapprop_tuned_goal20": (
-        "mapprop_tuned",
-        {"env_wrapper": [{"gymnasium.wrappers.ClipReward": {"min_reward": -5.0, "max_reward": 20.0}}, *MC_RESCALED[1:]]},
-    ),
-    # the same with the action costs clipped away (every reward below 0 counts as 0: the agent learns from the
-    # goal's bonus alone, so keeping still earns nothing)
-    "mapprop_tuned_nocost": (
-        "mapprop_tuned",
-        {"env_wrapper": [{"gymnasium.wrappers.ClipReward": {"min_reward": 0.0, "max_reward": 5.0}}, *MC_RESCALED[1:]]},
-    ),
-    # the same entry with 2 and 4 envs: more tries at once before the goal is first found
-    "mapprop_tuned_2envs": ("mapprop_tuned", {"n_envs": 2}),
-    "mapprop_tuned_4envs": ("mapprop_tuned", {"n_envs": 4}),
-    "mapprop_tuned_3envs": ("mapprop_tuned", {"n_envs": 3}),
-    # 2 envs with the goal's bonus clipped to 20 (its runs' last 100 episodes were the highest in one env)
-    "mapprop_tuned_2envs_goal20": (
-        "mapprop_tuned",
-        {
-            "n_envs": 2,
-            "env_wrapper": [{"gymnasium.wrappers.ClipReward": {"min_reward": -5.0, "max_reward": 20.0}}, *MC_RESCALED[1:]],
-        },
-    ),
-    # the same with a cost for every step (benchmarks.wrappers.StepPenalty, after the clip): the critic starts
-    # optimistic, and keeping still is not free
-    "mapprop_tuned_pen01": (
-        "mapprop_tuned",
-        {"env_wrapper": [*MC_RESCALED, {"benchmarks.wrappers.StepPenalty": {"penalty": 0.1}}]},
-    ),
-    "mapprop_tuned_pen05": (
-        "mapprop_tuned",
-        {"env_wrapper": [*MC_RESCALED, {"benchmarks.wrappers.StepPenalty": {"penalty": 0.5}}]},
-    ),
-    # probes of the first episodes (benchmarks/mc_discovery.py): the entry with learning all but off, with the
-    # actor's output variance 1 and 2 instead of 0.5, and with every rate 4x
-    "mapprop_tuned_frozen": ("mapprop_tuned", {"learning_rate": 1.0e-12}),
-    "mapprop_tuned_var1": ("mapprop_tuned", {"actor_variances": [0.03, 0.1, 1.0]}),
-    "mapprop_tuned_var2": ("mapprop_tuned", {"actor_variances": [0.03, 0.1, 2.0]}),
-    "mapprop_tuned_lr4": ("mapprop_tuned", {"learning_rate": 4.0e-2}),
-    # the actor's sampling noise held over 8, 16 and 32 steps (noise_sample_freq; gSDE's sde_sample_freq plays the
-    # same part for the zoo's A2C and PPO here)
-    "mapprop_tuned_nsf1": ("mapprop_tuned", {"noise_sample_freq": 1}),
-    "mapprop_tuned_nsf4": ("mapprop_tuned", {"noise_sample_freq": 4}),
-    "mapprop_tuned_nsf8": ("mapprop_tuned", {"noise_sample_freq": 8}),
-    "mapprop_tuned_nsf16": ("mapprop_tuned", {"noise_sample_freq": 16}),
-    "mapprop_tuned_nsf32": ("mapprop_tuned", {"noise_sample_freq": 32}),
-    "mapprop_tuned_normrew": (
-        "mapprop_tuned",
-        {"env_wrapper": MC_RESCALED[1:], "normalize": "dict(norm_obs=False, norm_reward=True)"},
-    ),
-    # asynchronous MAP propagation (Algorithm 3) with hyperparams/mapprop_async.yml (the paper's Table 4)
-    "mapprop_async": ("mapprop_async", {}),
-    # the same with the random schedule (each hidden layer updates at a tick with probability 0.5)
-    "mapprop_async_random": ("mapprop_async", {"async_schedule": "random"}),
-    # CartPole-v1 only: every rate annealed to a tenth as the paper's text says (the YAML anneals the
-    # actor's output layer to 1/100, the reference code's end value); with the random schedule; and with
-    # the critic's output variance of the synchronous settings (0.1; Table 4 has 0.5)
-    "mapprop_async_tenth": ("mapprop_async", {"actor_lr_scales_end": [0.1, 1.0e-4, 1.0e-5]}),
-    "mapprop_async_random_tenth": (
-        "mapprop_async",
-        {"async_schedule": "random", "actor_lr_scales_end": [0.1, 1.0e-4, 1.0e-5]},
-    ),
-    "mapprop_async_cvar": (
-        "mapprop_async",
-        {"critic_variances": [0.03, 0.1, 0.1], "actor_lr_scales_end": [0.1, 1.0e-4, 1.0e-5]},
-    ),
-    # LunarLander-v3: the reference code's temperature for this task (8; Table 3 and 4 print 2), with
-    # which the synchronous mode runs (hyperparams/mapprop.yml), and Table 4's lambda
-    "mapprop_async_table4lam_t8": ("mapprop_async", {"temperature": 8.0, "gae_lambda": 0.997}),
-    # Table 4's lambda, 0.997 per tick (the YAML's is 0.999239: per env step of 2 N' = 40 updates the traces
-    # then decay as the synchronous mode's do, 0.97; 0.997 gives 0.887)
-    "mapprop_async_table4lam": ("mapprop_async", {"gae_lambda": 0.997}),
-    # CartPole-v1 and Acrobot-v1 with LunarLander's marked lambda (0.999239 per tick: 0.97 per env step, the
-    # synchronous mode's credit horizon; their YAML entries keep Table 4's 0.997)
-    "mapprop_async_steplam": ("mapprop_async", {"gae_lambda": 0.999239}),
-    # MountainCarContinuous-v0: Table 4's output variance for the actor (1; the YAML has Table 3's 0.5)
-    "mapprop_async_table4var": ("mapprop_async", {"actor_variances": [0.06, 0.2, 1.0]}),
-    # observations normalised by the zoo's VecNormalize (MountainCar's velocity is within +-0.07)
-    "mapprop_norm": ("mapprop", {"normalize": "dict(norm_obs=True, norm_reward=False)"}),
-    "mapprop_async_table4var_norm": (
-        "mapprop_async",
-        {"normalize": "dict(norm_obs=True, norm_reward=False)", "actor_variances": [0.06, 0.2, 1.0]},
-    ),
-    # MountainCarContinuous-v0: the observations rescaled to [-1, 1] from the space's bounds (a fixed map,
-    # no running statistics), after the YAML's reward clipping and action map
-    "mapprop_rescale": ("mapprop", {"env_wrapper": MC_RESCALED}),
-    # the same in the asynchronous mode (hyperparams/mapprop_async.yml's wrappers are the same), with the YAML's
-    # output variance and with Table 4's
-    "mapprop_async_rescale": ("mapprop_async", {"env_wrapper": MC_RESCALED}),
-    "mapprop_async_table4var_rescale": ("mapprop_async", {"env_wrapper": MC_RESCALED, "actor_variances": [0.06, 0.2, 1.0]}),
-    # the same for a task whose YAML entry has no wrappers (Acrobot-v1, LunarLander-v3)
-    "mapprop_obs_rescale": (
-        "mapprop",
-        {"env_wrapper": [{"gymnasium.wrappers.RescaleObservation": {"min_obs": -1.0, "max_obs": 1.0}}]},
-    ),
-    # the YAML's env counts on CartPole (4) and Acrobot (2), which solve these fastest in seconds
-    "mapprop_4envs": ("mapprop", {"n_envs": 4}),
-    "mapprop_2envs": ("mapprop", {"n_envs": 2}),
-    # MountainCarContinuous-v0: the best of 30 trials of MAPProp's own sampler (60k steps per trial,
-    # stochastic evaluation, study mapprop-mc-60k-stochastic in benchmarks/results/tuning/mc/optuna.db)
-    "mapprop_tuned_mc": (
-        "mapprop",
-        {
-            "n_envs": 4,
-            "n_settle_steps": 10,
-            "gamma": 0.995,
-            "gae_lambda": 0.95,
-            "learning_rate": 0.00714,
-            "actor_variances": [0.0186, 0.0810, 0.0810],
-            "critic_variances": [0.0820, 0.238, 0.238],
-            "actor_lr_scales": [1.0, 1.26e-4, 1.59e-8],
-            "critic_lr_scales": [1.55, 1.95e-4, 2.46e-8],
-        },
-    ),
-    # the best trials of MAPProp's sampler (stochastic evaluation; benchmarks/results/tuning/*/optuna.db),
-    # over the YAML's entry (its lr_scales_end and lr_anneal_steps stay): Acrobot trial 20 of 30 (40k steps
-    # per trial), CartPole trials 0 and 9 of 30 (60k steps per trial; the two first of the ties at 500)
-    "mapprop_tuned_acrobot": (
-        "mapprop",
-        {
-            "n_envs": 2,
-            "n_steps": 8,
-            "n_settle_steps": 40,
-            "temperature": 0.996,
-            "gae_lambda": 0.9,
-            "gamma": 0.99,
-            "learning_rate": 0.00551,
-            "actor_variances": [0.0044, 0.0436, 0.0436],
-            "critic_variances": [0.00276, 0.0195, 0.0195],
-            "actor_lr_scales": [1.0, 0.0381, 0.00145],
-            "critic_lr_scales": [0.943, 0.036, 0.00137],
-        },
-    ),
-    "mapprop_tuned_cartpole_t0": (
-        "mapprop",
-        {
-            "n_envs": 1,
-            "n_steps": 2,
-            "n_settle_steps": 5,
-            "temperature": 0.919,
-            "gae_lambda": 0.8,
-            "gamma": 0.98,
-            "learning_rate": 0.0253,
-            "actor_variances": [0.124, 0.125, 0.125],
-            "critic_variances": [0.002, 0.00937, 0.00937],
-            "actor_lr_scales": [1.0, 0.000257, 6.61e-08],
-            "critic_lr_scales": [1.65, 0.000425, 1.09e-07],
-        },
-    ),
-    "mapprop_tuned_cartpole_t9": (
-        "mapprop",
-        {
-            "n_envs": 2,
-            "n_steps": 8,
-            "n_settle_steps": 10,
-            "temperature": 1.46,
-            "gae_lambda": 0.97,
-            "gamma": 0.98,
-            "learning_rate": 0.00502,
-            "actor_variances": [0.00427, 0.0322, 0.0322],
-            "critic_variances": [0.012, 0.0642, 0.0642],
-            "actor_lr_scales": [1.0, 0.000374, 1.4e-07],
-            "critic_lr_scales": [2.17, 0.000811, 3.03e-07],
-        },
-    ),
-    # Acrobot-v1: the best of 20 trials of benchmarks/tune_paper_metric.py (the paper's metric on seeds 100
-    # and 101; study mapprop-Acrobot-v1-paper-metric-2, whose first trial was the YAML: -107.58 there)
-    "mapprop_tuned_acrobot_pm": (
-        "mapprop",
-        {
-            "n_settle_steps": 20,
-            "temperature": 2.99,
-            "gae_lambda": 0.97,
-            "gamma": 0.995,
-            "learning_rate": 0.016,
-            "actor_variances": [0.0957, 0.324, 0.324],
-            "critic_variances": [0.0776, 0.331, 0.331],
-            "actor_lr_scales": [1.0, 0.00762, 0.000643],
-            "critic_lr_scales": [1.36, 0.0103, 0.000873],
-        },
-    ),
-    # MountainCarContinuous-v0, observations rescaled: trial 5 of benchmarks/tune_paper_metric.py's study
-    # mapprop-mc-rescale (seeds 100-102: 89.31), values rounded to 3 digits
-    "mapprop_tuned_mc_rescale": (
-        "mapprop",
-        {
-            "env_wrapper": MC_RESCALED,
-            "n_settle_steps": 20,
-            "gae_lambda": 0.99,
-            "gamma": 0.995,
-            "learning_rate": 0.00931,
-            "actor_variances": [0.273, 0.481, 1.51],
-            "critic_variances": [0.0185, 0.0562, 0.0562],
-            "actor_lr_scales": [1.0, 0.000165, 4.27e-05],
-            "critic_lr_scales": [1.18, 0.000195, 5.06e-05],
-        },
-    ),
-    # the same study's three best trials after 31 trials (24, 16, 19: 89.67, 89.57, 89.45 on seeds 100-102),
-    # values rounded to 3 digits (temperature and n_steps left out: a Gaussian head has no temperature, and the
-    # online mode's n_steps does not change its updates)
-    "mapprop_tuned_mc_t24": (
-        "mapprop",
-        {
-            "env_wrapper": MC_RESCALED,
-            "n_settle_steps": 20,
-            "gae_lambda": 0.99,
-            "gamma": 0.995,
-            "learning_rate": 0.00702,
-            "actor_variances": [0.0736, 0.1, 1.11],
-            "critic_variances": [0.0128, 0.0268, 0.0268],
-            "actor_lr_scales": [1.0, 0.000154, 2.57e-05],
-            "critic_lr_scales": [0.722, 0.000111, 1.85e-05],
-        },
-    ),
-    "mapprop_tuned_mc_t16": (
-        "mapprop",
-        {
-            "env_wrapper": MC_RESCALED,
-            "n_settle_steps": 20,
-            "gae_lambda": 0.99,
-            "gamma": 0.995,
-            "learning_rate": 0.00575,
-            "actor_variances": [0.143, 0.203, 0.851],
-            "critic_variances": [0.00809, 0.0128, 0.0128],
-            "actor_lr_scales": [1.0, 0.000237, 2.08e-05],
-            "critic_lr_scales": [1.23, 0.000293, 2.56e-05],
-        },
-    ),
-    "mapprop_tuned_mc_t19": (
-        "mapprop",
-        {
-            "env_wrapper": MC_RESCALED,
-            "n_settle_steps": 20,
-            "gae_lambda": 0.9,
-            "gamma": 0.995,
-            "learning_rate": 0.0186,
-            "actor_variances": [0.235, 0.292, 1.17],
-            "critic_variances": [0.0041, 0.00638, 0.00638],
-            "actor_lr_scales": [1.0, 0.000137, 6.67e-06],
-            "critic_lr_scales": [1.26, 0.000172, 8.38e-06],
-        },
-    ),
-    # hyperparams/mapprop_tuned.yml: settings found here to beat the paper's
-    "mapprop_tuned": ("mapprop_tuned", {}),
-    "a2c": ("a2c", {}),
-    "ppo": ("ppo", {}),
-    "ars": ("ars", {}),
-}
-# MountainCarContinuous-v0's variants of hyperparams/mapprop_tuned.yml's entry, run before the entry held the actor's
-# noise over 16 steps: they keep the fresh noise of every step they were run with (mapprop_tuned_nsf1 is that entry)
-MC_FRESH_NOISE = [
-    "mapprop_local_mc_t6", "mapprop_tuned_g99", "mapprop_tuned_g995", "mapprop_tuned_goal10", "mapprop_tuned_goal20",
-    "mapprop_tuned_nocost", "mapprop_tuned_normrew", "mapprop_tuned_2envs", "mapprop_tuned_3envs",
-    "mapprop_tuned_4envs", "mapprop_tuned_2envs_goal20", "mapprop_tuned_pen01", "mapprop_tuned_pen05",
-    "mapprop_tuned_frozen", "mapprop_tuned_var1", "mapprop_tuned_var2", "mapprop_tuned_lr4",
-]  # fmt: skip
-for _name in MC_FRESH_NOISE:
-    ALGOS[_name][1].setdefault("noise_sample_freq", 1)
+DEFAULT_VARIANTS = ROOT / "benchmarks" / "variants" / "reproduce.yml"
+
+
+def load_variants(path: Path | str = DEFAULT_VARIANTS) -> dict[str, dict[str, Any]]:
+    """A variants file: name -> ``algo`` (the zoo's algorithm), ``hyperparams`` (overrides of its entry),
+    ``entry`` (optional, the whole entry instead) and ``runs`` (task -> number of stored seeds).
+    Keys starting with ``_`` hold YAML anchors, not variants."""
+    import yaml
+
+    variants = yaml.safe_load(Path(path).read_text())
+    for name, v in list(variants.items()):
+        if name.startswith("_"):
+            del variants[name]
+            continue
+        unknown = set(v) - {"algo", "hyperparams", "entry", "runs"}
+        if "algo" not in v or unknown:
+            raise ValueError(f"{path}: variant {name} needs an algo and knows no {sorted(unknown)}")
+        unknown_tasks = set(v.get("runs", {})) - set(TASKS)
+        if unknown_tasks:
+            raise ValueError(f"{path}: variant {name} has runs on unknown tasks {sorted(unknown_tasks)}")
+    return variants
+
+
+VARIANTS = load_variants()
+# name: (zoo algo, hyperparameter overrides), the default file's variants (benchmarks.tune_paper_metric adds its own)
+ALGOS: dict[str, tuple[str, dict[str, Any]]] = {n: (v["algo"], v.get("hyperparams", {})) for n, v in VARIANTS.items()}
 DEFAULT_RESULTS = ROOT / "benchmarks" / "results"
 
 
@@ -404,14 +73,39 @@ def result_path(results: Path, task: str, algo: str, seed: int) -> Path:
     return results / task / f"{algo}_seed{seed}.json"
 
 
-def run_one(task: str, algo: str, seed: int, results: str, episodes: int | None = None) -> str:
+def variant(algo: str, variants: str | Path | None = None) -> tuple[str, dict[str, Any], dict[str, Any] | None]:
+    """A variant's zoo algorithm, hyperparameter overrides and whole entry (None: the zoo file's), from
+    ``variants`` or, by default, from ``ALGOS`` (which other tools extend)."""
+    if variants is not None and Path(variants).resolve() != DEFAULT_VARIANTS.resolve():
+        v = load_variants(variants)[algo]
+        return v["algo"], v.get("hyperparams", {}), v.get("entry")
+    zoo_algo, overrides = ALGOS[algo]
+    return zoo_algo, overrides, VARIANTS.get(algo, {}).get("entry")
+
+
+def zoo_config(zoo_algo: str, task: str, entry: dict[str, Any] | None, folder: str, n_timesteps: int) -> str | None:
+    """The hyperparameters file the zoo reads: a variant's own entry (written to ``folder``), MAPProp's
+    file in hyperparams/, or None for the zoo's own files."""
+    if entry is not None:
+        import yaml
+
+        path = Path(folder) / "variant_entry.yml"
+        path.write_text(yaml.safe_dump({task: {"n_timesteps": n_timesteps, **entry}}))
+        return str(path)
+    return str(ROOT / "hyperparams" / f"{zoo_algo}.yml") if zoo_algo.startswith("mapprop") else None
+
+
+def run_one(
+    task: str, algo: str, seed: int, results: str, episodes: int | None = None, variants: str | Path | None = None
+) -> str:
     """Train one run to its episode budget and write its result file; returns a line about the run.
+    On a continuous-control task (``STEPS``) ``episodes`` is the budget in env steps (``run_steps``).
 
     A single-env run without observation normalisation (every MAPProp run) also keeps a model
     checkpoint every 100 episodes and, when started again after being cut short, goes on from it.
     """
     if task in STEPS:
-        return run_steps(task, algo, seed, results, steps=episodes)
+        return run_steps(task, algo, seed, results, steps=episodes, variants=variants)
     import torch as th
 
     from sb3_mapprop.zoo import register
@@ -420,7 +114,7 @@ def run_one(task: str, algo: str, seed: int, results: str, episodes: int | None 
     register()
     import rl_zoo3.train
 
-    zoo_algo, overrides = ALGOS[algo]
+    zoo_algo, overrides, entry = variant(algo, variants)
     path = result_path(Path(results), task, algo, seed)
     state = load_checkpoint(path)
 
@@ -443,9 +137,9 @@ def run_one(task: str, algo: str, seed: int, results: str, episodes: int | None 
         returns=None if state is None else state["returns"], lengths=None if state is None else state["lengths"],
     )  # fmt: skip
     max_steps = gym.spec(task).max_episode_steps or 1000
-    with tempfile.TemporaryDirectory() as log_folder:
+    with tempfile.TemporaryDirectory() as log_folder, tempfile.TemporaryDirectory() as config_folder:
         args = argparse.Namespace(algo=zoo_algo, env=task, seed=seed)
-        config = str(ROOT / "hyperparams" / f"{zoo_algo}.yml") if zoo_algo.startswith("mapprop") else None
+        config = zoo_config(zoo_algo, task, entry, config_folder, EPISODES[task] * max_steps)
         # the paper's single env (the YAML runs more on CartPole and Acrobot, faster in seconds), in rollouts of
         # one step: the checkpoint (taken at a rollout start) is then at the episode's end; the online mode's
         # weights are those of any n_steps (the YAML's 64)
@@ -480,7 +174,9 @@ def run_one(task: str, algo: str, seed: int, results: str, episodes: int | None 
     return run_summary(path)
 
 
-def run_steps(task: str, algo: str, seed: int, results: str, steps: int | None = None) -> str:
+def run_steps(
+    task: str, algo: str, seed: int, results: str, steps: int | None = None, variants: str | Path | None = None
+) -> str:
     """Train one run to its budget in env steps, evaluate the final model and write its result file.
 
     Every run keeps a checkpoint (weights, optimizer state, normalisation statistics) every
@@ -490,13 +186,12 @@ def run_steps(task: str, algo: str, seed: int, results: str, steps: int | None =
     import torch as th
 
     th.set_num_threads(1)
-    zoo_algo, overrides = ALGOS[algo]
+    zoo_algo, overrides, entry = variant(algo, variants)
     if zoo_algo.startswith("mapprop"):
         from sb3_mapprop.zoo import register
 
         register()
     import rl_zoo3.train
-    from stable_baselines3.common.evaluation import evaluate_policy
     from stable_baselines3.common.vec_env import VecNormalize
 
     budget = steps or STEPS[task]
@@ -515,9 +210,9 @@ def run_steps(task: str, algo: str, seed: int, results: str, steps: int | None =
 
     log = EpisodeLog(checkpoint, every=STEP_CHECKPOINT_EVERY, returns=None if state is None else state["returns"],
                      lengths=None if state is None else state["lengths"])  # fmt: skip
-    with tempfile.TemporaryDirectory() as log_folder:
+    with tempfile.TemporaryDirectory() as log_folder, tempfile.TemporaryDirectory() as config_folder:
         args = argparse.Namespace(algo=zoo_algo, env=task, seed=seed)
-        config = str(ROOT / "hyperparams" / f"{zoo_algo}.yml") if zoo_algo.startswith("mapprop") else None
+        config = zoo_config(zoo_algo, task, entry, config_folder, budget)
         # n_timesteps: the zoo's schedules span the budget
         manager = rl_zoo3.train.ExperimentManager(
             args, zoo_algo, task, log_folder, n_timesteps=budget, eval_freq=-1, seed=seed, verbose=0, device="cpu",
@@ -553,17 +248,24 @@ def run_steps(task: str, algo: str, seed: int, results: str, steps: int | None =
                 eval_env.obs_rms, eval_env.ret_rms = copy.deepcopy((norm.obs_rms, norm.ret_rms))
                 eval_env.training, eval_env.norm_reward = False, False
             eval_start = time.time()
-            eval_returns, _ = evaluate_policy(model, eval_env, n_eval_episodes=EVAL_EPISODES, deterministic=True,
-                                              return_episode_rewards=True)  # fmt: skip
+            eval_returns = evaluate_final(model, eval_env)
             eval_env.close()
         finally:
             model.env.close()  # type: ignore[union-attr]
     result = record(log, complete=True, final_eval=float(np.mean(eval_returns)), final_eval_std=float(np.std(eval_returns)),
-                    final_eval_returns=[float(r) for r in eval_returns], eval_wall_s=time.time() - eval_start)  # fmt: skip
+                    final_eval_returns=eval_returns, eval_wall_s=time.time() - eval_start)  # fmt: skip
     result["wall_s"] = train_wall_s
     write_json_atomic(path, result)
     remove_checkpoint(path)
     return run_summary(path)
+
+
+def evaluate_final(model: Any, env: Any) -> list[float]:
+    """The returns of ``EVAL_EPISODES`` deterministic episodes of the model on ``env``."""
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    returns, _ = evaluate_policy(model, env, n_eval_episodes=EVAL_EPISODES, deterministic=True, return_episode_rewards=True)
+    return [float(r) for r in returns]
 
 
 def run_summary(path: Path) -> str:
@@ -572,9 +274,10 @@ def run_summary(path: Path) -> str:
 
     r = json.loads(path.read_text())
     if "budget_steps" in r:
+        last = np.mean(r["returns"][-100:]) if r["returns"] else np.nan
         return (
             f"{r['task']} {r['algo']} seed {r['seed']}: final eval {r.get('final_eval', float('nan')):.2f}, "
-            f"{len(r['returns'])} training episodes (last 100: {np.mean(r['returns'][-100:]):.2f}), {r['steps']} env steps, "
+            f"{len(r['returns'])} training episodes (last 100: {last:.2f}), {r['steps']} env steps, "
             f"{r['wall_s']:.0f} s ({r['steps'] / max(r['wall_s'], 1e-9):.0f} steps/s) -> {path}"
         )
     state = "" if r["complete"] else f" (cut short: {len(r['returns'])} of {r['budget']} episodes)"
@@ -662,42 +365,55 @@ def _run_star(job: tuple) -> str:
         return f"FAILED {job}: {type(e).__name__}: {e}"
 
 
-def load_results(results: Path) -> dict[tuple[str, str], list[dict[str, Any]]]:
+def load_results(results: Path, tasks: list[str] | None = None) -> dict[tuple[str, str], list[dict[str, Any]]]:
+    """Every result file under ``results/<task>/``, by (task, algo)."""
     import json
 
     table: dict[tuple[str, str], list[dict[str, Any]]] = {}
-    for path in sorted(p for task in EPISODES for p in (results / task).glob("*.json")):
+    for path in sorted(p for task in tasks or TASKS for p in (results / task).glob("*.json")):
         data = json.loads(path.read_text())
         table.setdefault((data["task"], data["algo"]), []).append(data)
     return table
 
 
-def report(results: Path, figures: Path) -> str:
-    """Markdown table of the paper's metric per task and algorithm, and one learning-curve PNG per task."""
-    import matplotlib
+Table = dict[tuple[str, str], list[dict[str, Any]]]
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
+def variant_names(table: Table, variants: str | Path | None = None) -> list[str]:
+    """The variants file's names in its order, then any other algorithm with stored results."""
+    names = list(ALGOS) if variants is None else list(load_variants(variants))
+    return names + sorted({algo for _, algo in table} - set(names))
+
+
+def report(results: Path, figures: Path, variants: str | Path | None = None) -> str:
+    """Markdown tables (the paper's metric per task and algorithm; continuous control against the peers)
+    and one learning-curve PNG per task."""
     table = load_results(results)
+    names = variant_names(table, variants)
+    lines = paper_table(table, names)
+    paper_curves(table, names, figures)
+    lines += goal_table(table, algos=names)
+    lines += time_limit_table(table, algos=names)
+    continuous = mujoco_table(table, names)
+    if continuous:
+        lines += ["", *continuous]
+        mujoco_curves(table, names, figures)
+    partial = partial_runs(table, names)
+    if partial:
+        lines += ["", "Runs cut short (not in the tables):", *[f"* {p}" for p in partial]]
+    return "\n".join(lines)
+
+
+def paper_table(table: Table, names: list[str]) -> list[str]:
+    """The paper's metric (mean return over all episodes) per task and algorithm, the paper's tasks."""
     lines = [
         "| task | algorithm | runs | mean return over all episodes, mean (std) | per run (seed order) | final-100 mean "
         "| env steps per run | wall s per run |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    figures.mkdir(parents=True, exist_ok=True)
-    partial: list[str] = []
     for task in EPISODES:
-        fig, ax = plt.subplots(figsize=(6, 4))
-        plotted = False
-        for algo in ALGOS:
+        for algo in names:
             runs = complete_runs(table, task, algo)
-            partial.extend(
-                f"{task} {algo} seed {r['seed']}: {len(r['returns'])} of {r.get('budget', EPISODES[task])} episodes, "
-                f"mean return {np.mean(r['returns']):.2f}, last 100 {np.mean(r['returns'][-100:]):.2f}, {r['steps']} steps"
-                for r in table.get((task, algo), [])
-                if not r["complete"] and r["returns"]
-            )
             if not runs:
                 continue
             mean, std = paper_metric([r["returns"] for r in runs])
@@ -707,6 +423,50 @@ def report(results: Path, figures: Path) -> str:
                 f"| {task} | {algo} | {len(runs)} | {mean:.2f} ({std:.2f}) | {per_run} | {final:.2f} | "
                 f"{np.mean([r['steps'] for r in runs]):.0f} | {np.mean([r['wall_s'] for r in runs]):.0f} |"
             )
+    return lines
+
+
+def partial_runs(table: Table, names: list[str]) -> list[str]:
+    """One line per run cut short (a partial result file)."""
+    lines = []
+    for task in TASKS:
+        for algo in names:
+            for r in table.get((task, algo), []):
+                if r["complete"] or not r["returns"]:
+                    continue
+                budget = (
+                    f"{r['steps']} of {r['budget_steps']} steps"
+                    if "budget_steps" in r
+                    else f"{len(r['returns'])} of {r.get('budget', EPISODES.get(task))} episodes, {r['steps']} steps"
+                )
+                lines.append(
+                    f"{task} {algo} seed {r['seed']}: {budget}, mean return {np.mean(r['returns']):.2f}, "
+                    f"last 100 {np.mean(r['returns'][-100:]):.2f}"
+                )
+    return lines
+
+
+def _pyplot() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def paper_curves(table: Table, names: list[str], figures: Path) -> list[Path]:
+    """One PNG per paper task: the running mean of the last 100 episode returns, mean and std over runs."""
+    plt = _pyplot()
+    figures.mkdir(parents=True, exist_ok=True)
+    written = []
+    for task in EPISODES:
+        fig, ax = plt.subplots(figsize=(6, 4))
+        plotted = False
+        for algo in names:
+            runs = complete_runs(table, task, algo)
+            if not runs:
+                continue
             n = min(len(r["returns"]) for r in runs)
             curves = np.array([running_mean(r["returns"][:n], 100) for r in runs])
             x = np.arange(1, n + 1)
@@ -720,12 +480,82 @@ def report(results: Path, figures: Path) -> str:
             ax.legend()
             fig.tight_layout()
             fig.savefig(figures / f"rl_{task}.png", dpi=100)
+            written.append(figures / f"rl_{task}.png")
         plt.close(fig)
-    lines += goal_table(table)
-    lines += time_limit_table(table)
-    if partial:
-        lines += ["", "Runs cut short (not in the table):", *[f"* {p}" for p in partial]]
-    return "\n".join(lines)
+    return written
+
+
+PEERS = {"ARS": "ars", "A2C": "a2c", "PPO": "ppo"}
+
+
+def _final_eval_cell(runs: list[dict[str, Any]]) -> str:
+    evals = [r["final_eval"] for r in runs]
+    return f"{np.mean(evals):.1f} ± {np.std(evals):.1f} ({len(runs)})"
+
+
+def mujoco_table(table: Table, names: list[str]) -> list[str]:
+    """Continuous control: the final model's deterministic return (mean ± std over seeds, number of runs) of
+    MAPProp's best variant and the peers at the step budget; empty when no run has finished."""
+    rows = []
+    for task in STEPS:
+        scored = [(np.mean([r["final_eval"] for r in runs]), algo) for algo in names if algo.startswith("mapprop")
+                  for runs in [complete_runs(table, task, algo)] if runs]  # fmt: skip
+        cols = {"MAPProp": max(scored)[1] if scored else None, **PEERS}
+        done = {col: complete_runs(table, task, algo) if algo else [] for col, algo in cols.items()}
+        if not any(done.values()):
+            continue
+        runs = [r for rs in done.values() for r in rs]
+        cells = {col: _final_eval_cell(rs) for col, rs in done.items() if rs}
+        if "MAPProp" in cells:
+            cells["MAPProp"] += f" {cols['MAPProp']}"
+        seeds = sorted({r["seed"] for r in runs})
+        budgets = sorted({r["budget_steps"] for r in runs})
+        wall = " / ".join(f"{np.mean([r['wall_s'] for r in rs]):.0f}" if rs else "-" for rs in done.values())
+        rows.append(
+            f"| {task} | {cells.get('MAPProp', '-')} | {cells.get('ARS', '-')} | {cells.get('A2C', '-')} | "
+            f"{cells.get('PPO', '-')} | {' / '.join(f'{b:,}' for b in budgets)} | {', '.join(map(str, seeds))} | {wall} |"
+        )
+    if not rows:
+        return []
+    return [
+        "Continuous control: the final model's return over "
+        f"{EVAL_EPISODES} deterministic episodes (normalisation statistics frozen), mean ± std over runs (runs)",
+        "",
+        "| task | MAPProp | ARS | A2C | PPO | budget (env steps) | seeds | wall s per run (MAPProp / ARS / A2C / PPO) |",
+        "|---|---|---|---|---|---|---|---|",
+        *rows,
+    ]
+
+
+def mujoco_curves(table: Table, names: list[str], figures: Path, points: int = 200) -> list[Path]:
+    """One PNG per continuous-control task: the running mean of the last 100 training episode returns against
+    env steps, mean and std over runs (ARS's episodes are those of its perturbed policies)."""
+    plt = _pyplot()
+    figures.mkdir(parents=True, exist_ok=True)
+    written = []
+    for task in STEPS:
+        fig, ax = plt.subplots(figsize=(6, 4))
+        plotted = False
+        for algo in names:
+            runs = [r for r in complete_runs(table, task, algo) if r["returns"]]
+            if not runs:
+                continue
+            end = min(int(np.sum(r["lengths"])) for r in runs)
+            x = np.linspace(0, end, points)
+            curves = np.array([np.interp(x, np.cumsum(r["lengths"]), running_mean(r["returns"], 100)) for r in runs])
+            ax.plot(x, curves.mean(0), label=f"{algo} ({len(runs)} runs)")
+            ax.fill_between(x, curves.mean(0) - curves.std(0), curves.mean(0) + curves.std(0), alpha=0.2)
+            plotted = True
+        if plotted:
+            ax.set_xlabel("env steps")
+            ax.set_ylabel("return, running mean of last 100 episodes")
+            ax.set_title(task)
+            ax.legend()
+            fig.tight_layout()
+            fig.savefig(figures / f"rl_{task}.png", dpi=100)
+            written.append(figures / f"rl_{task}.png")
+        plt.close(fig)
+    return written
 
 
 def first_goal_episode(lengths: list[int], max_steps: int) -> int | None:
@@ -733,14 +563,14 @@ def first_goal_episode(lengths: list[int], max_steps: int) -> int | None:
     return next((i + 1 for i, n in enumerate(lengths) if n < max_steps), None)
 
 
-def goal_table(table: dict[tuple[str, str], list[dict[str, Any]]], task: str = "MountainCarContinuous-v0") -> list[str]:
+def goal_table(table: Table, task: str = "MountainCarContinuous-v0", algos: list[str] | None = None) -> list[str]:
     """MountainCarContinuous: which runs reached the goal (an episode ending before the time limit), and when."""
     max_steps = gym.spec(task).max_episode_steps
     lines = ["", f"{task}: episodes that reached the goal (ended before {max_steps} steps)", "",
              "| algorithm | runs that reached it | first episode at the goal, per run | share of episodes at the goal |",
              "|---|---|---|---|"]  # fmt: skip
     rows = []
-    for algo in ALGOS:
+    for algo in algos or ALGOS:
         runs = complete_runs(table, task, algo)
         if not runs:
             continue
@@ -754,7 +584,7 @@ def goal_table(table: dict[tuple[str, str], list[dict[str, Any]]], task: str = "
 
 
 def time_limit_table(
-    table: dict[tuple[str, str], list[dict[str, Any]]], task: str = "LunarLander-v3", last: int = 1000
+    table: Table, task: str = "LunarLander-v3", last: int = 1000, algos: list[str] | None = None
 ) -> list[str]:
     """LunarLander: how many of each run's last ``last`` episodes ran into the time limit (a lander that
     hovers or keeps firing on the ground instead of coming to rest)."""
@@ -762,7 +592,7 @@ def time_limit_table(
     lines = ["", f"{task}: share of the last {last} episodes that ran to the time limit ({max_steps} steps)", "",
              "| algorithm | per run (seed order) | mean |", "|---|---|---|"]  # fmt: skip
     rows = []
-    for algo in ALGOS:
+    for algo in algos or ALGOS:
         runs = complete_runs(table, task, algo)
         if runs:
             shares = [float(np.mean(np.array(r["lengths"][-last:]) >= max_steps)) for r in runs]
@@ -770,7 +600,7 @@ def time_limit_table(
     return lines + rows if rows else []
 
 
-def complete_runs(table: dict[tuple[str, str], list[dict[str, Any]]], task: str, algo: str) -> list[dict[str, Any]]:
+def complete_runs(table: Table, task: str, algo: str) -> list[dict[str, Any]]:
     """The finished runs of one task and algorithm, in seed order."""
     return sorted((r for r in table.get((task, algo), []) if r["complete"]), key=lambda r: r["seed"])
 
@@ -783,26 +613,68 @@ def running_mean(values: list[float], window: int) -> np.ndarray:
     return (cumsum[idx] - cumsum[lo]) / (idx - lo)
 
 
+def plan(
+    variants: dict[str, dict[str, Any]],
+    tasks: list[str] | None = None,
+    algos: list[str] | None = None,
+    seeds: list[int] | None = None,
+) -> list[tuple[str, str, int]]:
+    """The (task, variant, seed) runs to do, task by task, then seed by seed: with ``seeds``, every selected
+    variant on every selected task; without, the runs the variants file lists. ``tasks`` defaults to those
+    the selected variants have runs on, ``algos`` to every variant."""
+    algos = algos or list(variants)
+    tasks = tasks or [t for t in TASKS if any(t in variants[a].get("runs", {}) for a in algos)]
+    jobs = []
+    for task in tasks:
+        counts = {a: len(seeds) if seeds is not None else variants[a].get("runs", {}).get(task, 0) for a in algos}
+        for i in range(max(counts.values(), default=0)):
+            jobs += [(task, a, seeds[i] if seeds is not None else i) for a in algos if i < counts[a]]
+    return jobs
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--tasks", nargs="+", default=list(EPISODES), choices=TASKS)
-    parser.add_argument("--algos", nargs="+", default=list(ALGOS), choices=list(ALGOS))
-    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
+    parser.add_argument(
+        "--variants",
+        type=Path,
+        default=DEFAULT_VARIANTS,
+        help="the variants file (YAML: name, zoo algorithm, overrides, stored runs); default %(default)s",
+    )
+    parser.add_argument(
+        "--tasks",
+        nargs="+",
+        default=None,
+        choices=TASKS,
+        metavar="TASK",
+        help=f"default: those the variants have runs on; one of {', '.join(TASKS)}",
+    )
+    parser.add_argument(
+        "--algos", nargs="+", default=None, metavar="VARIANT", help="variant names of the variants file (default: all of them)"
+    )
+    parser.add_argument(
+        "--seeds",
+        nargs="+",
+        type=int,
+        default=None,
+        help="run every selected variant on every selected task with these seeds (default: the variants file's runs)",
+    )
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--episodes", type=int, default=None, help="override the paper's budget (smoke tests)")
     parser.add_argument("--steps", type=int, default=None, help="override the step budget of the continuous-control tasks")
     parser.add_argument("--results", type=Path, default=DEFAULT_RESULTS)
-    parser.add_argument("--report", action="store_true", help="print the table and write the plots, run nothing")
+    parser.add_argument("--report", action="store_true", help="print the tables and write the plots, run nothing")
     parser.add_argument("--figures", type=Path, default=ROOT / "docs" / "figures")
-    args = parser.parse_args()
+    args = parser.parse_args()  # fmt: skip
+    variants = load_variants(args.variants)
+    unknown = sorted(set(args.algos or []) - set(variants))
+    if unknown:
+        parser.error(f"no variant {', '.join(unknown)} in {args.variants}")
     if args.report:
-        print(report(args.results, args.figures))
+        print(report(args.results, args.figures, args.variants))
         return
     jobs = [
-        (task, algo, seed, str(args.results), args.steps if task in STEPS else args.episodes)
-        for task in args.tasks
-        for seed in args.seeds
-        for algo in args.algos
+        (task, algo, seed, str(args.results), args.steps if task in STEPS else args.episodes, str(args.variants))
+        for task, algo, seed in plan(variants, args.tasks, args.algos, args.seeds)
         if not is_complete(result_path(args.results, task, algo, seed))
     ]
     print(f"{len(jobs)} runs to do", flush=True)

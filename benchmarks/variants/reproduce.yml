@@ -1,0 +1,227 @@
+# The experiment variants of benchmarks/reproduce.py, one per stored result set in benchmarks/results/<task>/.
+#
+#   <name>:
+#     algo: the RL Zoo's algorithm name; a MAPProp name reads hyperparams/<algo>.yml, the others the zoo's own files
+#     hyperparams: overrides of that file's entry for the task (the zoo's --hyperparams)
+#     entry: (optional) the whole entry instead, for every task: keys left out keep the library's defaults
+#     runs: the stored runs, task: number of seeds (seeds 0 to n - 1); `python -m benchmarks.reproduce` with no
+#       --seeds runs these (skipping the finished ones)
+#
+# On the paper's tasks a MAPProp run uses the paper's single env in rollouts of one step (n_envs 1, n_steps 1)
+# unless its hyperparams say otherwise.
+
+# MountainCarContinuous-v0's wrappers in both YAMLs (reward clipping, the reference's action map), then the
+# observations rescaled to [-1, 1] from the space's bounds (a fixed map, no running statistics)
+_mc_rescaled: &mc_rescaled
+  - gymnasium.wrappers.ClipReward: {min_reward: -5.0, max_reward: 5.0}
+  - gymnasium.wrappers.RescaleAction: {min_action: -1.0, max_action: 0.0}
+  - gymnasium.wrappers.RescaleObservation: {min_obs: -1.0, max_obs: 1.0}
+
+# hyperparams/mapprop.yml, the paper's settings
+mapprop:
+  algo: mapprop
+  runs: {CartPole-v1: 5, Acrobot-v1: 10, LunarLander-v3: 7, MountainCarContinuous-v0: 5}
+
+# the paper's N = 0 baseline (no settling: REINFORCE with the same networks)
+mapprop_n0:
+  algo: mapprop
+  hyperparams: {n_settle_steps: 0}
+  runs: {CartPole-v1: 5, Acrobot-v1: 10, LunarLander-v3: 5}
+
+# MountainCarContinuous-v0: the paper's action handling (actions clipped to [-1, 1]) instead of the YAML's
+# reference-code map clip(2a + 1, -1, 1)
+mapprop_identity:
+  algo: mapprop
+  hyperparams:
+    env_wrapper:
+      - gymnasium.wrappers.ClipReward: {min_reward: -5.0, max_reward: 5.0}
+  runs: {MountainCarContinuous-v0: 5}
+
+# Adam's steps accumulated in float64 master weights (the reference runs in float64)
+mapprop_f64:
+  algo: mapprop
+  hyperparams: {policy_kwargs: "dict(optimizer_kwargs=dict(eps=1e-9, master_weights=True))"}
+  runs: {LunarLander-v3: 3}
+
+# LunarLander-v3: a longer horizon than the reference's gamma 0.98 and a lower softmax temperature (the actor's
+# upper layers barely learn, so T bounds how deterministic the policy can become: a lander that hovers)
+mapprop_gamma995_t4:
+  algo: mapprop
+  hyperparams: {gamma: 0.995, temperature: 4.0}
+  runs: {LunarLander-v3: 10}
+
+# the YAML's env counts on CartPole (4) and Acrobot (2)
+mapprop_4envs:
+  algo: mapprop
+  hyperparams: {n_envs: 4}
+  runs: {CartPole-v1: 5}
+mapprop_2envs:
+  algo: mapprop
+  hyperparams: {n_envs: 2}
+  runs: {Acrobot-v1: 5}
+
+# the best trials of MAPProp's sampler (stochastic evaluation; benchmarks/results/tuning/*/optuna.db) over the
+# YAML's entry (its lr_scales_end and lr_anneal_steps stay): Acrobot trial 20 of 30 (40k steps per trial),
+# CartPole trials 0 and 9 of 30 (60k steps per trial; the two first of the ties at 500)
+mapprop_tuned_acrobot:
+  algo: mapprop
+  hyperparams:
+    n_envs: 2
+    n_steps: 8
+    n_settle_steps: 40
+    temperature: 0.996
+    gae_lambda: 0.9
+    gamma: 0.99
+    learning_rate: 0.00551
+    actor_variances: [0.0044, 0.0436, 0.0436]
+    critic_variances: [0.00276, 0.0195, 0.0195]
+    actor_lr_scales: [1.0, 0.0381, 0.00145]
+    critic_lr_scales: [0.943, 0.036, 0.00137]
+  runs: {Acrobot-v1: 5}
+mapprop_tuned_cartpole_t0:
+  algo: mapprop
+  hyperparams:
+    n_envs: 1
+    n_steps: 2
+    n_settle_steps: 5
+    temperature: 0.919
+    gae_lambda: 0.8
+    gamma: 0.98
+    learning_rate: 0.0253
+    actor_variances: [0.124, 0.125, 0.125]
+    critic_variances: [0.002, 0.00937, 0.00937]
+    actor_lr_scales: [1.0, 0.000257, 6.61e-08]
+    critic_lr_scales: [1.65, 0.000425, 1.09e-07]
+  runs: {CartPole-v1: 5}
+mapprop_tuned_cartpole_t9:
+  algo: mapprop
+  hyperparams:
+    n_envs: 2
+    n_steps: 8
+    n_settle_steps: 10
+    temperature: 1.46
+    gae_lambda: 0.97
+    gamma: 0.98
+    learning_rate: 0.00502
+    actor_variances: [0.00427, 0.0322, 0.0322]
+    critic_variances: [0.012, 0.0642, 0.0642]
+    actor_lr_scales: [1.0, 0.000374, 1.4e-07]
+    critic_lr_scales: [2.17, 0.000811, 3.03e-07]
+  runs: {CartPole-v1: 5}
+
+# Acrobot-v1: the best of 20 trials of benchmarks/tune_paper_metric.py (the paper's metric on seeds 100 and 101;
+# study mapprop-Acrobot-v1-paper-metric-2, whose first trial was the YAML: -107.58 there)
+mapprop_tuned_acrobot_pm:
+  algo: mapprop
+  hyperparams:
+    n_settle_steps: 20
+    temperature: 2.99
+    gae_lambda: 0.97
+    gamma: 0.995
+    learning_rate: 0.016
+    actor_variances: [0.0957, 0.324, 0.324]
+    critic_variances: [0.0776, 0.331, 0.331]
+    actor_lr_scales: [1.0, 0.00762, 0.000643]
+    critic_lr_scales: [1.36, 0.0103, 0.000873]
+  runs: {Acrobot-v1: 5}
+
+# MountainCarContinuous-v0: the best of 30 trials of MAPProp's own sampler (60k steps per trial, stochastic
+# evaluation, study mapprop-mc-60k-stochastic in benchmarks/results/tuning/mc/optuna.db)
+mapprop_tuned_mc:
+  algo: mapprop
+  hyperparams:
+    n_envs: 4
+    n_settle_steps: 10
+    gamma: 0.995
+    gae_lambda: 0.95
+    learning_rate: 0.00714
+    actor_variances: [0.0186, 0.0810, 0.0810]
+    critic_variances: [0.0820, 0.238, 0.238]
+    actor_lr_scales: [1.0, 1.26e-04, 1.59e-08]
+    critic_lr_scales: [1.55, 1.95e-04, 2.46e-08]
+  runs: {MountainCarContinuous-v0: 5}
+
+# hyperparams/mapprop_tuned.yml: settings found here to beat the paper's
+mapprop_tuned:
+  algo: mapprop_tuned
+  runs: {MountainCarContinuous-v0: 10}
+
+# CartPole-v1: the best trial (11) of the local study around the YAML (tune_paper_metric --around-yaml, 300
+# episodes on seeds 100-103), values rounded to 3 digits: the CartPole entry of hyperparams/mapprop_tuned.yml,
+# run as the paper's runs are (one-step rollouts; the online mode's weights are those of any n_steps)
+mapprop_local_cartpole_t11:
+  algo: mapprop_tuned
+  hyperparams: {n_envs: 1, n_steps: 1}
+  runs: {CartPole-v1: 10}
+
+# MountainCarContinuous-v0: the tuned entry with the actor's sampling noise held over 1 (fresh noise every
+# step), 8, 16 (the entry's own value) and 32 steps (noise_sample_freq)
+mapprop_tuned_nsf1:
+  algo: mapprop_tuned
+  hyperparams: {noise_sample_freq: 1}
+  runs: {MountainCarContinuous-v0: 10}
+mapprop_tuned_nsf8:
+  algo: mapprop_tuned
+  hyperparams: {noise_sample_freq: 8}
+  runs: {MountainCarContinuous-v0: 20}
+mapprop_tuned_nsf16:
+  algo: mapprop_tuned
+  hyperparams: {noise_sample_freq: 16}
+  runs: {MountainCarContinuous-v0: 20}
+mapprop_tuned_nsf32:
+  algo: mapprop_tuned
+  hyperparams: {noise_sample_freq: 32}
+  runs: {MountainCarContinuous-v0: 10}
+
+# asynchronous MAP propagation (Algorithm 3) with hyperparams/mapprop_async.yml (the paper's Table 4)
+mapprop_async:
+  algo: mapprop_async
+  runs: {CartPole-v1: 5, Acrobot-v1: 10, LunarLander-v3: 10, MountainCarContinuous-v0: 10}
+
+# CartPole-v1: every rate annealed to a tenth, as the paper's text says (the YAML anneals the actor's output
+# layer to 1/100, the reference code's end value)
+mapprop_async_tenth:
+  algo: mapprop_async
+  hyperparams: {actor_lr_scales_end: [0.1, 1.0e-4, 1.0e-5]}
+  runs: {CartPole-v1: 5}
+
+# LunarLander-v3: Table 4's lambda, 0.997 per tick (the YAML's 0.999239 per tick decays the traces per env step
+# of 2 N' = 40 updates as the synchronous mode's do, 0.97; 0.997 gives 0.887)
+mapprop_async_table4lam:
+  algo: mapprop_async
+  hyperparams: {gae_lambda: 0.997}
+  runs: {LunarLander-v3: 5}
+
+# MountainCarContinuous-v0: Table 4's output variance for the actor (1; the YAML has Table 3's 0.5)
+mapprop_async_table4var:
+  algo: mapprop_async
+  hyperparams: {actor_variances: [0.06, 0.2, 1.0]}
+  runs: {MountainCarContinuous-v0: 10}
+
+# MountainCarContinuous-v0: the observations rescaled to [-1, 1] from the space's bounds, after the YAML's
+# reward clipping and action map
+mapprop_async_rescale:
+  algo: mapprop_async
+  hyperparams: {env_wrapper: *mc_rescaled}
+  runs: {MountainCarContinuous-v0: 10}
+
+# the RL Zoo's tuned peers (rl_zoo3's own hyperparams files); on the continuous-control tasks their
+# n_timesteps is the step budget
+a2c:
+  algo: a2c
+  runs: {CartPole-v1: 5, Acrobot-v1: 10, LunarLander-v3: 5, MountainCarContinuous-v0: 5,
+         Pendulum-v1: 2, Swimmer-v4: 2, Hopper-v4: 2, HalfCheetah-v4: 2, Walker2d-v4: 2}
+ppo:
+  algo: ppo
+  runs: {CartPole-v1: 5, Acrobot-v1: 10, LunarLander-v3: 5, MountainCarContinuous-v0: 5,
+         Pendulum-v1: 2, Swimmer-v4: 2, Hopper-v4: 2, HalfCheetah-v4: 2, Walker2d-v4: 2}
+# sb3-contrib's ARS, the backprop-free peer
+ars:
+  algo: ars
+  runs: {Pendulum-v1: 2, Swimmer-v4: 2, Hopper-v4: 2, HalfCheetah-v4: 2, Walker2d-v4: 2}
+
+# continuous control: the library's defaults with the zoo's normalisation of observations and rewards (the
+# zoo's `normalize: true` of these tasks' A2C and PPO entries); a starting point, not tuned
+mapprop_defaults_norm:
+  algo: mapprop
+  entry: {policy: MlpPolicy, normalize: true}
