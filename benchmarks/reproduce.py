@@ -45,7 +45,8 @@ DEFAULT_VARIANTS = ROOT / "benchmarks" / "variants" / "reproduce.yml"
 
 def load_variants(path: Path | str = DEFAULT_VARIANTS) -> dict[str, dict[str, Any]]:
     """A variants file: name -> ``algo`` (the zoo's algorithm), ``hyperparams`` (overrides of its entry),
-    ``entry`` (optional, the whole entry instead) and ``runs`` (task -> number of stored seeds).
+    ``entry`` (optional, the whole entry instead), ``runs`` (task -> number of stored seeds) and ``steps``
+    (optional, the budget on the continuous-control tasks instead of ``STEPS``).
     Keys starting with ``_`` hold YAML anchors, not variants."""
     import yaml
 
@@ -54,7 +55,7 @@ def load_variants(path: Path | str = DEFAULT_VARIANTS) -> dict[str, dict[str, An
         if name.startswith("_"):
             del variants[name]
             continue
-        unknown = set(v) - {"algo", "hyperparams", "entry", "runs"}
+        unknown = set(v) - {"algo", "hyperparams", "entry", "runs", "steps"}
         if "algo" not in v or unknown:
             raise ValueError(f"{path}: variant {name} needs an algo and knows no {sorted(unknown)}")
         unknown_tasks = set(v.get("runs", {})) - set(TASKS)
@@ -81,6 +82,12 @@ def variant(algo: str, variants: str | Path | None = None) -> tuple[str, dict[st
         return v["algo"], v.get("hyperparams", {}), v.get("entry")
     zoo_algo, overrides = ALGOS[algo]
     return zoo_algo, overrides, VARIANTS.get(algo, {}).get("entry")
+
+
+def step_budget(task: str, algo: str, variants: str | Path | None = None, steps: int | None = None) -> int:
+    """A continuous-control run's budget in env steps: ``steps``, else the variant's own, else the task's."""
+    own = (VARIANTS if variants is None else load_variants(variants)).get(algo, {}).get("steps")
+    return steps or own or STEPS[task]
 
 
 def zoo_config(zoo_algo: str, task: str, entry: dict[str, Any] | None, folder: str, n_timesteps: int) -> str | None:
@@ -194,7 +201,7 @@ def run_steps(
     import rl_zoo3.train
     from stable_baselines3.common.vec_env import VecNormalize
 
-    budget = steps or STEPS[task]
+    budget = step_budget(task, algo, variants, steps)
     path = result_path(Path(results), task, algo, seed)
     state = load_checkpoint(path)
     resumed_at = [] if state is None else [*state.get("resumed_at", []), state["num_timesteps"]]
@@ -351,9 +358,14 @@ def remove_checkpoint(path: Path) -> None:
     _checkpoint_meta(path).unlink(missing_ok=True)
 
 
-def is_complete(path: Path) -> bool:
-    """A finished run's file; partial files (a run cut short) are redone."""
+def is_complete(path: Path, budget_steps: int | None = None) -> bool:
+    """A finished run's file; partial files (a run cut short), and with ``budget_steps`` a run at another
+    step budget, are redone."""
     import json
+
+    if budget_steps is not None and path.exists():
+        r = json.loads(path.read_text())
+        return r.get("complete", False) and r.get("budget_steps") == budget_steps
 
     return path.exists() and json.loads(path.read_text()).get("complete", False)
 
@@ -675,7 +687,10 @@ def main() -> None:
     jobs = [
         (task, algo, seed, str(args.results), args.steps if task in STEPS else args.episodes, str(args.variants))
         for task, algo, seed in plan(variants, args.tasks, args.algos, args.seeds)
-        if not is_complete(result_path(args.results, task, algo, seed))
+        if not is_complete(
+            result_path(args.results, task, algo, seed),
+            step_budget(task, algo, args.variants, args.steps) if task in STEPS else None,
+        )
     ]
     print(f"{len(jobs)} runs to do", flush=True)
     with mp.get_context("spawn").Pool(args.workers, maxtasksperchild=1) as pool:

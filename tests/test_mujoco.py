@@ -110,7 +110,8 @@ def test_step_budget_run_resumes_from_its_checkpoint(tmp_path, monkeypatch, algo
     assert steps == state["num_timesteps"] and count >= steps  # the normalisation statistics came back too
     assert all(th.equal(weights[k], v) for k, v in params["policy"].items())
     assert reproduce.load_checkpoint(path) is None and not list((path.parent / "checkpoints").iterdir())
-    assert reproduce.is_complete(path)  # the command skips it
+    assert reproduce.is_complete(path, 3000)  # the command skips it
+    assert not reproduce.is_complete(path, reproduce.STEPS["Pendulum-v1"])  # and redoes it at another budget
 
 
 def test_plan_runs_the_variants_files_runs_task_by_task_then_seed_by_seed():
@@ -157,6 +158,9 @@ def test_variants_file_entry_and_overrides(tmp_path):
     assert reproduce.plan(loaded) == [("Pendulum-v1", "a2c_short", 0)]
     reproduce.run_one("Pendulum-v1", "a2c_short", 0, str(tmp_path), episodes=400, variants=variants)
     assert _read(reproduce.result_path(tmp_path, "Pendulum-v1", "a2c_short", 0))["steps"] == 400  # 8 envs x 5 steps
+    assert reproduce.step_budget("Pendulum-v1", "mapprop_defaults", variants) == reproduce.STEPS["Pendulum-v1"]
+    assert reproduce.step_budget("Pendulum-v1", "mapprop_defaults", variants, steps=300) == 300
+    assert reproduce.step_budget("Swimmer-v4", "mapprop_defaults_norm_100k") == 100_000  # its own budget
     reproduce.run_one("Pendulum-v1", "mapprop_defaults", 0, str(tmp_path), episodes=300, variants=variants)
     r = _read(reproduce.result_path(tmp_path, "Pendulum-v1", "mapprop_defaults", 0))
     assert r["complete"] and r["steps"] >= 300 and np.isfinite(r["final_eval"])

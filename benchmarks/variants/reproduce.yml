@@ -6,6 +6,7 @@
 #     entry: (optional) the whole entry instead, for every task: keys left out keep the library's defaults
 #     runs: the stored runs, task: number of seeds (seeds 0 to n - 1); `python -m benchmarks.reproduce` with no
 #       --seeds runs these (skipping the finished ones)
+#     steps: (optional) the budget in env steps on the continuous-control tasks (default 1M)
 #
 # On the paper's tasks a MAPProp run uses the paper's single env in rollouts of one step (n_envs 1, n_steps 1)
 # unless its hyperparams say otherwise.
@@ -221,7 +222,12 @@ ars:
   runs: {Pendulum-v1: 2, Swimmer-v4: 2, Hopper-v4: 2, HalfCheetah-v4: 2, Walker2d-v4: 2}
 
 # continuous control: the library's defaults with the zoo's normalisation of observations and rewards (the
-# zoo's `normalize: true` of these tasks' A2C and PPO entries); a starting point, not tuned
+# zoo's `normalize: true` of these tasks' A2C and PPO entries); a starting point, not tuned, at 1M steps and
+# at 100k
 mapprop_defaults_norm:
   algo: mapprop
   entry: {policy: MlpPolicy, normalize: true}
+mapprop_defaults_norm_100k:
+  algo: mapprop
+  entry: {policy: MlpPolicy, normalize: true}
+  steps: 100000
