@@ -158,8 +158,9 @@ FLOAT32_MODULES = (
     "stable_baselines3.common.buffers",
     "stable_baselines3.common.vec_env.dummy_vec_env",  # its reward buffer
     "sb3_mapprop.common.buffers",
-    "sb3_mapprop.common.backends",
-    "sb3_mapprop.mapprop.mapprop",
+    "sb3_mapprop.common.backends.base",
+    "sb3_mapprop.common.backends.torch",
+    "sb3_mapprop.common.base_class",
     "sb3_mapprop.common.traces",
     "sb3_mapprop.common.policies",
 )

@@ -47,10 +47,10 @@ from benchmarks.common import write_json_atomic
 from sb3_mapprop.async_mapprop.state import UnitState
 from sb3_mapprop.common.coagent import AsyncSettings, CategoricalHead, CoagentNetwork, GaussianHead, weight_gradients
 from sb3_mapprop.common.defaults import ADAM_EPS, settle_step_sizes
+from sb3_mapprop import AsyncMAPPropPolicy
 from sb3_mapprop.envs import MultiplexerEnv, ScalarRegressionEnv
 from sb3_mapprop.common.kernel import KernelNetwork
 from sb3_mapprop.common.optim import KernelAdam
-from sb3_mapprop.common.policies import MAPPropPolicy
 from sb3_mapprop.diagnostics import compare, map_updates, true_gradient_discrete
 from sb3_mapprop.regression import MAPPropRegressor
 
@@ -297,11 +297,11 @@ STATES = (np.array([0.5, -1.0], dtype=np.float32), np.array([1.0, 1.0], dtype=np
 HIDDEN_VARIANCE = 1.0
 
 
-def tiny_policy(seed: int = 0, use_fast_kernel: bool = True) -> MAPPropPolicy:
+def tiny_policy(seed: int = 0, use_fast_kernel: bool = True) -> AsyncMAPPropPolicy:
     """The test network: weights and noise large enough that the hidden units' noise changes the action's
     distribution (the mean-field policy is 0.1-0.2 away in total variation)."""
     th.manual_seed(seed)
-    policy = MAPPropPolicy(
+    policy = AsyncMAPPropPolicy(
         spaces.Box(-2.0, 2.0, (2,), np.float32),
         spaces.Discrete(N_ACTIONS),
         lambda _: 1e-3,
@@ -327,7 +327,7 @@ def histogram(actions: np.ndarray) -> np.ndarray:
     return np.bincount(actions, minlength=N_ACTIONS) / len(actions)
 
 
-def forward_probs(policy: MAPPropPolicy, state: np.ndarray, n: int, seed: int) -> np.ndarray:
+def forward_probs(policy: AsyncMAPPropPolicy, state: np.ndarray, n: int, seed: int) -> np.ndarray:
     """``pi_L(h_i, .)`` for ``n`` forward samples ``h_i ~ Pr(H | S)``, ``(n, actions)``."""
     th.manual_seed(seed)
     net = policy.actor
@@ -336,7 +336,7 @@ def forward_probs(policy: MAPPropPolicy, state: np.ndarray, n: int, seed: int) -
         return net.head.probs(potential).double().numpy()  # type: ignore[attr-defined]
 
 
-def feedforward_distribution(policy: MAPPropPolicy, state: np.ndarray, n: int, seed: int) -> np.ndarray:
+def feedforward_distribution(policy: AsyncMAPPropPolicy, state: np.ndarray, n: int, seed: int) -> np.ndarray:
     """``P(A | S)`` from ``n`` forward samples of the whole network (hidden units and action)."""
     th.manual_seed(seed)
     with th.no_grad():
@@ -344,7 +344,7 @@ def feedforward_distribution(policy: MAPPropPolicy, state: np.ndarray, n: int, s
     return histogram(actions.numpy())
 
 
-def mean_field_distribution(policy: MAPPropPolicy, state: np.ndarray) -> np.ndarray:
+def mean_field_distribution(policy: AsyncMAPPropPolicy, state: np.ndarray) -> np.ndarray:
     """The softmax at the hidden units' means (no hidden noise): not ``P(A | S)``."""
     net = policy.actor
     with th.no_grad():
@@ -353,7 +353,7 @@ def mean_field_distribution(policy: MAPPropPolicy, state: np.ndarray) -> np.ndar
 
 
 def exact_chain(
-    policy: MAPPropPolicy, state: np.ndarray, n_steps: int, pool: int, seed: int, burn_in: int = 500
+    policy: AsyncMAPPropPolicy, state: np.ndarray, n_steps: int, pool: int, seed: int, burn_in: int = 500
 ) -> np.ndarray:
     """The chain of eq. 10, ``E[pi_L(H, a') | S, A = a]`` by importance resampling; its histogram after burn-in."""
     probs = forward_probs(policy, state, pool, seed)
@@ -371,7 +371,7 @@ def exact_chain(
     return histogram(np.array(visits))
 
 
-def map_chain_ticks(policy: MAPPropPolicy, state: np.ndarray, n_ticks: int, seed: int, burn_in: int = 200) -> np.ndarray:
+def map_chain_ticks(policy: AsyncMAPPropPolicy, state: np.ndarray, n_ticks: int, seed: int, burn_in: int = 200) -> np.ndarray:
     """Algorithm 3's sampled phase run for ``n_ticks`` ticks at one state (eq. 11's chain): the histogram
     of the output's samples, one per tick, after burn-in."""
     rng = np.random.default_rng(seed)
@@ -388,7 +388,9 @@ def map_chain_ticks(policy: MAPPropPolicy, state: np.ndarray, n_ticks: int, seed
     return histogram(np.array(visits))
 
 
-def acting_distribution(policy: MAPPropPolicy, state: np.ndarray, n_calls: int, seed: int, burn_in: int = 20) -> np.ndarray:
+def acting_distribution(
+    policy: AsyncMAPPropPolicy, state: np.ndarray, n_calls: int, seed: int, burn_in: int = 20
+) -> np.ndarray:
     """The actions ``predict`` returns when called again and again at one state, its state carried."""
     th.manual_seed(seed)
     hidden = None

@@ -4,7 +4,7 @@ the ratio. The table is printed and written to ``benchmarks/results/speed/<env>.
 
     python -m benchmarks.speed                          # CartPole-v1
     python -m benchmarks.speed --n-steps-online 64      # also online MAPProp in rollouts of 64 steps
-    python -m benchmarks.speed --cold-start --modes online async   # the first learn on a new install
+    python -m benchmarks.speed --cold-start --algos mapprop async   # the first learn on a new install
 
 ``--cold-start``: the first ``learn`` in a process whose numba cache is empty (what a new install pays
 once), then in a second process loading that cache, and the compiled functions the time goes to (their
@@ -35,24 +35,24 @@ from stable_baselines3 import A2C, PPO
 from stable_baselines3.common.env_util import make_vec_env
 
 from benchmarks.common import host, write_json_atomic
-from sb3_mapprop import MAPProp
+from sb3_mapprop import AsyncMAPProp, MAPProp
 
 RESULTS = Path(__file__).resolve().parent / "results"
 BASELINES = {"a2c": A2C, "ppo": PPO}
 
 TORCH = {"use_fast_kernel": False}
 CASES = [
-    # (label, n_envs, MAPProp n_steps, the baselines' n_steps, MAPProp kwargs)
-    ("1 env, n_steps 1, MAPProp online", 1, 1, 1, {"mode": "online"}),
-    ("8 envs, n_steps 5, MAPProp online", 8, 5, 5, {"mode": "online"}),
-    ("1 env, n_steps 1, MAPProp online, torch backend", 1, 1, 1, {"mode": "online", "policy_kwargs": TORCH}),
-    ("1 env, n_steps 1, asynchronous MAPProp (Algorithm 3)", 1, 1, 1, {"mode": "async"}),
+    # (label, n_envs, MAPProp n_steps, the baselines' n_steps, algorithm, its kwargs)
+    ("1 env, n_steps 1, MAPProp online", 1, 1, 1, MAPProp, {}),
+    ("8 envs, n_steps 5, MAPProp online", 8, 5, 5, MAPProp, {}),
+    ("1 env, n_steps 1, MAPProp online, torch backend", 1, 1, 1, MAPProp, {"policy_kwargs": TORCH}),
+    ("1 env, n_steps 1, AsyncMAPProp (Algorithm 3)", 1, 1, 1, AsyncMAPProp, {}),
 ]
 
 
-def online_cases(n_steps_online: list[int]) -> list[tuple[str, int, int, int, dict]]:
+def online_cases(n_steps_online: list[int]) -> list[tuple]:
     """1 env, online MAPProp with rollouts of n steps (the same algorithm as n_steps 1) against the baselines at n_steps 1."""
-    return [(f"1 env, MAPProp online n_steps {n} vs n_steps 1", 1, n, 1, {"mode": "online"}) for n in n_steps_online]
+    return [(f"1 env, MAPProp online n_steps {n} vs n_steps 1", 1, n, 1, MAPProp, {}) for n in n_steps_online]
 
 
 def steps_per_second(model, steps: int) -> float:
@@ -65,8 +65,8 @@ def versus_baselines(env_id: str, seconds: float, repeats: int, n_steps_online: 
     rows = []
     print("| case | MAPProp steps/s | A2C steps/s | PPO steps/s | MAPProp / A2C | MAPProp / PPO |")
     print("|---|---|---|---|---|---|")
-    for label, n_envs, n_steps, peer_steps, kwargs in CASES + online_cases(n_steps_online):
-        models = {"mapprop": MAPProp("MlpPolicy", make_vec_env(env_id, n_envs=n_envs, seed=0), n_steps=n_steps, seed=0,
+    for label, n_envs, n_steps, peer_steps, algo, kwargs in CASES + online_cases(n_steps_online):
+        models = {"mapprop": algo("MlpPolicy", make_vec_env(env_id, n_envs=n_envs, seed=0), n_steps=n_steps, seed=0,
                                      n_settle_steps=20, **kwargs)}  # fmt: skip
         for name, cls in BASELINES.items():  # PPO's minibatch: one per rollout, as A2C
             extra = {"batch_size": n_envs * peer_steps, "n_epochs": 1, "normalize_advantage": False} if cls is PPO else {}
@@ -91,8 +91,11 @@ def versus_baselines(env_id: str, seconds: float, repeats: int, n_steps_online: 
     return rows
 
 
-def first_learn(env_id: str, modes: list[str], steps: int) -> dict:
-    """Seconds of each mode's first ``learn`` in this process, and each compiled function's own compile time."""
+ALGOS = {"mapprop": MAPProp, "async": AsyncMAPProp}
+
+
+def first_learn(env_id: str, algos: list[str], steps: int) -> dict:
+    """Seconds of each algorithm's first ``learn`` in this process, and each compiled function's own compile time."""
     from numba.core import event
 
     own: dict[str, float] = defaultdict(float)
@@ -111,25 +114,25 @@ def first_learn(env_id: str, modes: list[str], steps: int) -> dict:
 
     seconds = {}
     with event.install_listener("numba:compile", Listener()):
-        for mode in modes:
+        for name in algos:
             start = time.perf_counter()
-            MAPProp("MlpPolicy", env_id, mode=mode, seed=0).learn(steps)
-            seconds[mode] = time.perf_counter() - start
+            ALGOS[name]("MlpPolicy", env_id, seed=0).learn(steps)
+            seconds[name] = time.perf_counter() - start
     return {"seconds": seconds, "compile_s_by_function": dict(own)}
 
 
-def cold_start(env_id: str, modes: list[str], steps: int) -> dict:
+def cold_start(env_id: str, algos: list[str], steps: int) -> dict:
     command = [sys.executable, "-m", "benchmarks.speed", "--first-learn", "--env", env_id, "--steps", str(steps)]
-    command += ["--modes", *modes]
+    command += ["--algos", *algos]
     with tempfile.TemporaryDirectory() as cache:  # empty: every kernel compiles, then the second run loads them
         env = dict(os.environ, NUMBA_CACHE_DIR=cache)
         cold, warm = (
             json.loads(subprocess.run(command, env=env, check=True, capture_output=True, text=True).stdout.splitlines()[-1])
             for _ in range(2)
         )
-    for mode in modes:
-        cold_s, warm_s = cold["seconds"][mode], warm["seconds"][mode]
-        print(f"{env_id} {mode}: first learn({steps}) {cold_s:.1f} s cold, {warm_s:.2f} s cached")
+    for name in algos:
+        cold_s, warm_s = cold["seconds"][name], warm["seconds"][name]
+        print(f"{env_id} {name}: first learn({steps}) {cold_s:.1f} s cold, {warm_s:.2f} s cached")
     total = sum(cold["compile_s_by_function"].values())
     print(f"compile time {total:.1f} s; by function (own time):")
     for fn, took in sorted(cold["compile_s_by_function"].items(), key=lambda kv: -kv[1])[:10]:
@@ -148,16 +151,16 @@ def main() -> None:
     )  # fmt: skip
     parser.add_argument("--out", type=Path, default=None, help="default: benchmarks/results/{speed,compile_time}/<env>.json")
     parser.add_argument("--cold-start", action="store_true", help="time the first learn with an empty numba cache")
-    parser.add_argument("--modes", nargs="+", default=["online"], help="with --cold-start: MAPProp's modes, in order")
+    parser.add_argument("--algos", nargs="+", default=["mapprop"], choices=list(ALGOS), help="with --cold-start, in order")
     parser.add_argument("--steps", type=int, default=200, help="with --cold-start: steps of each first learn")
     parser.add_argument("--first-learn", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.first_learn:  # the child of --cold-start
-        print(json.dumps(first_learn(args.env, args.modes, args.steps)))
+        print(json.dumps(first_learn(args.env, args.algos, args.steps)))
         return
     if args.cold_start:
         out = args.out or RESULTS / "compile_time" / f"{args.env}.json"
-        write_json_atomic(out, cold_start(args.env, args.modes, args.steps))
+        write_json_atomic(out, cold_start(args.env, args.algos, args.steps))
         return
     th.set_num_threads(1)
     print(f"torch {th.__version__}, {args.env}, N = 20, hidden [64, 32], {args.repeats} alternating repeats")

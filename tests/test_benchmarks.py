@@ -200,3 +200,47 @@ def test_the_variance_check_compares_every_settling_depth_with_the_true_gradient
     assert out["args"]["points"] == [0] and set(out["points"]["0"]) == {"0", "1", "5", "20"}
     stats = out["points"]["0"]["20"]
     assert len(stats["layer_cosines"]) == 3 and -1 <= stats["cosine"] <= 1 and stats["variance"] > 0
+
+
+def test_speed_times_mapprop_against_a2c_and_ppo_in_the_same_process(monkeypatch):
+    from benchmarks import speed
+
+    monkeypatch.setattr(speed, "CASES", speed.CASES[:1])
+    (row,) = speed.versus_baselines("CartPole-v1", seconds=0.0, repeats=1, n_steps_online=[])
+    assert row["case"].startswith("1 env") and row["ratio_a2c"] > 0 and row["ratio_ppo"] > 0
+    assert row["ratio_a2c"] == pytest.approx(row["mapprop_steps_per_s"] / row["a2c_steps_per_s"])
+
+
+def test_time_to_solve_stops_at_the_threshold_and_tables_the_medians(tmp_path):
+    from benchmarks import docs_tables, time_to_solve
+
+    timer = time_to_solve.SolveTimer(threshold=0.0)  # any 20 episodes solve it
+    model = MAPProp("MlpPolicy", "CartPole-v1", n_settle_steps=0, seed=0)
+    model.learn(20_000, callback=timer)
+    seconds, steps, episodes = timer.solved_at
+    assert episodes == time_to_solve.WINDOW and steps == model.num_timesteps < 20_000 and seconds > 0
+    for algo, secs in (("mapprop", 1.0), ("mapprop", 3.0), ("a2c", 4.0), ("ppo", 8.0)):
+        row = dict(task="CartPole-v1", algo=algo, seed=int(secs), solved=True, seconds=secs, steps=100, episodes=5, n_envs=1)
+        reproduce.write_json_atomic(tmp_path / "tts" / f"CartPole-v1_{algo}_seed{int(secs)}.json", row)
+    lines = docs_tables.time_to_solve_table(tmp_path / "tts")
+    assert "| CartPole-v1 | mapprop | 1 | 2 | 2 | 2.0 | 100 | 5 | 0.50 |" in lines
+
+
+def test_sb3_suite_runs_only_the_a2c_cases_with_mapprop_in_a2cs_place(tmp_path):
+    from benchmarks import sb3_suite
+
+    tests = tmp_path / "sb3_tests"
+    tests.mkdir()
+    (tests / "test_a.py").write_text(
+        "import pytest\nfrom stable_baselines3 import A2C, PPO\n\n"
+        "def test_plain():\n    assert A2C.__mro__[1].__name__ == 'MAPProp'\n\n"
+        "@pytest.mark.parametrize('algo', [A2C, PPO])\ndef test_both(algo):\n    pass\n"
+    )
+    (tests / "test_b.py").write_text("import not_installed_here\nfrom stable_baselines3 import A2C\n\nALGO = A2C\n")
+    (tests / "test_c.py").write_text("def test_other():\n    pass\n")
+    files, skipped = sb3_suite.select_files(tests, None)
+    assert [f.name for f in files] == ["test_a.py"] and "not_installed_here" in skipped["test_b.py"]
+    folder = sb3_suite.prepare("mapprop", files, tests, tmp_path / "run", timeout=60)
+    sb3_suite.run_variant("mapprop", folder, files, timeout=60)
+    results = json.loads((folder / "report.json").read_text())["results"]
+    assert sb3_suite.tally(results)["passed"] == 2 and len(results) == 2  # test_both[PPO] is not run
