@@ -108,7 +108,7 @@ def variance_table(seed: int = 0) -> list[str]:
     return lines
 
 
-def time_to_solve_table(folder: str) -> list[str]:
+def time_to_solve_table(folder: Path | str) -> list[str]:
     """Median seconds, steps and episodes to solve per task and algorithm, and MAPProp's seconds over the
     fastest of A2C and PPO."""
     rows = load(RESULTS / folder)

@@ -224,7 +224,6 @@ def report(figures: Path, results: Path = RESULTS) -> str:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    lines = ["| task | method | runs | samples | final value, mean (std) |", "|---|---|---|---|---|"]
     figures.mkdir(parents=True, exist_ok=True)
     for task, methods in METHODS.items():
         fig, ax = plt.subplots(figsize=(6, 4))
@@ -235,8 +234,6 @@ def report(figures: Path, results: Path = RESULTS) -> str:
             n = min(len(r["curve"]) for r in runs)
             x = np.array([c[0] for c in runs[0]["curve"][:n]])
             y = np.array([[c[1] for c in r["curve"][:n]] for r in runs])
-            final = y[:, -1]
-            lines.append(f"| {task} | {method} | {len(runs)} | {x[-1]} | {final.mean():.4f} ({final.std():.4f}) |")
             ax.plot(x, y.mean(0), label=f"{method} ({len(runs)} runs)")
             ax.fill_between(x, y.mean(0) - y.std(0), y.mean(0) + y.std(0), alpha=0.2)
         if not ax.lines:  # no runs of this task in the folder
@@ -252,7 +249,9 @@ def report(figures: Path, results: Path = RESULTS) -> str:
         name = task if results == RESULTS else results.name if results.name.startswith(task) else f"{task}_{results.name}"
         fig.savefig(figures / f"single_step_{name}.png", dpi=100)
         plt.close(fig)
-    return "\n".join(lines)
+    from benchmarks.docs_tables import single_step_table
+
+    return "\n".join(single_step_table({results.name: results}))
 
 
 # ------------------------------------------------------------------ the update against the true gradient

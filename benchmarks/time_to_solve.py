@@ -32,8 +32,6 @@ VARIANTS = {
     "mapprop_8envs": ("mapprop", {"n_envs": 8}),
     "mapprop_4envs": ("mapprop", {"n_envs": 4}),
     "mapprop_2envs": ("mapprop", {"n_envs": 2}),
-    "mapprop_nsteps1": ("mapprop", {"n_steps": 1}),
-    "mapprop_1env": ("mapprop", {"n_envs": 1}),
 }
 WINDOW = 20
 
@@ -58,8 +56,7 @@ class SolveTimer(BaseCallback):
                 self.returns.append(float(info["episode"]["r"]))
                 self.episodes += 1
                 ended = True
-        # the mean moves only when an episode ends: taken every step it cost a one-env algorithm a few us per
-        # env step (np.mean over the deque) and a 16-env one a sixteenth of that
+        # the mean moves only when an episode ends
         if ended and len(self.returns) == WINDOW and np.mean(self.returns) >= self.threshold:
             self.solved_at = (time.perf_counter() - self.start, self.num_timesteps, self.episodes)
             return False
@@ -129,25 +126,9 @@ def warm_up(task: str) -> None:
 
 
 def report(results: Path) -> None:
-    rows = [json.loads(p.read_text()) for p in sorted(results.glob("*.json"))]
-    print("| task | algo | runs | solved | median seconds | median steps | median episodes |")
-    print("|---|---|---|---|---|---|---|")
-    for task in TASKS:
-        medians = {}
-        for algo in (*ALGOS, *VARIANTS):
-            runs = [r for r in rows if r["task"] == task and r["algo"] == algo]
-            if not runs:
-                continue
-            secs = float(np.median([r["seconds"] for r in runs]))
-            medians[algo] = secs
-            print(
-                f"| {task} | {algo} | {len(runs)} | {sum(r['solved'] for r in runs)} | {secs:.1f} | "
-                f"{np.median([r['steps'] for r in runs]):.0f} | {np.median([r['episodes'] for r in runs]):.0f} |"
-            )
-        peers = [v for k, v in medians.items() if not k.startswith("mapprop")]
-        for name in [k for k in medians if k.startswith("mapprop")]:
-            if peers:
-                print(f"| {task} | {name} / fastest peer | | | {medians[name] / min(peers):.2f} | | |")
+    from benchmarks.docs_tables import time_to_solve_table
+
+    print("\n".join(time_to_solve_table(results)))
 
 
 def main() -> None:

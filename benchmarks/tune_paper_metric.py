@@ -4,7 +4,7 @@ overriding the YAML's) on a few seeds, and scores the mean over them of the mean
 
 The zoo's own tuner (``train.py -optimize``) scores a trial by an evaluation at the end of a shorter
 budget; on these tasks that picked settings that learn fast once and fail on other seeds
-(docs/results.md, "Tuning with MAPProp's own sampler"). Here the values come from the same sampler
+(docs/reproduction.md, "Tuning on the paper's metric"). Here the values come from the same sampler
 (:func:`sb3_mapprop.zoo.sample_mapprop_params`) and Optuna's TPE sampler and median pruner (a trial is
 pruned after a seed whose metric is below the median of the other trials' at that seed). The study lives
 in an sqlite file: run the command again, or in a second process, and it goes on / shares the work.
