@@ -32,6 +32,7 @@ VARIANTS = {
     "mapprop_8envs": ("mapprop", {"n_envs": 8}),
     "mapprop_4envs": ("mapprop", {"n_envs": 4}),
     "mapprop_2envs": ("mapprop", {"n_envs": 2}),
+    "mapprop_1env": ("mapprop", {"n_envs": 1}),
 }
 WINDOW = 20
 
