@@ -1,4 +1,4 @@
-"""Asynchronous MAP propagation (mode="async", Algorithm 3): Theorem 2, the stateful policy, save/load, schedules."""
+"""Asynchronous MAP propagation (AsyncMAPProp, Algorithm 3): Theorem 2, the stateful policy, save/load, schedules."""
 
 from __future__ import annotations
 
@@ -14,14 +14,14 @@ from stable_baselines3.common.evaluation import evaluate_policy
 
 from benchmarks import single_step as theorem2
 from benchmarks.common import mapprop_kwargs
-from sb3_mapprop import MAPProp
+from sb3_mapprop import AsyncMAPProp, MAPProp
 
 ROOT = Path(__file__).resolve().parent.parent
 
-SMALL = dict(mode="async", n_settle_steps=5, gae_lambda=0.99, policy_kwargs={"net_arch": [8, 4]})
+SMALL = dict(n_settle_steps=5, gae_lambda=0.99, policy_kwargs={"net_arch": [8, 4]})
 
 
-def params_of(model: MAPProp) -> list[th.Tensor]:
+def params_of(model: AsyncMAPProp | MAPProp) -> list[th.Tensor]:
     return [p.detach().clone() for p in model.policy.parameters()]
 
 
@@ -53,7 +53,7 @@ def test_the_map_chain_the_algorithm_runs_stays_near_the_feedforward_distributio
 
 # ---------------------------------------------------------------------------------- the stateful policy
 def test_predict_carries_the_hidden_values_and_resets_them_per_env_at_episode_start():
-    model = MAPProp("MlpPolicy", "CartPole-v1", seed=0, **SMALL)
+    model = AsyncMAPProp("MlpPolicy", "CartPole-v1", seed=0, **SMALL)
     obs = np.random.default_rng(0).standard_normal((2, 4)).astype(np.float32)
     _, fresh = model.predict(obs, None, np.ones(2, dtype=bool), deterministic=True)
     assert [h.shape for h in fresh] == [(2, 8), (2, 4)]
@@ -68,17 +68,17 @@ def test_predict_carries_the_hidden_values_and_resets_them_per_env_at_episode_st
 
 
 def test_evaluate_policy_runs_the_stateful_policy():
-    model = MAPProp("MlpPolicy", "CartPole-v1", seed=0, **SMALL)
+    model = AsyncMAPProp("MlpPolicy", "CartPole-v1", seed=0, **SMALL)
     mean, _ = evaluate_policy(model, model.get_env(), n_eval_episodes=2)
     assert mean > 0
 
 
 def test_an_episode_end_resets_the_units_traces_and_queues_of_that_env_only():
-    model = MAPProp("MlpPolicy", make_vec_env("CartPole-v1", n_envs=2, seed=0), seed=0, **SMALL).learn(20)
+    model = AsyncMAPProp("MlpPolicy", make_vec_env("CartPole-v1", n_envs=2, seed=0), seed=0, **SMALL).learn(20)
     run = model._async_run
     assert run is not None and np.abs(run.units["actor"].hidden).sum(1).min() > 0
     before = params_of(model)
-    model._async_end_step(np.ones(2, dtype=np.float32), np.array([True, False]))
+    model._end_step(np.ones(2, dtype=np.float32), np.array([True, False]))
     for name in ("actor", "critic"):
         units = run.units[name]
         assert not units.hidden[0].any() and not units.momentum[0].any() and not units.sampled[0]
@@ -92,10 +92,10 @@ def test_an_episode_end_resets_the_units_traces_and_queues_of_that_env_only():
 
 # ------------------------------------------------------------------------------------ save and resume
 def test_save_load_gives_identical_predictions_from_the_same_state(tmp_path):
-    model = MAPProp("MlpPolicy", "CartPole-v1", seed=0, **SMALL).learn(50)
+    model = AsyncMAPProp("MlpPolicy", "CartPole-v1", seed=0, **SMALL).learn(50)
     model.save(tmp_path / "m.zip")
-    loaded = MAPProp.load(tmp_path / "m.zip")
-    assert loaded.mode == "async" and loaded.policy.async_settings == model.policy.async_settings
+    loaded = AsyncMAPProp.load(tmp_path / "m.zip")
+    assert isinstance(loaded, AsyncMAPProp) and loaded.policy.async_settings == model.policy.async_settings
     obs = np.random.default_rng(1).standard_normal((3, 4)).astype(np.float32)
     _, state = model.predict(obs)
     for deterministic in (True, False):
@@ -116,10 +116,10 @@ def test_save_load_gives_identical_predictions_from_the_same_state(tmp_path):
 
 def test_resume_continues_exactly_like_the_uninterrupted_run(tmp_path):
     """The units, their momenta, traces, queues and the pending TD error are saved with the model."""
-    model = MAPProp("MlpPolicy", make_vec_env("CartPole-v1", n_envs=1, seed=0), seed=0, **SMALL)
+    model = AsyncMAPProp("MlpPolicy", make_vec_env("CartPole-v1", n_envs=1, seed=0), seed=0, **SMALL)
     model.learn(40)
     model.save(tmp_path / "m.zip")
-    resumed = MAPProp.load(tmp_path / "m.zip", env=copy.deepcopy(model.get_env()), force_reset=False)
+    resumed = AsyncMAPProp.load(tmp_path / "m.zip", env=copy.deepcopy(model.get_env()), force_reset=False)
     model.learn(40, reset_num_timesteps=False)
     resumed.learn(40, reset_num_timesteps=False)
     for a, b in zip(model.policy.parameters(), resumed.policy.parameters(), strict=True):
@@ -129,7 +129,7 @@ def test_resume_continues_exactly_like_the_uninterrupted_run(tmp_path):
 # ------------------------------------------------------------------------------------------ schedules
 def test_the_random_schedule_is_deterministic_under_a_seed_and_differs_from_the_paper_schedule():
     runs = [
-        params_of(MAPProp("MlpPolicy", "CartPole-v1", seed=3, async_schedule=schedule, **SMALL).learn(30))
+        params_of(AsyncMAPProp("MlpPolicy", "CartPole-v1", seed=3, async_schedule=schedule, **SMALL).learn(30))
         for schedule in ("random", "random", "paper")
     ]
     assert all(th.equal(a, b) for a, b in zip(runs[0], runs[1], strict=True))
@@ -143,7 +143,7 @@ def test_async_training_uses_no_backward(monkeypatch):
     monkeypatch.setattr(th.autograd, "backward", forbidden)
     monkeypatch.setattr(th.Tensor, "backward", forbidden)
     for kwargs in ({}, {"policy_kwargs": {"net_arch": [8, 4], "use_fast_kernel": False}}, {"async_schedule": "random"}):
-        model = MAPProp("MlpPolicy", "CartPole-v1", seed=0, **{**SMALL, **kwargs})
+        model = AsyncMAPProp("MlpPolicy", "CartPole-v1", seed=0, **{**SMALL, **kwargs})
         before = params_of(model)
         model.learn(30)
         assert any(not th.equal(a, b) for a, b in zip(before, params_of(model), strict=True))
@@ -152,8 +152,8 @@ def test_async_training_uses_no_backward(monkeypatch):
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
-        ({"critic_rule": "reference"}, "critic_rule must be 'paper'"),
-        ({"settle_noise": 0.1}, "settle_noise must be 0"),
+        ({"critic_rule": "reference"}, "AsyncMAPProp does not take critic_rule"),
+        ({"settle_noise": 0.1}, "AsyncMAPProp does not take settle_noise"),
         ({"n_settle_steps": 0}, "n_settle_steps"),
         ({"async_schedule": "round-robin"}, "async_schedule must be one of"),
         ({"async_update_prob": 0.0}, "async_update_prob must be in"),
@@ -163,11 +163,11 @@ def test_async_training_uses_no_backward(monkeypatch):
 )
 def test_bad_asynchronous_settings_are_refused_with_the_parameter_named(kwargs, match):
     with pytest.raises(ValueError, match=match):
-        MAPProp("MlpPolicy", "CartPole-v1", **{**SMALL, **kwargs})
+        AsyncMAPProp("MlpPolicy", "CartPole-v1", **{**SMALL, **kwargs})
 
 
 def test_box_actions_and_several_envs_learn_without_error():
-    model = MAPProp("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=3, seed=0), seed=0, **SMALL).learn(30)
+    model = AsyncMAPProp("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=3, seed=0), seed=0, **SMALL).learn(30)
     assert all(th.isfinite(p).all() for p in model.policy.parameters())
     action, state = model.predict(model.get_env().reset())
     assert action.shape == (3, 1) and state is not None and state[0].shape == (3, 8)
@@ -182,7 +182,7 @@ def test_the_traces_are_discounted_once_per_env_step_or_at_every_update(where, e
     before the step is its only part that depends on where it was: the difference of two otherwise
     identical steps is that part times the decay."""
     gamma, lam, ticks = 0.9, 0.8, 3
-    model = MAPProp(
+    model = AsyncMAPProp(
         "MlpPolicy", "CartPole-v1", seed=0, learning_rate=0.0, async_trace_discount=where,
         **{**SMALL, "n_settle_steps": ticks, "gamma": gamma, "gae_lambda": lam},
     )  # fmt: skip
@@ -195,7 +195,7 @@ def test_the_traces_are_discounted_once_per_env_step_or_at_every_update(where, e
         model.policy._rng.bit_generator.state = state
         for z in model.traces.weights["actor"] + model.traces.biases["actor"]:
             z.fill_(fill)
-        model._async_act(obs)
+        model._act(obs)
         after.append([z.clone() for z in model.traces.weights["actor"] + model.traces.biases["actor"]])
     for without, with_ones in zip(*after, strict=True):
         th.testing.assert_close(
@@ -211,7 +211,7 @@ def test_the_random_schedule_learns_cartpole_where_reinforce_on_every_unit_does_
     for key in ("n_timesteps", "policy", "n_envs"):
         hp.pop(key)
     env = make_vec_env("CartPole-v1", n_envs=1, seed=0)
-    MAPProp("MlpPolicy", env, seed=0, **{**hp, "async_schedule": "random", "n_settle_steps": 10}).learn(12_000)
+    AsyncMAPProp("MlpPolicy", env, seed=0, **{**hp, "async_schedule": "random", "n_settle_steps": 10}).learn(12_000)
     reinforce_env = make_vec_env("CartPole-v1", n_envs=1, seed=0)
     MAPProp("MlpPolicy", reinforce_env, seed=0, **{**mapprop_kwargs("CartPole-v1"), "n_settle_steps": 0}).learn(12_000)
     asynchronous = np.mean(env.envs[0].get_episode_rewards()[-20:])  # type: ignore[attr-defined]

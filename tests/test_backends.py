@@ -10,8 +10,20 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.logger import Logger
 
-from sb3_mapprop import MAPProp
-from sb3_mapprop.common.backends import Backend, KernelBackend, OnlineBatch, PolicySample, TorchBackend, make_backend
+from sb3_mapprop import AsyncMAPProp, MAPProp, NonFiniteUpdateError
+from sb3_mapprop.common.backends import (
+    Backend,
+    CompiledOnlineLearner,
+    KernelBackend,
+    OnlineBatch,
+    OnlineLearner,
+    OnlineSettings,
+    PolicySample,
+    RatePlan,
+    TorchBackend,
+    make_backend,
+)
+from sb3_mapprop.common.buffers import MAPPropRolloutBuffer
 from sb3_mapprop.common.coagent import critic_coefficients
 from sb3_mapprop.common.optim import KernelAdam
 from sb3_mapprop.common.policies import MAPPropPolicy
@@ -131,8 +143,7 @@ def test_a_generator_stand_in_gives_the_compiled_draws(head):
 @pytest.mark.parametrize("settle_noise", [0.0, 0.02])
 @pytest.mark.parametrize("net_arch, activation_fn", [((6, 5), "softplus"), ((7,), "relu"), ((5, 4, 3), "softplus")])
 def test_same_settling_traces_and_gradients(head, batch, settle_noise, net_arch, activation_fn):
-    """Three online steps through the traces, then a batch update: every trace and gradient agrees to
-    far below the size of one update."""
+    """Three online steps through the traces: every trace and gradient agrees to far below the size of one update."""
     policy = make_policy(ACTION_SPACES[head], net_arch, activation_fn)
     kb, tb = both(policy)
     results = {}
@@ -159,9 +170,6 @@ def test_same_settling_traces_and_gradients(head, batch, settle_noise, net_arch,
             backend.write_gradients("critic", x, critic, coef, delta, traces, decay)
             written.append(grads(policy))
             residuals.append((actor.residual, critic.residual, critic.output_mean.copy()))
-        backend.write_gradients("actor", x, actor, np.ones(batch, dtype=np.float32), delta)
-        backend.write_gradients("critic", x, critic, coef, delta)
-        written.append(grads(policy))
         norms = backend.squared_norms()
         results[name] = (written, residuals, [z.clone() for zs in traces.weights.values() for z in zs], norms)
     (kw, kr, kz, kn), (tw, tr, tz, tn) = results["kernel"], results["torch"]
@@ -212,99 +220,68 @@ def test_fused_online_update_equals_its_steps(head, batch, rule, net_arch):
             assert th.equal(a, b)
 
 
-@pytest.mark.parametrize("master_weights", [False, True])
-def test_fused_online_step_equals_the_update_then_the_checked_adam_step(master_weights):
-    """One call for the update and the optimizer step gives the parameters and Adam state of the two calls."""
-    results = []
-    for fused in (True, False):
-        policy = make_policy(ACTION_SPACES["discrete"])
-        policy.optimizer = KernelAdam(policy.optimizer.param_groups, master_weights=master_weights)
-        kb = KernelBackend(policy)
-        traces = EligibilityTraces({"actor": policy.actor, "critic": policy.critic}, 2)
-        sizes = {"actor": [0.025, 0.05], "critic": [0.01, 0.04]}
-        for step in range(4):
-            obs = np.random.default_rng(step).uniform(-2, 2, (2, 4)).astype(np.float32)
-            s = kb.sample(obs)
-            delta = np.random.default_rng(10 + step).standard_normal(2).astype(np.float32)
-            decay = np.full(2, 0.0 if step == 0 else 0.9, dtype=np.float32)
-            online = OnlineBatch(s.actions, s.actor_hidden, s.critic_hidden, s.critic_output, s.values, delta, decay)
-            args = policy.optimizer.step_arguments()  # None before the first step made the state
-            assert (args is None) == (step == 0)
-            if fused and args is not None:
-                _, bad = kb.online_step(kb.features(obs), online, 10, sizes, "reference", traces, args)
-            else:
-                kb.online_update(kb.features(obs), online, 10, sizes, "reference", traces)
-                bad = policy.optimizer.checked_step()
-            assert bad == -1
-        state = policy.optimizer.state_dict()["state"]
-        results.append(
-            ([p.detach().clone() for p in policy.parameters()], [t.clone() for v in state.values() for t in v.values()])
-        )
-    for a, b in zip(*(params + states for params, states in results), strict=True):
-        assert th.equal(a, b)
+def run_learner(policy: MAPPropPolicy, compiled: bool, batch: int, steps: int, rewards: float = 1.0) -> tuple:
+    """``steps`` env steps learned by the compiled or the generic learner from the same samples: the parameters,
+    Adam's state and the summed statistics."""
+    kb = KernelBackend(policy)
+    traces = EligibilityTraces({"actor": policy.actor, "critic": policy.critic}, batch)
+    settings = OnlineSettings(10, {"actor": [0.025, 0.05], "critic": [0.01, 0.04]}, "reference", 0.0, 0.9, 0.95)
+    learner = (CompiledOnlineLearner if compiled else OnlineLearner)(kb, settings, traces)
+    learner.begin(RatePlan(lambda: None, True, None, lambda: 1.0))
+    obs_space = spaces.Box(-3, 3, (4,), np.float32)
+    buf = MAPPropRolloutBuffer(
+        steps, obs_space, policy.action_space, gamma=0.9, gae_lambda=0.0, n_envs=batch,
+        actor_hidden_dim=sum(policy.actor.hidden_sizes), critic_hidden_dim=sum(policy.critic.hidden_sizes),
+    )  # fmt: skip
+    policy.reseed(3)
+    obs = np.random.default_rng(0).uniform(-2, 2, (batch, 4)).astype(np.float32)
+    sample = kb.sample(obs)
+    starts = np.ones(batch, dtype=np.float32)
+    for step in range(steps):
+        reward = np.full(batch, rewards, dtype=np.float32)
+        buf.add_sample(
+            obs, sample.actions, reward, starts, sample.values, sample.log_probs, sample.actor_hidden,
+            sample.critic_hidden, sample.critic_output,
+        )  # fmt: skip
+        next_obs = np.random.default_rng(step + 1).uniform(-2, 2, (batch, 4)).astype(np.float32)
+        next_sample = kb.sample(next_obs)
+        dones = np.zeros(batch, dtype=bool)
+        learner.step(obs, sample, buf, next_sample.values, dones)
+        obs, sample, starts = next_obs, next_sample, dones.astype(np.float32)
+    state = policy.optimizer.state_dict()["state"]
+    tensors = [p.detach().clone() for p in policy.parameters()] + [t.clone() for v in state.values() for t in v.values()]
+    return tensors, learner.end(), buf.advantages.copy()
 
 
 @pytest.mark.parametrize("head", sorted(ACTION_SPACES))
 @pytest.mark.parametrize("batch", [1, 3])
-def test_online_stepper_is_the_fused_online_step_with_its_statistics(head, batch):
-    """The per-rollout stepper gives the parameters and Adam state of :meth:`KernelBackend.online_step`, bit for
-    bit, and sums the statistics MAPProp logs from each step's result."""
+@pytest.mark.parametrize("master_weights", [False, True])
+def test_the_compiled_learner_is_the_generic_update_then_the_checked_adam_step(head, batch, master_weights):
+    """The update and its Adam step as one compiled call give the parameters, Adam state and TD errors of
+    the generic learner (the backend's update, then the optimizer's checked step), bit for bit, and the same
+    statistics (float32 precision: separately compiled entry points)."""
     results = []
-    for stepper_path in (True, False):
+    for compiled in (True, False):
         policy = make_policy(ACTION_SPACES[head])
-        kb = KernelBackend(policy)
-        traces = EligibilityTraces({"actor": policy.actor, "critic": policy.critic}, batch)
-        sizes = {"actor": [0.025, 0.05], "critic": [0.01, 0.04]}
-        stepper = kb.online_stepper(10, sizes, "reference", traces)
-        expected = np.zeros(6)
-        for step in range(4):
-            obs = np.random.default_rng(step).uniform(-2, 2, (batch, 4)).astype(np.float32)
-            s = kb.sample(obs)
-            delta = np.random.default_rng(10 + step).standard_normal(batch).astype(np.float32)
-            decay = np.full(batch, 0.0 if step == 0 else 0.9, dtype=np.float32)
-            args = policy.optimizer.step_arguments()
-            if args is None:  # the first step makes the optimizer's state
-                policy.optimizer.checked_step()
-                continue
-            if stepper_path:
-                squares, bad = stepper.step(kb.features(obs), s, delta, decay, args)
-            else:
-                online = OnlineBatch(s.actions, s.actor_hidden, s.critic_hidden, s.critic_output, s.values, delta, decay)
-                result, bad = kb.online_step(kb.features(obs), online, 10, sizes, "reference", traces, args)
-                squares = result.squares
-                n_actor = 2 * policy.actor.n_layers
-                expected += [
-                    np.sqrt(squares[:n_actor].sum()), np.sqrt(squares[n_actor:].sum()), result.actor_residual,
-                    result.critic_residual, delta.astype(np.float64).mean(), 1.0,
-                ]  # fmt: skip
-            assert bad == -1
-        state = policy.optimizer.state_dict()["state"]
-        params = [p.detach().clone() for p in policy.parameters()]
-        results.append((params + [t.clone() for v in state.values() for t in v.values()], stepper.stats, expected))
-    (tensors_a, stats, _), (tensors_b, _, expected) = results
+        policy.optimizer = KernelAdam(policy.optimizer.param_groups, master_weights=master_weights, eps=1e-9)
+        results.append(run_learner(policy, compiled, batch, 5))
+    (tensors_a, stats_a, td_a), (tensors_b, stats_b, td_b) = results
     assert all(th.equal(a, b) for a, b in zip(tensors_a, tensors_b, strict=True))
-    assert expected[5] == 3
-    # float32 precision, not bit for bit: the two paths are separately compiled entry points, and in one run
-    # order of this file a settle residual (a statistic; the weights above are bit-identical) differed by
-    # about one float32 ulp between them
-    np.testing.assert_allclose(stats, expected, rtol=1e-6)
+    np.testing.assert_array_equal(td_a, td_b)
+    assert stats_a[5] == stats_b[5] == 5
+    np.testing.assert_allclose(stats_a, stats_b, rtol=1e-6)
 
 
-def test_fused_online_step_takes_no_step_on_a_non_finite_gradient():
+@pytest.mark.parametrize("compiled", [True, False])
+def test_a_learner_takes_no_step_on_a_non_finite_gradient(compiled):
+    """An infinite reward makes the TD error and the gradients non-finite: refused, weights and Adam unchanged."""
     policy = make_policy(ACTION_SPACES["discrete"])
-    kb = KernelBackend(policy)
-    traces = EligibilityTraces({"actor": policy.actor, "critic": policy.critic}, 1)
-    obs = np.zeros((1, 4), dtype=np.float32)
-    s = kb.sample(obs)
-    delta = np.array([np.inf], dtype=np.float32)
-    online = OnlineBatch(s.actions, s.actor_hidden, s.critic_hidden, s.critic_output, s.values, delta, np.zeros(1, np.float32))
-    policy.optimizer.checked_step()  # the state exists once a step was taken
+    run_learner(policy, compiled, 1, 2)  # Adam's state exists once a step was taken
     before = [p.detach().clone() for p in policy.parameters()]
-    sizes = {"actor": [0.025, 0.05], "critic": [0.01, 0.04]}
-    result, bad = kb.online_step(kb.features(obs), online, 5, sizes, "paper", traces, policy.optimizer.step_arguments())
-    assert bad == -2 and not np.isfinite(result.squares).all()
+    with pytest.raises(NonFiniteUpdateError, match="non-finite update"):
+        run_learner(policy, compiled, 1, 1, rewards=float("inf"))
     assert all(th.equal(a, b) for a, b in zip(before, policy.parameters(), strict=True))
-    assert all(float(v["step"]) == 1 for v in policy.optimizer.state_dict()["state"].values())
+    assert all(float(v["step"]) == 2 for v in policy.optimizer.state_dict()["state"].values())
 
 
 def test_squared_norms_flag_non_finite_gradients():
@@ -320,8 +297,7 @@ def params_of(model):
     return [p.detach().clone() for p in model.policy.parameters()]
 
 
-@pytest.mark.parametrize("mode", ["online", "gae"])
-def test_torch_path_and_kernel_path_give_the_same_update(mode):
+def test_torch_path_and_kernel_path_give_the_same_update():
     fast, slow = (
         # SGD keeps the update linear in the gradients, so float32 rounding is not amplified as by Adam
         MAPProp(
@@ -329,7 +305,6 @@ def test_torch_path_and_kernel_path_give_the_same_update(mode):
             "CartPole-v1",
             n_steps=3,
             seed=3,
-            mode=mode,
             policy_kwargs={"use_fast_kernel": kernel, "optimizer_class": th.optim.SGD, "optimizer_kwargs": {}},
         )
         for kernel in (True, False)
@@ -351,38 +326,30 @@ def test_torch_path_and_kernel_path_give_the_same_update(mode):
     ):
         setattr(slow.rollout_buffer, name, getattr(fast.rollout_buffer, name).copy())
     slow.rollout_buffer.full = True
-    slow.rollout_buffer.generator_ready = fast.rollout_buffer.generator_ready  # gae's get() flattened them
     slow.set_logger(Logger(folder=None, output_formats=[]))
-    if mode == "gae":
-        slow.train()  # the same rollout through the torch path
-    else:  # the online mode learned from each step as it was stored: the same updates, step by step
-        buf = slow.rollout_buffer
-        slow.num_timesteps, slow._total_timesteps = fast.num_timesteps, fast._total_timesteps
-        tools = slow._update_tools()
-        for t in range(buf.buffer_size):
-            buf.pos = t + 1
-            last = t + 1 == buf.buffer_size
-            next_values = fast._pending[1].values if last else buf.values[t + 1]
-            next_dones = fast._last_episode_starts if last else buf.episode_starts[t + 1]
-            taken = PolicySample(
-                buf.actions[t],
-                buf.values[t],
-                buf.log_probs[t],
-                buf.actor_hidden[t],
-                buf.critic_hidden[t],
-                buf.critic_output[t],
-            )
-            slow._online_update(buf, buf.observations[t], taken, next_values, next_dones, tools)
+    # the online algorithm learned from each step as it was stored: the same updates, step by step
+    buf = slow.rollout_buffer
+    slow.num_timesteps, slow._total_timesteps = fast.num_timesteps, fast._total_timesteps
+    learner = slow.policy.backend.online_learner(slow._online_settings, slow.traces, slow._rate_plan())
+    for t in range(buf.buffer_size):
+        buf.pos = t + 1
+        last = t + 1 == buf.buffer_size
+        next_values = fast._pending[1].values if last else buf.values[t + 1]
+        next_dones = fast._last_episode_starts if last else buf.episode_starts[t + 1]
+        taken = PolicySample(
+            buf.actions[t], buf.values[t], buf.log_probs[t], buf.actor_hidden[t], buf.critic_hidden[t], buf.critic_output[t]
+        )
+        learner.step(buf.observations[t], taken, buf, next_values, next_dones)
     for a, b, s in zip(params_of(fast), params_of(slow), start, strict=True):
         assert not th.equal(a, s)
         assert th.allclose(a, b, atol=1e-6)
 
 
-@pytest.mark.parametrize("mode", ["online", "gae", "async"])
-def test_a_policy_moved_to_float64_learns_on_the_torch_backend(mode):
+@pytest.mark.parametrize("algo", [MAPProp, AsyncMAPProp])
+def test_a_policy_moved_to_float64_learns_on_the_torch_backend(algo):
     """``policy.double()`` after construction: float32 observations are cast to the networks' dtype and
     the traces follow the networks (they were allocated in float32)."""
-    model = MAPProp("MlpPolicy", "CartPole-v1", mode=mode, n_settle_steps=3, seed=0, policy_kwargs={"use_fast_kernel": False})
+    model = algo("MlpPolicy", "CartPole-v1", n_settle_steps=3, seed=0, policy_kwargs={"use_fast_kernel": False})
     model.policy.double()
     before = [p.detach().clone() for p in model.policy.parameters()]
     model.learn(12)

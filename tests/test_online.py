@@ -1,8 +1,9 @@
-"""The online mode (Algorithm 2): traces, one step against an independent computation, schedules."""
+"""The online algorithm (Algorithm 2): traces, one step against an independent computation, schedules."""
 
 from pathlib import Path
 
 import copy
+import dataclasses
 import itertools
 
 import gymnasium as gym
@@ -13,7 +14,23 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import Logger
 
-from sb3_mapprop import MAPProp
+from sb3_mapprop import AsyncMAPProp, MAPProp
+from sb3_mapprop.common.backends import Backend, CompiledOnlineLearner, KernelBackend
+
+
+def learner_of(model):
+    """The learner the next rollout of ``model`` gets from its backend."""
+    return model.policy.backend.online_learner(model._online_settings, model.traces, model._rate_plan())
+
+
+def unplanned(plan):
+    """``MAPProp._rate_plan`` without the compiled step's planned rates (Python sets them every step)."""
+    return lambda self: dataclasses.replace(plan(self), planned=None)
+
+
+def use_the_generic_learner(monkeypatch):
+    """The compiled backend hands out the generic learner (the backend's update, then the optimizer's step)."""
+    monkeypatch.setattr(KernelBackend, "online_learner", Backend.online_learner)
 
 
 def autograd_layer_grads(net, obs, hiddens, output):
@@ -40,10 +57,10 @@ def settled_values(model, name, obs, t):
 
 def fill_buffer(model, episode_starts, learn=False):
     """A rollout of chosen steps: random observations, the policy's own samples; with ``learn``, the
-    online mode's update after each step, as in a rollout (the TD errors are made up: rewards 1, next values 0)."""
+    online update after each step, as in a rollout (the TD errors are made up: rewards 1, next values 0)."""
     buf = model.rollout_buffer
     model._total_timesteps = len(episode_starts)
-    tools = model._update_tools()
+    learner = learner_of(model)
     buf.reset()
     rng = np.random.default_rng(0)
     for start in episode_starts:
@@ -61,7 +78,9 @@ def fill_buffer(model, episode_starts, learn=False):
             s.critic_output,
         )
         if learn:
-            model._online_update(buf, obs, s, np.zeros(1, dtype=np.float32), np.zeros(1, dtype=bool), tools)
+            model._update_current_progress_remaining(model.num_timesteps, model._total_timesteps)
+            learner.step(obs, s, buf, np.zeros(1, dtype=np.float32), np.zeros(1, dtype=bool))
+    learner.end()
     buf.compute_returns_and_advantage(torch.zeros(1), np.zeros(1))
 
 
@@ -209,13 +228,12 @@ def test_annealing_counts_steps_per_env():
     assert one.layer_learning_rates("actor")[0] == pytest.approx(0.5 * 1e-2, rel=1e-6)
 
 
-def test_default_rollout_length_is_64_online_and_1_in_the_other_modes():
+def test_default_rollout_length_is_64_online_and_1_asynchronous():
     """Online, n_steps only sets the rollouts' cadence (see the test below), so its default is a longer rollout;
-    the modes whose updates (gae) or learning-rate steps (async) follow the rollouts keep one-step rollouts."""
+    the asynchronous algorithm, whose learning-rate steps follow the rollouts, keeps one-step rollouts."""
     env = make_vec_env("CartPole-v1", n_envs=1)
     assert MAPProp("MlpPolicy", env).n_steps == 64
-    assert MAPProp("MlpPolicy", env, mode="gae").n_steps == 1
-    assert MAPProp("MlpPolicy", env, mode="async").n_steps == 1
+    assert AsyncMAPProp("MlpPolicy", env).n_steps == 1
     assert MAPProp("MlpPolicy", env, n_steps=5).n_steps == 5
     model = MAPProp("MlpPolicy", env, seed=0).learn(100)  # SB3's granularity: whole rollouts
     assert model.num_timesteps == 128 and model._n_updates == 128
@@ -246,16 +264,15 @@ def test_rollout_length_does_not_change_online_learning():
 @pytest.mark.parametrize("env_id, n_envs", [("CartPole-v1", 1), ("Pendulum-v1", 2)])
 def test_the_per_rollout_stepper_learns_and_logs_as_the_general_update(monkeypatch, env_id, n_envs):
     """The compiled per-step path (its arguments gathered once per rollout, its statistics summed in the
-    compiled call) ends on the weights and logs the statistics of the general update path, which
-    :meth:`MAPProp._apply_update` takes where no stepper applies."""
+    compiled call) ends on the weights and logs the statistics of the generic learner."""
     kwargs = dict(seed=0, n_steps=8, lr_anneal_steps=100, actor_lr_scales_end=[0.1, 1e-4, 1e-6])
     logs, models = [], []
     for stepper in (True, False):
         if not stepper:
-            monkeypatch.setattr(MAPProp, "_online_stepper", lambda self, tools: None)
+            use_the_generic_learner(monkeypatch)
         model = MAPProp("MlpPolicy", make_vec_env(env_id, n_envs=n_envs, seed=0), **kwargs)
         model.learn(160)
-        assert (model._online_stepper(model._update_tools()) is not None) == stepper  # the path compared is taken
+        assert isinstance(learner_of(model), CompiledOnlineLearner) == stepper  # the path compared is taken
         model._record_train_log()
         logs.append(dict(model._train_log))
         models.append(model)
@@ -288,7 +305,7 @@ def test_fixed_rates_gather_the_optimizer_step_once_per_rollout_and_again_after_
     models = []
     for stepper in (True, False):
         if not stepper:
-            monkeypatch.setattr(MAPProp, "_online_stepper", lambda self, tools: None)
+            use_the_generic_learner(monkeypatch)
         model = MAPProp("MlpPolicy", make_vec_env("CartPole-v1", n_envs=1, seed=0), seed=0, n_steps=32)
         assert model._rates_fixed()
         model.learn(96, callback=_ReloadOptimizer(at=40))
@@ -329,11 +346,11 @@ def test_annealed_scales_are_set_in_the_compiled_step_as_python_sets_them(monkey
     models = []
     for planned in (True, False):
         if not planned:
-            monkeypatch.setattr(MAPProp, "_plan_rates", lambda self, stepper: None)
+            monkeypatch.setattr(MAPProp, "_rate_plan", unplanned(MAPProp._rate_plan))
         model = MAPProp("MlpPolicy", make_vec_env("CartPole-v1", n_envs=1, seed=0), seed=0, **anneal)
         assert not model._rates_fixed()
         model.learn(128, callback=_ReloadOptimizer(at=40))
-        stepper = model.policy.backend._stepper
+        stepper = model.policy.backend._learner
         assert stepper.planned_rates is planned
         model.learn(128, reset_num_timesteps=False)  # the anneal ends at step 150, in this rollout
         models.append(model)
@@ -372,7 +389,7 @@ def test_a_step_refused_on_the_planned_rate_path_changes_no_weight_and_leaves_th
 
         def _on_step(self) -> bool:
             if self.num_timesteps == 70:
-                stepper = self.model.policy.backend._stepper
+                stepper = self.model.policy.backend._learner
                 assert stepper.planned_rates
                 stepper._rate_plan[0][0] = 1e39  # past float32: the step would make weights infinite
                 saved.extend(p.detach().clone() for p in self.model.policy.parameters())
@@ -403,15 +420,16 @@ def test_a_linear_schedule_never_gives_a_negative_rate_past_the_total():
     assert model._current_progress_remaining == 0.0
 
 
-def test_the_stepper_is_kept_across_rollouts_until_what_it_gathered_changes():
-    """One stepper serves every rollout (its statistics back at zero each time) until the settle step sizes
-    change."""
+def test_the_compiled_learner_is_kept_across_rollouts_until_what_it_gathered_changes():
+    """One compiled learner serves every rollout (its statistics back at zero each time) until the settle step
+    sizes change."""
     model = MAPProp("MlpPolicy", "CartPole-v1", seed=0, n_steps=4)
     model.learn(8)
-    first = model._online_stepper(model._update_tools())
-    assert first is not None
-    first.stats[:] = 1.0
-    assert model._online_stepper(model._update_tools()) is first
-    assert not first.stats.any()
-    model._settle_sizes["actor"] = [2 * s for s in model._settle_sizes["actor"]]
-    assert model._online_stepper(model._update_tools()) is not first
+    first = learner_of(model)
+    assert isinstance(first, CompiledOnlineLearner)
+    first.compiled_stats[:] = 1.0
+    assert learner_of(model) is first
+    assert not first.compiled_stats.any()
+    sizes = model._online_settings.step_sizes
+    sizes["actor"] = [2 * s for s in sizes["actor"]]
+    assert learner_of(model) is not first
