@@ -1,5 +1,7 @@
 """Learning runs, every action space, vectorised envs, no backprop, bad input refused."""
 
+import re
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -109,6 +111,23 @@ def test_subproc_vec_env():
 def test_bad_hyperparameters(kwargs, match):
     with pytest.raises(ValueError, match=match):
         MAPProp("MlpPolicy", "CartPole-v1", **kwargs)
+
+
+def test_a2c_and_ppo_arguments_are_refused_all_in_one_message():
+    """A script written for A2C or PPO learns every argument MAPProp does not take from one error, with the reason."""
+    ppo = {"ent_coef": 0.01, "vf_coef": 0.5, "max_grad_norm": 0.5, "clip_range": 0.2, "target_kl": 0.02}
+    with pytest.raises(ValueError) as info:
+        MAPProp("MlpPolicy", "CartPole-v1", **ppo, n_setle_steps=3)
+    message = str(info.value)
+    assert message.startswith("MAPProp does not take ent_coef, vf_coef, max_grad_norm, clip_range, target_kl, n_setle_steps:")
+    reasons = {"ent_coef": "stochastic units", "vf_coef": "separate networks", "max_grad_norm": "no backpropagated",
+               "clip_range": "not PPO", "target_kl": "not PPO"}  # fmt: skip
+    for key, reason in reasons.items():
+        assert re.search(rf"^  {key}: .*{reason}", message, re.MULTILINE), key
+    assert "\n  n_setle_steps: not an argument of MAPProp" in message
+    # the policy's: ActorCriticPolicy's arguments, each with its counterpart
+    with pytest.raises(ValueError, match=r"(?s)MAPPropPolicy does not take log_std_init, ortho_init:.*Glorot"):
+        MAPProp("MlpPolicy", "Pendulum-v1", policy_kwargs={"log_std_init": 0.0, "ortho_init": False})
 
 
 def test_unsupported_action_space_lists_supported():

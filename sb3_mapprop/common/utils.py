@@ -61,18 +61,25 @@ def check_real(name: str, value: object, low: float = -np.inf, high: float = np.
 
 
 def refuse_unsupported(owner: str, kwargs: dict[str, object], reasons: dict[str, str]) -> None:
-    """A clear error for keyword arguments ``owner`` does not take: the reason for known ones (other
-    algorithms' or policies' arguments), Python's ``TypeError`` for the rest.
+    """A clear error for keyword arguments ``owner`` does not take, all of them in one message: the reason for
+    known ones (other algorithms' or policies' arguments) in a ``ValueError``, Python's ``TypeError`` where
+    every one is unknown.
 
     :param owner: the class name, for the message
     :param kwargs: the arguments left over
     :param reasons: why each known argument has no meaning here (or what to use instead)
     """
-    for key in kwargs:
-        if key in reasons:
-            raise ValueError(f"{owner} does not take {key}: {reasons[key]}")
-    if kwargs:
-        raise TypeError(f"{owner} got unexpected keyword arguments {sorted(kwargs)}")
+    known = [key for key in kwargs if key in reasons]
+    unknown = sorted(key for key in kwargs if key not in reasons)
+    if not known:
+        if unknown:
+            raise TypeError(f"{owner} got unexpected keyword arguments {unknown}")
+        return
+    if len(known) == 1 and not unknown:
+        raise ValueError(f"{owner} does not take {known[0]}: {reasons[known[0]]}")
+    # one line per argument: a reason may itself hold a semicolon
+    lines = [f"  {key}: {reasons[key]}" for key in known] + [f"  {key}: not an argument of {owner}" for key in unknown]
+    raise ValueError(f"{owner} does not take {', '.join(known + unknown)}:\n" + "\n".join(lines))
 
 
 class WindowedExplainedVariance:
