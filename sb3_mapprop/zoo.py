@@ -18,7 +18,10 @@ rl_zoo3 has no plugin hook, so :func:`register` adds MAPProp to the tables its t
 * ``--save-freq`` checkpoints and the final model are written atomically (temporary file, fsync,
   ``os.replace``): a process killed mid-write leaves no unreadable ``.zip``;
 * ``mapprop``'s default ``--log-interval`` prints SB3's table about every 2,000 env steps, and training ends
-  with a one-line summary (episodes, evaluation returns, where the model was saved).
+  with a one-line summary (episodes, evaluation returns, where the model was saved);
+* ``-optimize`` creates no run folder (a study saves no model; ``enjoy`` would pick the empty folder as the
+  latest run), and the best trial is also printed as the hyperparameter file entry it ran
+  (:func:`best_trial_entry`), not only under the sampler's names.
 """
 
 from __future__ import annotations
@@ -205,6 +208,25 @@ def convert_mapprop_params(sampled_params: dict[str, Any]) -> dict[str, Any]:
     return params
 
 
+def best_trial_entry(env_id: str, base: dict[str, Any], params: dict[str, Any]) -> str:
+    """
+    The hyperparameter file entry a trial of :func:`sample_mapprop_params` ran, as YAML to paste into
+    ``hyperparams/mapprop.yml`` or a ``--conf-file``: the study's base entry (the file's, with ``-params``)
+    updated with the sampled values as MAPProp's keyword arguments (:func:`convert_mapprop_params`) and ``n_envs``.
+
+    :param env_id: the entry's key
+    :param base: the hyperparameters every trial started from (the zoo's saved hyperparameters)
+    :param params: the trial's ``params`` (the sampler's names)
+    """
+    import yaml
+
+    entry = {**base, **convert_mapprop_params(params)}
+    if "n_envs" in params:
+        entry["n_envs"] = params["n_envs"]
+    plain = {key: value.item() if isinstance(value, np.generic) else value for key, value in entry.items()}
+    return yaml.safe_dump({env_id: plain}, default_flow_style=None, sort_keys=True)
+
+
 class RetryStaleTrialOnce:
     """
     Optuna's heartbeat-stale callback (``RetryHeartbeatStaleTrialCallback``: the stale trial is re-queued as
@@ -323,6 +345,23 @@ def make_experiment_manager_class() -> type[ExperimentManager]:  # noqa: C901 (t
                 self.storage = f"sqlite:///{os.path.abspath(os.path.join(self.log_folder, 'optuna.db'))}"
                 if self.study_name is None:
                     self.study_name = f"{self.algo}-{self.env_name}"
+
+        def read_hyperparameters(self) -> tuple[dict[str, Any], dict[str, Any]]:
+            hyperparams, saved = super().read_hyperparameters()
+            self._saved_hyperparams = dict(saved)  # the base of the best trial's printed entry
+            return hyperparams, saved
+
+        @property
+        def _tuning_only(self) -> bool:
+            return bool(self.optimize_hyperparameters) and not self.continue_training
+
+        def create_log_folder(self) -> None:
+            if not self._tuning_only:  # a study saves no model: no run folder for `enjoy` to pick as the latest
+                super().create_log_folder()
+
+        def create_envs(self, n_envs: int, eval_env: bool = False, no_log: bool = False) -> Any:
+            # tuning: the env built to read the spaces writes no monitor file, which would create the run folder
+            return super().create_envs(n_envs, eval_env=eval_env, no_log=no_log or self._tuning_only)
 
         def _save_config(self, saved_hyperparams: dict[str, Any]) -> None:
             with redacted_argv():  # command.txt is the command line
@@ -490,6 +529,9 @@ def make_experiment_manager_class() -> type[ExperimentManager]:  # noqa: C901 (t
             print("User Attributes: ")
             for key, value in trial.user_attrs.items():
                 print(f"    {key}: {value}")
+            if self.algo in ALGO_NAMES:  # the sampler's names are not MAPProp's: the entry to paste
+                print(f"As a hyperparameter file entry (hyperparams/{self.algo}.yml, or a file for --conf-file):")
+                print(best_trial_entry(self.env_name.gym_id, getattr(self, "_saved_hyperparams", {}), trial.params))
 
             report_name = (
                 f"report_{self.env_name}_{self.n_trials}-trials-{self.n_timesteps}"

@@ -1,6 +1,7 @@
 """train.py and the RL Zoo: training flags, TensorBoard, enjoy, plots, Optuna tuning (sqlite and PostgreSQL)."""
 
 import copy
+import importlib.util
 import math
 import os
 import pickle
@@ -16,6 +17,7 @@ from urllib.parse import urlsplit
 import numpy as np
 import optuna
 import pytest
+import yaml
 from optuna.distributions import CategoricalDistribution, FloatDistribution
 from optuna.trial import FixedTrial
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -34,6 +36,14 @@ from sb3_mapprop.zoo import (
 ROOT = Path(__file__).resolve().parent.parent
 TRAIN = [sys.executable, str(ROOT / "train.py")]
 POSTGRES_URL = os.environ.get("MAPPROP_TEST_POSTGRES_URL")
+
+
+def _train_module():
+    spec = importlib.util.spec_from_file_location("train_script", ROOT / "train.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def run(args, cwd, timeout=300, env=None):
@@ -247,9 +257,9 @@ def _study(storage, name):
 
 
 def test_optimize_local_sqlite_by_default(tmp_path):
-    run(["--env", "CartPole-v1", "-optimize", "--n-trials", "3", "--n-jobs", "2", "--sampler", "tpe",
-         "--pruner", "median", "-n", "400", "--n-evaluations", "2", "--eval-episodes", "2", "-f", "logs"],
-        tmp_path)  # fmt: skip
+    out = run(["--env", "CartPole-v1", "-optimize", "--n-trials", "3", "--n-jobs", "2", "--sampler", "tpe",
+               "--pruner", "median", "-n", "400", "--n-evaluations", "2", "--eval-episodes", "2", "-f", "logs"],
+              tmp_path)  # fmt: skip
     db = tmp_path / "logs" / "optuna.db"
     study = _study(f"sqlite:///{db}", "mapprop-CartPole-v1")
     assert len(study.trials) == 3
@@ -258,6 +268,74 @@ def test_optimize_local_sqlite_by_default(tmp_path):
     params = study.trials[0].params
     assert {"var1", "lr", "n_settle_steps", "temperature", "gae_lambda", "gamma", "n_envs"} <= set(params)
     assert "n_steps" not in params
+    # the best trial also as the entry to paste: the file's CartPole-v1 entry with the trial's MAPProp arguments
+    entry = yaml.safe_load(out.split("As a hyperparameter file entry")[1].split("\n", 1)[1].split("Wrote report")[0])
+    base = yaml.safe_load((ROOT / "hyperparams" / "mapprop.yml").read_text())["CartPole-v1"]
+    best = study.best_trial.params
+    assert entry == {"CartPole-v1": {**base, **convert_mapprop_params(best), "n_envs": best["n_envs"]}}
+    assert not list((tmp_path / "logs" / "mapprop").glob("CartPole-v1_*"))  # no run folder: tuning saves no model
+
+
+def test_the_best_trial_prints_as_the_yaml_entry_it_ran():
+    """The sampler's names (var1, var_ratio, lr_decay...) become MAPProp's keyword arguments in an entry that
+    loads with PyYAML and builds the model the trial built."""
+    from sb3_mapprop.zoo import best_trial_entry
+
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=3))
+    trial = study.ask()
+    kwargs = sample_mapprop_params(trial, n_actions=2, n_envs=1, additional_args={})
+    study.tell(trial, 1.0)
+    base = yaml.safe_load((ROOT / "hyperparams" / "mapprop.yml").read_text())["CartPole-v1"]
+    text = best_trial_entry("CartPole-v1", base, study.best_trial.params)
+    assert not {"var1", "var_ratio", "lr_decay", "critic_lr_mult"} & set(text.replace(":", " ").split())
+    entry = yaml.safe_load(text)["CartPole-v1"]
+    assert entry == {**base, **kwargs, "n_envs": study.best_trial.params["n_envs"]}
+    model = MAPProp(entry["policy"], "CartPole-v1", **{k: v for k, v in entry.items() if k not in ZOO_KEYS})
+    assert model.policy.actor.hidden_variances == pytest.approx(kwargs["actor_variances"][:-1])
+    assert model.layer_learning_rates("critic") == pytest.approx(
+        [kwargs["learning_rate"] * s for s in kwargs["critic_lr_scales"]]
+    )
+
+
+def test_optimize_leaves_no_run_folder_for_enjoy_to_pick(monkeypatch, tmp_path):
+    """The study's setup (hyperparameters, an env for the spaces) runs for real; the trials do not."""
+    import rl_zoo3.train
+
+    from sb3_mapprop import zoo
+
+    zoo.register()
+    studies = []
+    monkeypatch.setattr(rl_zoo3.train.ExperimentManager, "hyperparameters_optimization", lambda self: studies.append(1))
+    monkeypatch.setattr(zoo, "STOCHASTIC_EVAL", False)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "argv", ["train.py"])
+    _train_module().train(["--env", "CartPole-v1", "-optimize", "--n-trials", "1", "-f", "logs", "--no-progress"])
+    assert studies == [1]
+    assert not list((tmp_path / "logs").rglob("CartPole-v1_*")), sorted(map(str, (tmp_path / "logs").rglob("*")))
+
+
+def test_enjoy_skips_a_later_run_folder_without_a_model(tmp_path):
+    """Folders left by a stopped run (or by tuning before it made none): ``--exp-id 0`` means the latest with a model."""
+    import argparse
+
+    runs = tmp_path / "logs" / "mapprop"
+    for exp_id in (1, 2, 3, 10):
+        (runs / f"CartPole-v1_{exp_id}" / "CartPole-v1").mkdir(parents=True)
+    (runs / "CartPole-v1_2" / "CartPole-v1.zip").write_bytes(b"")
+    (runs / "CartPole-v1_3" / "best_model.zip").write_bytes(b"")
+    train = _train_module()
+
+    def latest(**flags):
+        parsed = argparse.Namespace(env="CartPole-v1", folder=str(tmp_path / "logs"), algo="mapprop", exp_id=0,
+                                    load_best=False, load_checkpoint=None, load_last_checkpoint=False)  # fmt: skip
+        vars(parsed).update(flags)
+        train.latest_run_with_a_model(parsed)
+        return parsed.exp_id
+
+    assert latest() == 2
+    assert latest(load_best=True) == 3
+    assert latest(exp_id=1) == 1  # a run the user named is left to the zoo
+    assert latest(env="Pendulum-v1") == 0  # none with a model: the zoo's own "not found"
 
 
 def test_diverging_trials_are_pruned_with_their_reason_and_the_study_goes_on(tmp_path):
