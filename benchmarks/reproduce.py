@@ -505,9 +505,9 @@ def _final_eval_cell(runs: list[dict[str, Any]]) -> str:
     return f"{np.mean(evals):.1f} ± {np.std(evals):.1f} ({len(runs)})"
 
 
-def mujoco_table(table: Table, names: list[str]) -> list[str]:
+def mujoco_table(table: Table, names: list[str], caption: bool = True) -> list[str]:
     """Continuous control: the final model's deterministic return (mean ± std over seeds, number of runs) of
-    MAPProp's best variant and the peers at the step budget; empty when no run has finished."""
+    MAPProp's best variant and the peers at the step budget, the caption first; empty when no run has finished."""
     rows = []
     for task in STEPS:
         scored = [(np.mean([r["final_eval"] for r in runs]), algo) for algo in names if algo.startswith("mapprop")
@@ -529,10 +529,13 @@ def mujoco_table(table: Table, names: list[str]) -> list[str]:
         )
     if not rows:
         return []
-    return [
+    head = [
         "Continuous control: the final model's return over "
         f"{EVAL_EPISODES} deterministic episodes (normalisation statistics frozen), mean ± std over runs (runs)",
         "",
+    ]
+    return [
+        *(head if caption else []),
         "| task | MAPProp | ARS | A2C | PPO | budget (env steps) | seeds | wall s per run (MAPProp / ARS / A2C / PPO) |",
         "|---|---|---|---|---|---|---|---|",
         *rows,
