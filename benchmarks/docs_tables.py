@@ -208,7 +208,14 @@ GENERATORS: dict[str, Callable[[], list[str]]] = {
     "rl_time_limit": lambda: time_limit_table(["mapprop", "mapprop_gamma995_t4", "mapprop_async", "a2c", "ppo"]),
     "single_step": lambda: single_step_table({"Fig. 1, 1M samples": ".", "Fig. 1, 2M samples": "multiplexer_2m"}),
     "single_step_table2": lambda: single_step_table(
-        {"Table 2": "table2", "Table 2, 100k samples": "table2_100k", "Table 2, alpha_h = 2.5e-2": "table2_half_step"}
+        {
+            "Table 2": "table2",
+            "Table 2, 100k samples": "table2_100k",
+            "Table 2, alpha_h = 2.5e-2": "table2_half_step",
+            "the same, batch 128": "table2_diag/table2_half_step_batch128",
+            "the same, first layer's rate 5e-3": "table2_diag/table2_half_step_lr1_5e-3",
+            "the same, upper rates 100x": "table2_diag/table2_half_step_upper_lrs_x100",
+        }
     ),
     "single_step_variance": variance_table,
     "time_to_solve": lambda: time_to_solve_table("time_to_solve"),
