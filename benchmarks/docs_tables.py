@@ -202,7 +202,7 @@ GENERATORS: dict[str, Callable[[], list[str]]] = {
     "rl_per_run": lambda: rl_table([(t, a) for t in TASKS for a in PAPER], per_run=True),
     "rl_settings": lambda: rl_table(SETTINGS, per_run=True),
     "rl_tuned": lambda: rl_table(
-        [*TUNED, *(("MountainCarContinuous-v0", f"mapprop_tuned_nsf{k}") for k in (1, 8, 32))], per_run=True
+        [*TUNED, *(("MountainCarContinuous-v0", f"mapprop_tuned_nsf{k}") for k in (1, 8, 16, 32))], per_run=True
     ),
     "rl_goal": lambda: goal_table(["mapprop", "mapprop_identity", "mapprop_tuned", "mapprop_async", "a2c", "ppo"]),
     "rl_time_limit": lambda: time_limit_table(["mapprop", "mapprop_gamma995_t4", "mapprop_async", "a2c", "ppo"]),
@@ -248,6 +248,7 @@ def main() -> None:
         else:
             TABLES.mkdir(parents=True, exist_ok=True)
             path.write_text(text)
+    stale += [str(p.relative_to(ROOT)) for p in sorted(TABLES.glob("*.md")) if p.stem not in GENERATORS]  # no source
     if stale:
         print("out of date (run python -m benchmarks.docs_tables):", *stale, sep="\n  ")
         sys.exit(1)
