@@ -16,7 +16,6 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_mapprop import MAPProp
@@ -211,73 +210,3 @@ def test_online_mode_equals_algorithm_2(fast, n_envs, critic_rule, box):
     ref = run_online_reference(model, make_env(n_envs, box), n_steps * n_rollouts, critic_rule)
     model.learn(n_envs * n_steps * n_rollouts)
     assert_same_weights(model, ref, initial)
-
-
-class BufferSnapshot(BaseCallback):
-    def _on_step(self) -> bool:
-        return True
-
-    def _on_rollout_end(self) -> None:
-        buf = self.model.rollout_buffer
-        self.data = {
-            k: getattr(buf, k).copy()
-            for k in (
-                "observations",
-                "actions",
-                "advantages",
-                "returns",
-                "values",
-                "actor_hidden",
-                "critic_hidden",
-                "critic_output",
-            )
-        }
-
-
-@pytest.mark.parametrize("fast", [True, False], ids=["kernel", "torch"])
-@pytest.mark.parametrize("critic_rule, normalize", [("paper", False), ("reference", False), ("paper", True)])
-def test_gae_update_ascends_the_advantage_and_the_critic_targets_the_lambda_return(fast, critic_rule, normalize):
-    """One GAE rollout, one full-batch epoch: actor += lr * mean(adv * grad log pi), critic += lr *
-    mean((R_lambda - A_bar) * coef * grad log pi), every layer at its settled values."""
-    env = make_env(4, box=False)
-    model = sgd_model(env, n_steps=4, mode="gae", critic_rule=critic_rule, fast=fast, normalize_advantage=normalize)
-    ref = Reference(model)
-    snap = BufferSnapshot()
-    model.learn(16, callback=snap)
-    data = {k: v.reshape(16, *v.shape[2:]) for k, v in snap.data.items()}
-    assert np.abs(data["returns"] - data["values"]).max() > 0  # the critic's target is not its own output
-    advantages = data["advantages"]
-    if normalize:
-        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-    for name in ("actor", "critic"):
-        net = ref.nets[name]
-        total = None
-        for i in range(16):
-            x = th.as_tensor(data["observations"][i : i + 1])
-            hidden = th.as_tensor(data[f"{name}_hidden"][i : i + 1])
-            out = th.as_tensor(data["actions"][i : i + 1, 0] if name == "actor" else data["critic_output"][i : i + 1])
-            grads, settled_mean = ref.local_gradients(
-                name, x, list(th.split(hidden, net.hidden_sizes, 1)), out.reshape(1, -1) if name == "critic" else out
-            )
-            if name == "actor":
-                weight = float(advantages[i])
-            else:
-                coef = float(critic_coefficients(critic_rule, out.reshape(-1)[0], th.tensor(data["values"][i]), settled_mean))
-                weight = float(data["returns"][i] - data["values"][i]) * coef
-            step = [(weight * gw / 16, weight * gb / 16) for gw, gb in grads]
-            total = step if total is None else [(a + c, b + d) for (a, b), (c, d) in zip(total, step, strict=True)]
-        ref.ascend(name, total)
-    initial = {
-        name: [(w.detach().clone(), b.detach().clone()) for w, b in zip(net.weights, net.biases, strict=True)]
-        for name, net in Reference(sgd_model(make_env(4, box=False), n_steps=4, mode="gae", fast=fast)).nets.items()
-    }
-    assert_same_weights(model, ref, initial)
-
-
-@pytest.mark.parametrize("n_epochs, batch_size, expected", [(1, None, 1), (3, 4, 12), (2, 16, 2)])
-def test_gae_makes_one_step_per_minibatch_and_epoch(n_epochs, batch_size, expected):
-    model = sgd_model(make_env(4, box=False), n_steps=4, mode="gae", n_epochs=n_epochs, batch_size=batch_size)
-    steps = []
-    model.policy.optimizer.register_step_post_hook(lambda opt, args, kwargs: steps.append(1))
-    model.learn(16)
-    assert len(steps) == expected == model._n_updates

@@ -41,7 +41,7 @@ def test_compare_on_known_vectors():
 
 
 def test_diagnostics_callback_logs_to_the_logger():
-    model = MAPProp("MlpPolicy", make_vec_env("CartPole-v1", n_envs=2, seed=0), n_steps=16, mode="gae", seed=0)
+    model = MAPProp("MlpPolicy", make_vec_env("CartPole-v1", n_envs=2, seed=0), n_steps=16, seed=0)
     model.learn(64, callback=GradientDiagnosticsCallback(every=1, n_draws=8))
     logged = model.logger.name_to_value
     assert -1.0 <= logged["diagnostics/cosine"] <= 1.0
@@ -99,9 +99,8 @@ def direct_diagnostics(model, n_draws):
     return out
 
 
-@pytest.mark.parametrize("mode", ["gae", "online"])
-def test_diagnostics_callback_logs_the_cosine_of_the_rollouts_update(mode):
-    model = MAPProp("MlpPolicy", make_vec_env("CartPole-v1", n_envs=2, seed=0), n_steps=16, mode=mode, seed=0)
+def test_diagnostics_callback_logs_the_cosine_of_the_rollouts_update():
+    model = MAPProp("MlpPolicy", make_vec_env("CartPole-v1", n_envs=2, seed=0), n_steps=16, seed=0)
     callback = CheckedDiagnostics()
     model.learn(96, callback=callback)
     assert len(callback.pairs) == 3

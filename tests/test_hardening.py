@@ -10,7 +10,7 @@ from gymnasium import spaces
 from stable_baselines3 import A2C
 from stable_baselines3.common.env_util import make_vec_env
 
-from sb3_mapprop import MAPProp, NonFiniteUpdateError
+from sb3_mapprop import AsyncMAPProp, MAPProp, NonFiniteUpdateError
 from sb3_mapprop.common.policies import MAPPropPolicy
 
 
@@ -35,9 +35,24 @@ def test_an_unknown_argument_is_a_type_error():
 
 
 @pytest.mark.parametrize("kwargs", [{"n_epochs": 4}, {"batch_size": 32}, {"normalize_advantage": True}])
-def test_gae_only_arguments_warn_in_online_mode(kwargs):
-    with pytest.warns(UserWarning, match="only apply to mode='gae'"):
+def test_the_removed_batched_modes_arguments_are_refused_with_the_reason(kwargs):
+    with pytest.raises(ValueError, match=r"does not take .*the batched mode .* was removed"):
         MAPProp("MlpPolicy", "CartPole-v1", **kwargs)
+
+
+def test_the_former_mode_argument():
+    """``mode`` is gone: its own value warns, the batched mode is refused with its reason, the asynchronous
+    one names its class (each algorithm the other way round too)."""
+    with pytest.warns(DeprecationWarning, match="no mode argument"):
+        MAPProp("MlpPolicy", "CartPole-v1", mode="online")
+    with pytest.raises(ValueError, match=r"mode='gae'.* was removed in 0.2.0"):
+        MAPProp("MlpPolicy", "CartPole-v1", mode="gae")
+    with pytest.raises(ValueError, match=r"use sb3_mapprop.AsyncMAPProp"):
+        MAPProp("MlpPolicy", "CartPole-v1", mode="async")
+    with pytest.warns(DeprecationWarning, match="no mode argument"):
+        AsyncMAPProp("MlpPolicy", "CartPole-v1", mode="async")
+    with pytest.raises(ValueError, match="mode must be 'async'"):
+        AsyncMAPProp("MlpPolicy", "CartPole-v1", mode="online")
 
 
 @pytest.mark.parametrize(
@@ -74,7 +89,7 @@ def test_legacy_net_arch_form_warns_and_works():
 
 
 def test_an_a2c_sized_learning_rate_warns():
-    with pytest.warns(UserWarning, match="learning_rate=0.0007 is MAPProp's base rate"):
+    with pytest.warns(UserWarning, match=r"learning_rate=0.0007 is MAPProp's base rate"):
         MAPProp("MlpPolicy", "CartPole-v1", learning_rate=7e-4)
 
 
@@ -211,10 +226,9 @@ def test_evaluate_actions_explains_why_it_does_not_exist():
 
 
 @pytest.mark.parametrize("net_arch", [[], {"pi": [8]}, {"vf": [6]}])
-@pytest.mark.parametrize("mode", ["online", "gae"])
-def test_networks_without_hidden_layers_as_in_sb3(net_arch, mode):
+def test_networks_without_hidden_layers_as_in_sb3(net_arch):
     """SB3's net_arch=[] (linear actor and critic) and a missing dict key (that network without hidden layers)."""
-    model = MAPProp("MlpPolicy", "CartPole-v1", policy_kwargs={"net_arch": net_arch}, mode=mode, n_steps=4, seed=0)
+    model = MAPProp("MlpPolicy", "CartPole-v1", policy_kwargs={"net_arch": net_arch}, n_steps=4, seed=0)
     pi = net_arch.get("pi", []) if isinstance(net_arch, dict) else net_arch
     assert model.policy.actor.hidden_sizes == pi
     start = [p.detach().clone() for p in model.policy.parameters()]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sb3_mapprop import MAPProp
+from sb3_mapprop import AsyncMAPProp, MAPProp
 
 
 @pytest.mark.parametrize("fast", [True, False])
@@ -60,9 +60,11 @@ def test_a_bad_noise_sample_freq_is_refused(value):
         MAPProp("MlpPolicy", "MountainCarContinuous-v0", noise_sample_freq=value)
 
 
-def test_held_noise_is_refused_in_the_asynchronous_mode():
-    with pytest.raises(ValueError, match="noise_sample_freq > 1 is not supported in the asynchronous mode"):
-        MAPProp("MlpPolicy", "CartPole-v1", mode="async", noise_sample_freq=4)
+def test_held_noise_is_refused_by_the_asynchronous_algorithm():
+    with pytest.raises(ValueError, match="AsyncMAPProp does not take noise_sample_freq"):
+        AsyncMAPProp("MlpPolicy", "CartPole-v1", noise_sample_freq=4)
+    with pytest.raises(ValueError, match="noise_sample_freq is not supported by the asynchronous policy"):
+        AsyncMAPProp("MlpPolicy", "CartPole-v1", policy_kwargs={"noise_sample_freq": 4})
 
 
 def test_noise_sample_freq_goes_to_the_algorithm_not_policy_kwargs():

@@ -6,10 +6,11 @@ import copy
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch as th
 from stable_baselines3.common.env_util import make_vec_env
 
-from sb3_mapprop import MAPProp
+from sb3_mapprop import AsyncMAPProp, MAPProp
 
 DATA = Path(__file__).parent / "data"
 
@@ -90,6 +91,28 @@ def test_a_model_saved_by_version_0_1_0_loads_and_learns():
     )
     model.learn(20, reset_num_timesteps=False)
     assert model.num_timesteps == 320
+
+
+def test_an_asynchronous_model_saved_by_version_0_1_0_loads_with_async_mapprop_and_learns():
+    """MAPProp(mode="async") of 0.1.0 loads as AsyncMAPProp: its chain from a fresh state gives the same hidden
+    values as before the save (deterministic), and it learns on; MAPProp refuses it, naming the class."""
+    path = DATA / "mapprop_0.1.0_async_cartpole.zip"
+    model = AsyncMAPProp.load(path, env=make_vec_env("CartPole-v1", n_envs=1, seed=0))
+    assert (model.n_settle_steps, model.policy.actor.hidden_sizes) == (3, [8, 4])
+    obs = np.array([[0.01, -0.02, 0.03, 0.04]], dtype=np.float32)
+    _, state = model.predict(obs, None, np.ones(1, dtype=bool), deterministic=True)
+    np.testing.assert_allclose(np.concatenate(state, 1), np.load(DATA / "mapprop_0.1.0_async_cartpole_state.npy"), rtol=1e-6)
+    model.learn(10, reset_num_timesteps=False)
+    assert model.num_timesteps == 40
+    with pytest.raises(ValueError, match=r"use sb3_mapprop.AsyncMAPProp"):
+        MAPProp.load(path)
+
+
+def test_a_batched_model_saved_by_version_0_1_0_is_refused_with_the_reason():
+    with pytest.raises(ValueError, match=r"mode='gae'.* was removed in 0.2.0"):
+        MAPProp.load(DATA / "mapprop_0.1.0_gae_cartpole.zip")
+    with pytest.raises(ValueError, match=r"load it with sb3_mapprop.MAPProp"):
+        AsyncMAPProp.load(DATA / "mapprop_0.1.0_gae_cartpole.zip")
 
 
 def test_save_load_same_deterministic_predictions(tmp_path):

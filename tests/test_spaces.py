@@ -40,10 +40,9 @@ OBSERVATION_SPACES = {
 
 
 @pytest.mark.parametrize("name", sorted(OBSERVATION_SPACES))
-@pytest.mark.parametrize("mode", ["online", "gae"])
-def test_observation_spaces_learn_and_predict(name, mode):
+def test_observation_spaces_learn_and_predict(name):
     space = OBSERVATION_SPACES[name]
-    model = MAPProp("MlpPolicy", make_vec_env(lambda: SpaceEnv(space), n_envs=2, seed=0), mode=mode, n_steps=4, seed=0)
+    model = MAPProp("MlpPolicy", make_vec_env(lambda: SpaceEnv(space), n_envs=2, seed=0), n_steps=4, seed=0)
     start = [p.detach().clone() for p in model.policy.parameters()]
     model.learn(40)
     assert any(not np.array_equal(a, b.detach()) for a, b in zip(start, model.policy.parameters(), strict=True))
@@ -69,13 +68,12 @@ def test_cnn_policy_is_refused_with_the_reason():
 DICT_SPACE = spaces.Dict({"a": spaces.Box(-1, 1, (2,), np.float32), "b": spaces.Discrete(3), "c": spaces.MultiBinary(2)})
 
 
-@pytest.mark.parametrize("mode", ["online", "gae"])
-def test_dict_observations_with_multi_input_policy(mode, tmp_path):
+def test_dict_observations_with_multi_input_policy(tmp_path):
     """Each key flattened (discrete ones one-hot) and concatenated, no trainable extractor; save/load too."""
     with pytest.raises(ValueError, match="MultiInputPolicy"):
         MAPProp("MlpPolicy", SpaceEnv(DICT_SPACE))
     env = make_vec_env(lambda: SpaceEnv(DICT_SPACE), n_envs=2, seed=0)
-    model = MAPProp("MultiInputPolicy", env, mode=mode, n_steps=4, seed=0)
+    model = MAPProp("MultiInputPolicy", env, n_steps=4, seed=0)
     assert model.policy.actor.weights[0].shape[0] == 2 + 3 + 2
     start = [p.detach().clone() for p in model.policy.parameters()]
     model.learn(40)
