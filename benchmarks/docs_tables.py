@@ -171,6 +171,12 @@ def tuning_table() -> list[str]:
     return lines
 
 
+def continuous_control_table() -> list[str]:
+    from benchmarks import reproduce
+
+    return reproduce.mujoco_table(reproduce.load_results(RESULTS), list(reproduce.ALGOS), caption=False)
+
+
 PAPER = ["mapprop", "mapprop_n0", "a2c", "ppo"]
 TUNED = [
     ("CartPole-v1", "mapprop_local_cartpole_t11"),
@@ -224,6 +230,7 @@ GENERATORS: dict[str, Callable[[], list[str]]] = {
     "tuning_studies": tuning_table,
     "rl_zoo_tuned": lambda: rl_table(ZOO_TUNED, per_run=True),
     "async_table4": lambda: rl_table(ASYNC_TABLE4, per_run=True),
+    "continuous_control": continuous_control_table,
     "async_results": lambda: rl_table(
         [*((t, "mapprop_async") for t in TASKS), ("MountainCarContinuous-v0", "mapprop_async_rescale")], per_run=True
     ),
