@@ -43,7 +43,9 @@ import optuna
 from optuna.storages import RDBStorage
 
 from sb3_mapprop.callbacks import AtomicCheckpointCallback, EpisodeCounterCallback, atomic_save
-from sb3_mapprop.mapprop import MAPProp, NonFiniteUpdateError
+from sb3_mapprop.async_mapprop import AsyncMAPProp
+from sb3_mapprop.common.errors import NonFiniteUpdateError
+from sb3_mapprop.mapprop import MAPProp
 
 try:  # Optuna >= 4.9; RetryFailedTrialCallback and failed_trial_callback are deprecated there
     from optuna.storages import RetryHeartbeatStaleTrialCallback as _RetryCallback
@@ -58,7 +60,7 @@ if TYPE_CHECKING:
     from rl_zoo3.exp_manager import ExperimentManager
 
 ALGO_NAME = "mapprop"
-# the asynchronous variant (MAPProp with mode: async), its own hyperparameter file hyperparams/mapprop_async.yml
+# the asynchronous variant (AsyncMAPProp), its own hyperparameter file hyperparams/mapprop_async.yml
 ASYNC_ALGO_NAME = "mapprop_async"
 # settings found here to beat the paper's (hyperparams/mapprop_tuned.yml), each entry marked with its measurement
 TUNED_ALGO_NAME = "mapprop_tuned"
@@ -566,7 +568,7 @@ def register() -> None:
 
     for table in (rl_zoo3.utils.ALGOS, rl_zoo3.ALGOS, rl_zoo3.train.ALGOS, rl_zoo3.exp_manager.ALGOS):
         for name in ALGO_NAMES:
-            table[name] = MAPProp
+            table[name] = AsyncMAPProp if name == ASYNC_ALGO_NAME else MAPProp
     for name in ALGO_NAMES:
         rl_zoo3.hyperparams_opt.HYPERPARAMS_SAMPLER[name] = sample_mapprop_params
         rl_zoo3.hyperparams_opt.HYPERPARAMS_CONVERTER[name] = convert_mapprop_params

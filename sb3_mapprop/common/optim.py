@@ -169,80 +169,10 @@ def adam_step(params, g, m, v, steps, lrs, offs, beta1, beta2, eps, masters, che
     return -1
 
 
-# The two wrappers below are inlined into their callers: a compiled callee is linked into each caller and
-# optimised again there, so every wrapper level compiled on its own re-optimised the whole update (seconds each).
-@njit(cache=True, inline="always")
-def online_update_step(online_args, adam_args):
-    """:func:`sb3_mapprop.common.kernel.online_update` and, when every gradient it wrote is finite, the checked
-    :func:`adam_step`: the whole per-step update in one call (Python's glue between the two cost as much
-    as the Adam step itself).
-
-    :param online_args: the arguments of :func:`sb3_mapprop.common.kernel.online_update`, in order
-    :param adam_args: those of :func:`adam_step` without ``check``
-    :return: ``(actor residual, critic residual, squared norms, bad)``: ``bad`` is -1 when the step was
-        taken, -2 when a gradient was not finite (no step), else :func:`adam_step`'s refusal
-    """
-    a_res, c_res, squares = kernel.online_update(*online_args)
-    for value in squares:
-        if not np.isfinite(value):
-            return a_res, c_res, squares, -2
-    params, g, m, v, steps, lrs, offs, beta1, beta2, eps, masters = adam_args
-    return a_res, c_res, squares, adam_step(params, g, m, v, steps, lrs, offs, beta1, beta2, eps, masters, _CHECK)
-
-
-@njit(cache=True, inline="always")
-def online_update_step_logged(online_args, adam_args, stats, n_actor):
-    """:func:`online_update_step`, with the update's statistics added to ``stats`` when its step was taken:
-    the actor's and the critic's gradient norms (``sqrt`` of the sums of the first ``n_actor`` squared norms
-    and of the rest), the two settle residuals, the mean TD error and the count, in that order (what
-    :meth:`sb3_mapprop.MAPProp._apply_update` sums in Python for the other paths).
-
-    :return: ``(squared norms, bad)`` as :func:`online_update_step`'s
-    """
-    a_res, c_res, squares, bad = online_update_step(online_args, adam_args)
-    if bad == -1:
-        a_sq = 0.0
-        c_sq = 0.0
-        for i in range(n_actor):
-            a_sq += squares[i]
-        for i in range(n_actor, len(squares)):
-            c_sq += squares[i]
-        delta = online_args[1]
-        mean = 0.0
-        for e in range(delta.size):
-            mean += np.float64(delta[e])
-        stats[0] += np.sqrt(a_sq)
-        stats[1] += np.sqrt(c_sq)
-        stats[2] += a_res
-        stats[3] += c_res
-        stats[4] += mean / delta.size
-        stats[5] += 1.0
-    return squares, bad
-
-
-@njit(cache=True, inline="always")
-def online_td_step_logged(
-    online_args, adam_args, stats, n_actor, rewards, values, starts, t, next_values, next_dones, gamma, decay_rate
-):
-    """:func:`online_update_step_logged` of stored step ``t`` of a rollout buffer, its TD error and the traces'
-    decay computed first, into ``online_args``' ``delta`` (the buffer's ``advantages[t]``) and ``decay``:
-    ``MAPPropRolloutBuffer.td_error``'s arithmetic, and ``gamma * lambda`` or 0 where an episode started.
-
-    :param rewards: the buffer's rewards, ``(n_steps, n_envs)``; ``values`` and ``starts`` (episode starts) likewise
-    :param decay_rate: ``gamma * lambda`` as float32
-    :return: ``(squared norms, bad)`` as :func:`online_update_step`'s
-    """
-    _td_errors(rewards[t], values[t], next_values, next_dones, gamma, online_args[1])
-    decay = online_args[2]
-    for e in range(decay.size):
-        decay[e] = decay_rate * (np.float32(1.0) - starts[t, e])
-    return online_update_step_logged(online_args, adam_args, stats, n_actor)
-
-
 @njit(cache=True, inline="always")
 def annealed_rates(lrs, plan, frac):
     """Every parameter's rate at anneal fraction ``frac`` (``frac < 0``: the rates are left as they are), as
-    ``MAPProp._update_learning_rate`` sets them: ``base * (first + (last - first) * frac)``, the same float64
+    ``BaseMAPProp._update_learning_rate`` sets them: ``base * (first + (last - first) * frac)``, the same float64
     arithmetic (this function has no fast-math flags, so nothing is contracted or reordered).
 
     :param plan: ``(base, first, last)``: the base rate (one-element array) and each parameter's scales
@@ -254,30 +184,25 @@ def annealed_rates(lrs, plan, frac):
 
 
 @njit(cache=True, inline="always")
-def _bundled_online_args(bundle, x, delta, decay, a_h, a_idx, a_val, c_h, c_out, c_before, frac):
-    """:func:`sb3_mapprop.common.kernel.online_update`'s arguments from a stepper's bundle (its constants, see
-    ``OnlineStepper``) and the step's own values; with the bundle's Adam arguments and ``n_actor``. The Adam
-    arguments' rates are first brought to anneal fraction ``frac`` (:func:`annealed_rates`)."""
-    head, a_static, a_layout, a_tail, c_static, c_layout, c_tail, adam_args, n_actor, plan = bundle.items
-    annealed_rates(adam_args[5], plan, frac)
-    online_args = (
-        x, delta, decay, *head, *a_static, a_h, *a_layout, a_idx, a_val, *a_tail,
-        *c_static, c_h, *c_layout, c_out, c_before, *c_tail,
-    )  # fmt: skip
-    return online_args, adam_args, n_actor
-
-
-@njit(cache=True)
-def online_step_bundled(bundle, x, delta, decay, a_h, a_idx, a_val, c_h, c_out, c_before, stats, frac):
-    """:func:`online_update_step_logged` with the constant arguments in one :class:`~sb3_mapprop.common.kernel.ArgBundle`
-    and the rates at anneal fraction ``frac`` (:func:`annealed_rates`; ``-1.0``: as they are).
-
-    :return: ``(squared norms, bad)`` as :func:`online_update_step`'s
-    """
-    online_args, adam_args, n_actor = _bundled_online_args(
-        bundle, x, delta, decay, a_h, a_idx, a_val, c_h, c_out, c_before, frac
-    )
-    return online_update_step_logged(online_args, adam_args, stats, n_actor)
+def _add_stats(stats, squares, n_actor, a_res, c_res, delta):
+    """An update's statistics added to ``stats``: the actor's and the critic's gradient norms (``sqrt`` of the sums
+    of the first ``n_actor`` squared norms and of the rest), the two settle residuals, the mean TD error and the
+    count, in that order (``OnlineLearner.stats``)."""
+    a_sq = 0.0
+    c_sq = 0.0
+    for i in range(n_actor):
+        a_sq += squares[i]
+    for i in range(n_actor, len(squares)):
+        c_sq += squares[i]
+    mean = 0.0
+    for e in range(delta.size):
+        mean += np.float64(delta[e])
+    stats[0] += np.sqrt(a_sq)
+    stats[1] += np.sqrt(c_sq)
+    stats[2] += a_res
+    stats[3] += c_res
+    stats[4] += mean / delta.size
+    stats[5] += 1.0
 
 
 @njit(cache=True)
@@ -285,15 +210,37 @@ def online_td_step_bundled(
     bundle, x, delta, decay, a_h, a_idx, a_val, c_h, c_out, c_before, stats, rewards, values, starts, t, next_values,
     next_dones, gamma, decay_rate, frac,
 ):  # fmt: skip
-    """:func:`online_td_step_logged` with the constant arguments in one :class:`~sb3_mapprop.common.kernel.ArgBundle`
-    (``delta`` is the buffer's ``advantages[t]``, written here) and the rates at anneal fraction ``frac``
-    (:func:`annealed_rates`; ``-1.0``: as they are)."""
-    online_args, adam_args, n_actor = _bundled_online_args(
-        bundle, x, delta, decay, a_h, a_idx, a_val, c_h, c_out, c_before, frac
-    )
-    return online_td_step_logged(
-        online_args, adam_args, stats, n_actor, rewards, values, starts, t, next_values, next_dones, gamma, decay_rate
-    )
+    """Algorithm 2's update of stored step ``t`` of a rollout buffer and its checked Adam step, in one call:
+
+    1. the rates at anneal fraction ``frac`` (:func:`annealed_rates`; ``-1.0``: as they are);
+    2. the step's TD error into ``delta`` (the buffer's ``advantages[t]``: ``MAPPropRolloutBuffer.td_error``'s
+       arithmetic) and the traces' decay into ``decay`` (``decay_rate`` = ``gamma * lambda``, 0 where an episode
+       started);
+    3. :func:`sb3_mapprop.common.kernel.online_update` (settle both networks, traces, gradients, squared norms);
+    4. where every gradient is finite, :func:`adam_step`, checked; its statistics added to ``stats``.
+
+    :param bundle: the constant arguments (``CompiledOnlineLearner``'s :class:`~sb3_mapprop.common.kernel.ArgBundle`)
+    :param rewards: the buffer's rewards, ``(n_steps, n_envs)``; ``values`` and ``starts`` (episode starts) likewise
+    :return: ``(squared norms, bad)``: ``bad`` is -1 when the step was taken, -2 when a gradient was not finite
+        (no step), else the index of the first parameter the step would have made non-finite (no step)
+    """
+    head, a_static, a_layout, a_tail, c_static, c_layout, c_tail, adam_args, n_actor, plan = bundle.items
+    annealed_rates(adam_args[5], plan, frac)
+    _td_errors(rewards[t], values[t], next_values, next_dones, gamma, delta)
+    for e in range(decay.size):
+        decay[e] = decay_rate * (np.float32(1.0) - starts[t, e])
+    a_res, c_res, squares = kernel.online_update(
+        x, delta, decay, *head, *a_static, a_h, *a_layout, a_idx, a_val, *a_tail,
+        *c_static, c_h, *c_layout, c_out, c_before, *c_tail,
+    )  # fmt: skip
+    for value in squares:
+        if not np.isfinite(value):
+            return squares, -2
+    params, g, m, v, steps, lrs, offs, beta1, beta2, eps, masters = adam_args
+    bad = adam_step(params, g, m, v, steps, lrs, offs, beta1, beta2, eps, masters, _CHECK)
+    if bad == -1:
+        _add_stats(stats, squares, n_actor, a_res, c_res, delta)
+    return squares, bad
 
 
 @njit(cache=True)
@@ -570,7 +517,7 @@ class KernelAdam(th.optim.Adam):
 
     def step_arguments(self) -> tuple | None:
         """The arguments of :func:`adam_step` for this step (``check`` aside), for a caller that takes the
-        step inside its own compiled call (:func:`online_update_step`); None where only :meth:`checked_step`
+        step inside its own compiled call (:func:`online_td_step_bundled`); None where only :meth:`checked_step`
         applies (no compiled path, or gradients that are not one flat buffer), and before the first step
         (which makes the state: a step refused before it leaves the optimizer as it was)."""
         if self._views is None:
