@@ -196,6 +196,136 @@ def _head_action(net: CoagentNetwork, values: th.Tensor) -> th.Tensor:
     return values
 
 
+class _AsyncPhase:
+    """One phase of Algorithm 3 in torch for one network (:meth:`TorchBackend.async_phase`): the units as tensors,
+    a tick at a time, written back to the :class:`UnitState` at the end."""
+
+    def __init__(
+        self,
+        backend: Backend,
+        name: str,
+        x: th.Tensor | np.ndarray,
+        units: UnitState,
+        settings: AsyncSettings,
+        traces: EligibilityTraces | None,
+        events: np.ndarray,
+    ) -> None:
+        net = self.net = backend.networks[name]
+        param = net.weights[0]
+        self.device, self.dtype = param.device, param.dtype
+        self.x = self.tensor(x)
+        self.n = self.x.shape[0]
+        self.n_hidden = len(net.hidden_sizes)
+        self.last = net.n_layers - 1
+        self.name, self.units, self.settings, self.traces, self.events = name, units, settings, traces, events
+        width = sum(net.hidden_sizes)
+        self.hiddens = list(th.split(self.tensor(units.hidden), net.hidden_sizes, dim=1)) if self.n_hidden else []
+        self.values = self.tensor(units.output)
+        momentum = self.tensor(units.momentum)
+        self.g_hidden = list(th.split(momentum[:, :width], net.hidden_sizes, dim=1)) if self.n_hidden else []
+        self.g_out = momentum[:, width:]
+        self.sampled = th.as_tensor(units.sampled, device=self.device)
+        self.queue = th.as_tensor(units.queue, device=self.device, dtype=self.dtype)
+        self.queue_len = th.as_tensor(units.queue_len, device=self.device)
+        self.critic = name == "critic"
+        self.n_envs = self.n if traces is None else traces.n_envs
+
+    def tensor(self, array: Any) -> th.Tensor:
+        return th.as_tensor(array, device=self.device, dtype=self.dtype)
+
+    def coefficient(self, potential: th.Tensor) -> th.Tensor:
+        # eq. 17: the critic's local gradients carry (A - A_bar), A_bar the mean at the current H^{L-1}
+        if self.critic:
+            return (self.values[:, 0] - potential[:, 0]).reshape(-1, 1)
+        return th.ones((self.n, 1), device=self.device, dtype=self.dtype)
+
+    def output_tick(self, clamped: bool, deterministic: bool, normal: Any, uniform: Any, decay: float) -> None:
+        """Lines 22-24 (sampled) or 33-34 (clamped): the output unit, its momentum (eq. 12) and trace (eq. 13)."""
+        net, settings = self.net, self.settings
+        inputs = [self.x, *self.hiddens]
+        potential = net.potential(self.last, inputs[-1])
+        if not clamped:
+            if deterministic:
+                new = net.head.mode(potential)
+            else:
+                new = net.head.sample(
+                    potential,
+                    normal=None if normal is None else self.tensor(normal),
+                    uniform=None if uniform is None else self.tensor(uniform),
+                )
+            new_values = new.to(self.dtype).reshape(self.n, -1)
+            change = output_change(net.head, self.values, new_values)
+            if not isinstance(net.head, GaussianHead):  # an episode's first choice is a change (from 0 for a Gaussian)
+                change = th.where(self.sampled.reshape(-1, 1), change, th.ones_like(change))
+            self.g_out = unit_momentum(self.g_out, change, settings.beta)
+            self.values = new_values
+            self.sampled = th.ones_like(self.sampled)
+        else:
+            self.g_out = settings.beta * self.g_out
+        if self.traces is not None:
+            scale = potential_scale(net.head, trace_scale(self.g_out, settings.eps, settings.alpha))
+            signal = net.head.signal(potential, _head_action(net, self.values)) * scale * self.coefficient(potential)
+            self.traces.weights[self.name][self.last].mul_(decay).add_(inputs[-1].unsqueeze(-1) * signal.unsqueeze(-2))
+            self.traces.biases[self.name][self.last].mul_(decay).add_(signal)
+
+    def hidden_tick(self, active: th.Tensor, step_sizes: list[float], decay: float) -> None:
+        """Line 25/35: one HIDDEN_UNITS_UPDATE (lines 6-12) of every hidden layer ``active`` picks: eq. 8's step,
+        the momentum (eq. 12), then the traces (eq. 13) and a queued TD error."""
+        net, settings = self.net, self.settings
+        action = _head_action(net, self.values)
+        signals, means, _ = net.unit_signals(self.x, self.hiddens, action)
+        grads = net.hidden_gradient(self.hiddens, signals, means)
+        for layer in range(self.n_hidden):
+            on = active[:, layer : layer + 1].to(self.dtype)
+            change = step_sizes[layer] * grads[layer] * on  # eq. 8
+            self.hiddens[layer] = self.hiddens[layer] + change
+            moved = unit_momentum(self.g_hidden[layer], change, settings.beta)  # eq. 12
+            self.g_hidden[layer] = th.where(on > 0, moved, self.g_hidden[layer])
+        if self.traces is None:
+            return
+        signals, _, potential = net.unit_signals(self.x, self.hiddens, action)
+        coef = self.coefficient(potential)
+        inputs = [self.x, *self.hiddens]
+        for layer in range(self.n_hidden):
+            on = active[:, layer]
+            scale = trace_scale(self.g_hidden[layer], settings.eps, settings.alpha)  # eq. 13
+            signal = signals[layer] * scale * coef
+            zw, zb = self.traces.weights[self.name][layer], self.traces.biases[self.name][layer]
+            keep = th.where(on, decay, 1.0).to(self.dtype)
+            add = on.to(self.dtype).reshape(-1, 1)
+            zw.mul_(keep.reshape(-1, 1, 1)).add_(inputs[layer].unsqueeze(-1) * (signal * add).unsqueeze(-2))
+            zb.mul_(keep.reshape(-1, 1)).add_(signal * add)
+            self.pop_queued(layer, on, zw, zb)
+
+    def pop_queued(self, layer: int, on: th.Tensor, zw: th.Tensor, zb: th.Tensor) -> None:
+        """Lines 10-12: a queued TD error, applied with the layer's trace as it is now."""
+        queue, queue_len, net = self.queue, self.queue_len, self.net
+        pop = on & (queue_len[:, layer] > 0)
+        if not bool(pop.any()):
+            return
+        delta = th.where(pop, queue[:, layer, 0], th.zeros((), device=self.device, dtype=self.dtype)) / self.n_envs
+        net.weights[layer].grad.sub_(th.tensordot(delta, zw, dims=1))  # type: ignore[union-attr]
+        net.biases[layer].grad.sub_(th.tensordot(delta, zb, dims=1))  # type: ignore[union-attr]
+        self.events[layer] = True
+        rows = th.nonzero(pop).reshape(-1)
+        queue[rows, layer] = th.roll(queue[rows, layer], -1, dims=-1)
+        queue[rows, layer, -1] = 0.0
+        queue_len[rows, layer] -= 1
+
+    def finish(self) -> np.ndarray:
+        """The units written back; :return: the output layer's potential."""
+        units = self.units
+        potential = self.net.potential(self.last, self.hiddens[-1] if self.n_hidden else self.x)
+        if self.n_hidden:
+            units.hidden[:] = th.cat(self.hiddens, dim=1).cpu().numpy()
+        units.output[:] = self.values.cpu().numpy()
+        units.sampled[:] = self.sampled.cpu().numpy()
+        units.momentum[:] = th.cat([*self.g_hidden, self.g_out], dim=1).cpu().numpy()
+        units.queue[:] = self.queue.cpu().numpy()
+        units.queue_len[:] = self.queue_len.cpu().numpy()
+        return potential.cpu().numpy()
+
+
 @th.no_grad()
 def torch_async_phase(
     backend: Backend,
@@ -211,105 +341,20 @@ def torch_async_phase(
     deterministic: bool,
     rng: np.random.Generator,
 ) -> np.ndarray:
-    """:meth:`Backend.async_phase` in torch, on the networks' device (the kernel's reference)."""
-    net = backend.networks[name]
-    param = net.weights[0]
-    device, dtype = param.device, param.dtype
-    tensor = lambda a: th.as_tensor(a, device=device, dtype=dtype)  # noqa: E731
-    x = tensor(x)
-    n = x.shape[0]
-    n_hidden = len(net.hidden_sizes)
-    last = net.n_layers - 1
-    normal, uniform, schedule = backend.async_draws(name, n, settings, clamped, deterministic, rng)
-    hiddens = list(th.split(tensor(units.hidden), net.hidden_sizes, dim=1)) if n_hidden else []
-    values = tensor(units.output)
-    momentum = tensor(units.momentum)
-    g_hidden = list(th.split(momentum[:, : sum(net.hidden_sizes)], net.hidden_sizes, dim=1)) if n_hidden else []
-    g_out = momentum[:, sum(net.hidden_sizes) :]
-    sampled = th.as_tensor(units.sampled, device=device)
-    queue = th.as_tensor(units.queue, device=device, dtype=dtype)
-    queue_len = th.as_tensor(units.queue_len, device=device)
-    critic = name == "critic"
-    n_envs = n if traces is None else traces.n_envs
-
-    def coefficient(potential: th.Tensor) -> th.Tensor:
-        # eq. 17: the critic's local gradients carry (A - A_bar), A_bar the mean at the current H^{L-1}
-        return (values[:, 0] - potential[:, 0]).reshape(-1, 1) if critic else th.ones((n, 1), device=device, dtype=dtype)
-
+    """:meth:`Backend.async_phase` in torch, on the networks' device (the kernel's reference): N' ticks of the
+    output unit, then the hidden layers the schedule picks."""
+    phase = _AsyncPhase(backend, name, x, units, settings, traces, events)
+    normal, uniform, schedule = backend.async_draws(name, phase.n, settings, clamped, deterministic, rng)
     for tick in range(settings.n_ticks):
-        inputs = [x, *hiddens]
-        potential = net.potential(last, inputs[-1])
-        # lines 22-24 (sampled) or 33-34 (clamped): the output unit, its momentum and trace
-        if not clamped:
-            if deterministic:
-                new = net.head.mode(potential)
-            else:
-                new = net.head.sample(
-                    potential,
-                    normal=None if normal is None else tensor(normal[tick]),
-                    uniform=None if uniform is None else tensor(uniform[tick]),
-                )
-            new_values = new.to(dtype).reshape(n, -1)
-            change = output_change(net.head, values, new_values)
-            if not isinstance(net.head, GaussianHead):  # an episode's first choice is a change (from 0 for a Gaussian)
-                change = th.where(sampled.reshape(-1, 1), change, th.ones_like(change))
-            g_out = unit_momentum(g_out, change, settings.beta)
-            values = new_values
-            sampled = th.ones_like(sampled)
-        else:
-            g_out = settings.beta * g_out
-        if traces is not None:
-            scale = potential_scale(net.head, trace_scale(g_out, settings.eps, settings.alpha))
-            signal = net.head.signal(potential, _head_action(net, values)) * scale * coefficient(potential)
-            traces.weights[name][last].mul_(decay).add_(inputs[-1].unsqueeze(-1) * signal.unsqueeze(-2))
-            traces.biases[name][last].mul_(decay).add_(signal)
-        if not n_hidden:
+        phase.output_tick(
+            clamped, deterministic, None if normal is None else normal[tick], None if uniform is None else uniform[tick],
+            decay,
+        )  # fmt: skip
+        if not phase.n_hidden:
             continue
-        # line 25/35: one HIDDEN_UNITS_UPDATE of every hidden layer the schedule picks (lines 6-12)
         if schedule is None:
-            active = th.ones((n, n_hidden), dtype=th.bool, device=device)
+            active = th.ones((phase.n, phase.n_hidden), dtype=th.bool, device=phase.device)
         else:
-            active = th.as_tensor(schedule[tick] < settings.update_prob, device=device)
-        action = _head_action(net, values)
-        signals, means, _ = net.unit_signals(x, hiddens, action)
-        grads = net.hidden_gradient(hiddens, signals, means)
-        for layer in range(n_hidden):
-            on = active[:, layer : layer + 1].to(dtype)
-            change = step_sizes[layer] * grads[layer] * on  # eq. 8
-            hiddens[layer] = hiddens[layer] + change
-            moved = unit_momentum(g_hidden[layer], change, settings.beta)  # eq. 12
-            g_hidden[layer] = th.where(on > 0, moved, g_hidden[layer])
-        if traces is None:
-            continue
-        signals, _, potential = net.unit_signals(x, hiddens, action)
-        coef = coefficient(potential)
-        inputs = [x, *hiddens]
-        for layer in range(n_hidden):
-            on = active[:, layer]
-            scale = trace_scale(g_hidden[layer], settings.eps, settings.alpha)  # eq. 13
-            signal = signals[layer] * scale * coef
-            zw, zb = traces.weights[name][layer], traces.biases[name][layer]
-            keep = th.where(on, decay, 1.0).to(dtype)
-            add = on.to(dtype).reshape(-1, 1)
-            zw.mul_(keep.reshape(-1, 1, 1)).add_(inputs[layer].unsqueeze(-1) * (signal * add).unsqueeze(-2))
-            zb.mul_(keep.reshape(-1, 1)).add_(signal * add)
-            # lines 10-12: a queued TD error, applied with the trace as it is now
-            pop = on & (queue_len[:, layer] > 0)
-            if bool(pop.any()):
-                delta = th.where(pop, queue[:, layer, 0], th.zeros((), device=device, dtype=dtype)) / n_envs
-                net.weights[layer].grad.sub_(th.tensordot(delta, zw, dims=1))  # type: ignore[union-attr]
-                net.biases[layer].grad.sub_(th.tensordot(delta, zb, dims=1))  # type: ignore[union-attr]
-                events[layer] = True
-                rows = th.nonzero(pop).reshape(-1)
-                queue[rows, layer] = th.roll(queue[rows, layer], -1, dims=-1)
-                queue[rows, layer, -1] = 0.0
-                queue_len[rows, layer] -= 1
-    potential = net.potential(last, hiddens[-1] if n_hidden else x)
-    if n_hidden:
-        units.hidden[:] = th.cat(hiddens, dim=1).cpu().numpy()
-    units.output[:] = values.cpu().numpy()
-    units.sampled[:] = sampled.cpu().numpy()
-    units.momentum[:] = th.cat([*g_hidden, g_out], dim=1).cpu().numpy()
-    units.queue[:] = queue.cpu().numpy()
-    units.queue_len[:] = queue_len.cpu().numpy()
-    return potential.cpu().numpy()
+            active = th.as_tensor(schedule[tick] < settings.update_prob, device=phase.device)
+        phase.hidden_tick(active, step_sizes, decay)
+    return phase.finish()
