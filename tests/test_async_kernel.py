@@ -14,7 +14,8 @@ import torch as th
 from gymnasium import spaces
 
 from sb3_mapprop.async_mapprop.state import QUEUE_CAPACITY, UnitState
-from sb3_mapprop.common.backends import Backend, KernelBackend, torch_async_phase
+from sb3_mapprop.common.backends import KernelBackend, TorchBackend
+from sb3_mapprop.common.backends.torch import torch_async_phase
 from sb3_mapprop.common.coagent import AsyncSettings
 from sb3_mapprop.common.policies import MAPPropPolicy
 from sb3_mapprop.common.traces import EligibilityTraces
@@ -175,7 +176,7 @@ def test_deliver_matches_torch(layers, n):
             for g, saved in zip(backend._grads, start, strict=True):
                 g[:] = saved
             events = np.zeros(backend.networks[name].n_layers, dtype=bool)
-            deliver = Backend.async_deliver if key == "torch" else KernelBackend.async_deliver
+            deliver = TorchBackend.async_deliver if key == "torch" else KernelBackend.async_deliver
             deliver(backend, name, deltas, envs, traces, events, layers, units[key])
             result[key] = ([g.copy() for g in backend._grads], events)
         for gk, gt in zip(result["kernel"][0], result["torch"][0], strict=True):
