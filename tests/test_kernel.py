@@ -231,3 +231,23 @@ def test_adam_step_flushes_tiny_moments_and_still_equals_torch_adam():
         assert not (m_a.abs() < tiny).logical_and(m_a != 0).any()  # ours were flushed to zero
         assert torch.allclose(m_a, m_b, atol=1e-30)
         assert torch.allclose(opt_a.state[pa]["exp_avg_sq"], opt_b.state[pb]["exp_avg_sq"], rtol=1e-5, atol=1e-30)
+
+
+@pytest.mark.parametrize("n_batch", [1, 3, 4, 9])
+def test_register_blocks_compute_the_product_at_every_width(n_batch):
+    """The generated blocks (4 x 16 and 4 x 8 for groups of four samples; 32, 16, 8 for one) and their
+    remainders add ``A[n, ac:ac+k] @ M`` into ``out[n, oc:oc+m]`` and write nothing else."""
+    rng = np.random.default_rng(n_batch)
+    k, ac, oc = 11, 2, 3
+    for m in [1, 7, 8, 9, 15, 16, 17, 24, 31, 32, 33, 40, 47, 48, 56, 63, 64, 65]:
+        A = rng.standard_normal((n_batch, ac + k + 1)).astype(np.float32)
+        M = rng.standard_normal((k, m)).astype(np.float32)
+        out = rng.standard_normal((n_batch, oc + m + 2)).astype(np.float32)
+        want = out.astype(np.float64)
+        want[:, oc : oc + m] += A[:, ac : ac + k].astype(np.float64) @ M.astype(np.float64)
+        n4 = n_batch - n_batch % 4
+        for n0 in range(0, n4, 4):
+            kernel._vm4(A, ac, k, M, out, oc, n0)
+        for n0 in range(n4, n_batch):
+            kernel._vm1(A, ac, k, M, out, oc, n0)
+        np.testing.assert_allclose(out, want, rtol=1e-5, atol=1e-5, err_msg=f"m={m}")

@@ -14,8 +14,8 @@ unit signals of every layer (output last) are concatenated with ``uoffs``.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
+from sb3_mapprop.common.jit import njit
 from sb3_mapprop.common.kernel import _exp_nonpos, _softplus, _transposed
 
 HEAD_CATEGORICAL = 0  # as sb3_mapprop.common.kernel's codes

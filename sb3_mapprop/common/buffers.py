@@ -8,10 +8,11 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from numba import njit
 from stable_baselines3.common.buffers import DictRolloutBuffer, RolloutBuffer
 from stable_baselines3.common.vec_env import VecNormalize
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs
+
+from sb3_mapprop.common.jit import njit
 
 # what SB3's RolloutBuffer.get flattens, and the hidden values added here
 _ARRAYS = ("actions", "values", "log_probs", "advantages", "returns")

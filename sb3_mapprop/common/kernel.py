@@ -15,10 +15,14 @@ potentials and unit signals of all layers (output last) likewise with ``uoffs``.
 
 from __future__ import annotations
 
+import linecache
+
 import numba
 import numpy as np
-from numba import njit, types
+from numba import types
 from numba.experimental import structref
+
+from sb3_mapprop.common.jit import njit
 
 HEAD_CATEGORICAL = 0
 HEAD_GAUSSIAN = 1
@@ -36,7 +40,7 @@ _FM_SUM = _FM | {"reassoc"}  # for reductions only: lets a sum vectorise (in ano
 def _with_slp(dispatcher):
     """Compile ``dispatcher`` (and what it compiles inside) with LLVM's SLP vectoriser, which numba leaves
     off by default (``NUMBA_SLP_VECTORIZE``): it turns the unrolled register blocks of :func:`_vm4` /
-    :func:`_vm1` into vector instructions (4x there). Only this dispatcher's compilations see the
+    :func:`_vm1` into vector instructions. Only this dispatcher's compilations see the
     setting; the global is restored after each."""
     compile_ = dispatcher.compile
 
@@ -72,9 +76,9 @@ class ArgBundle(structref.StructRefProxy):
     """
     A compiled call's constant arguments (a nested tuple of arrays and scalars, ``items``), held as one object.
 
-    numba converts each array argument on every call (about 0.1 us each): the per-step update's ~100 arrays
-    cost about 10 us a call as arguments, one bundle of them about 1 us. The arrays are referenced, not
-    copied, so in-place changes (an optimizer step, a rate refreshed) are seen. Made by :func:`make_bundle`.
+    numba converts each array argument on every call: one bundle is converted instead of the per-step
+    update's ~100 arrays. The arrays are referenced, not copied, so in-place changes (an optimizer step, a
+    rate refreshed) are seen. Made by :func:`make_bundle`.
     """
 
 
@@ -114,7 +118,7 @@ _L2 = np.float32(2.0000714765e-1)
 _L1 = np.float32(-2.4999993993e-1)
 _L0 = np.float32(3.3333331174e-1)
 # Arguments the compiled callers pass as constants: numpy scalars, not Python literals, so that the callee
-# is typed (and compiled, minutes cold) once for these and the Python-side calls' int64 / float64 / bool.
+# is typed (and compiled) once for these and the Python-side calls' int64 / float64 / bool.
 # Every callee converts them with np.float32 first, so the arithmetic is unchanged.
 _ZERO = np.int64(0)
 _GAUSSIAN = np.int64(HEAD_GAUSSIAN)
@@ -158,147 +162,49 @@ def _relu(p):
     return max(p, _F0), (_F1 if p > _F0 else _F0)
 
 
-@_kernel(inline="always")
-def _softplus16(p_row, m_row, s_row, k0):
-    """``_softplus_at`` on 16 consecutive columns: all loads, then the arithmetic, then all stores (the
-    views may alias for all LLVM knows, so only this order lets the SLP vectoriser combine them)."""
-    p0, p1, p2, p3, p4, p5, p6, p7, p8, p9, p10, p11, p12, p13, p14, p15 = (
-        p_row[k0 + 0],
-        p_row[k0 + 1],
-        p_row[k0 + 2],
-        p_row[k0 + 3],
-        p_row[k0 + 4],
-        p_row[k0 + 5],
-        p_row[k0 + 6],
-        p_row[k0 + 7],
-        p_row[k0 + 8],
-        p_row[k0 + 9],
-        p_row[k0 + 10],
-        p_row[k0 + 11],
-        p_row[k0 + 12],
-        p_row[k0 + 13],
-        p_row[k0 + 14],
-        p_row[k0 + 15],
-    )
-    m0, s0 = _softplus(p0)
-    m1, s1 = _softplus(p1)
-    m2, s2 = _softplus(p2)
-    m3, s3 = _softplus(p3)
-    m4, s4 = _softplus(p4)
-    m5, s5 = _softplus(p5)
-    m6, s6 = _softplus(p6)
-    m7, s7 = _softplus(p7)
-    m8, s8 = _softplus(p8)
-    m9, s9 = _softplus(p9)
-    m10, s10 = _softplus(p10)
-    m11, s11 = _softplus(p11)
-    m12, s12 = _softplus(p12)
-    m13, s13 = _softplus(p13)
-    m14, s14 = _softplus(p14)
-    m15, s15 = _softplus(p15)
-    m_row[k0 + 0] = m0
-    m_row[k0 + 1] = m1
-    m_row[k0 + 2] = m2
-    m_row[k0 + 3] = m3
-    m_row[k0 + 4] = m4
-    m_row[k0 + 5] = m5
-    m_row[k0 + 6] = m6
-    m_row[k0 + 7] = m7
-    m_row[k0 + 8] = m8
-    m_row[k0 + 9] = m9
-    m_row[k0 + 10] = m10
-    m_row[k0 + 11] = m11
-    m_row[k0 + 12] = m12
-    m_row[k0 + 13] = m13
-    m_row[k0 + 14] = m14
-    m_row[k0 + 15] = m15
-    s_row[k0 + 0] = s0
-    s_row[k0 + 1] = s1
-    s_row[k0 + 2] = s2
-    s_row[k0 + 3] = s3
-    s_row[k0 + 4] = s4
-    s_row[k0 + 5] = s5
-    s_row[k0 + 6] = s6
-    s_row[k0 + 7] = s7
-    s_row[k0 + 8] = s8
-    s_row[k0 + 9] = s9
-    s_row[k0 + 10] = s10
-    s_row[k0 + 11] = s11
-    s_row[k0 + 12] = s12
-    s_row[k0 + 13] = s13
-    s_row[k0 + 14] = s14
-    s_row[k0 + 15] = s15
+# The register blocks below are straight-line code, each accumulator a local (so a register): what the SLP
+# vectoriser turns into vector instructions. They are written out from their shapes when the module is
+# imported, then compiled like any kernel (same statements, in the same order, as written by hand).
 
 
-@_kernel(inline="always")
-def _relu16(p_row, m_row, s_row, k0):
-    """``_relu_at`` on 16 consecutive columns (see ``_softplus16``)."""
-    p0, p1, p2, p3, p4, p5, p6, p7, p8, p9, p10, p11, p12, p13, p14, p15 = (
-        p_row[k0 + 0],
-        p_row[k0 + 1],
-        p_row[k0 + 2],
-        p_row[k0 + 3],
-        p_row[k0 + 4],
-        p_row[k0 + 5],
-        p_row[k0 + 6],
-        p_row[k0 + 7],
-        p_row[k0 + 8],
-        p_row[k0 + 9],
-        p_row[k0 + 10],
-        p_row[k0 + 11],
-        p_row[k0 + 12],
-        p_row[k0 + 13],
-        p_row[k0 + 14],
-        p_row[k0 + 15],
+def _generated(source: str, doc: str):
+    """The function defined by ``source`` in this module's globals, documented ``doc`` (its source is
+    registered with ``linecache``, so tracebacks and numba's errors show it)."""
+    name = source.split("def ", 1)[1].split("(", 1)[0]
+    filename = f"<{__name__}.{name}, generated>"
+    linecache.cache[filename] = (len(source), None, source.splitlines(True), filename)
+    namespace: dict = {}
+    exec(compile(source, filename, "exec"), globals(), namespace)
+    fn = namespace[name]
+    fn.__doc__ = doc
+    return fn
+
+
+def _unit16_source(name: str, unit: str) -> str:
+    cols = range(16)
+    return "\n".join(
+        [
+            f"def {name}(p_row, m_row, s_row, k0):",
+            f"    {', '.join(f'p{j}' for j in cols)} = ({', '.join(f'p_row[k0 + {j}]' for j in cols)})",
+            *(f"    m{j}, s{j} = {unit}(p{j})" for j in cols),
+            *(f"    m_row[k0 + {j}] = m{j}" for j in cols),
+            *(f"    s_row[k0 + {j}] = s{j}" for j in cols),
+        ]
     )
-    m0, s0 = _relu(p0)
-    m1, s1 = _relu(p1)
-    m2, s2 = _relu(p2)
-    m3, s3 = _relu(p3)
-    m4, s4 = _relu(p4)
-    m5, s5 = _relu(p5)
-    m6, s6 = _relu(p6)
-    m7, s7 = _relu(p7)
-    m8, s8 = _relu(p8)
-    m9, s9 = _relu(p9)
-    m10, s10 = _relu(p10)
-    m11, s11 = _relu(p11)
-    m12, s12 = _relu(p12)
-    m13, s13 = _relu(p13)
-    m14, s14 = _relu(p14)
-    m15, s15 = _relu(p15)
-    m_row[k0 + 0] = m0
-    m_row[k0 + 1] = m1
-    m_row[k0 + 2] = m2
-    m_row[k0 + 3] = m3
-    m_row[k0 + 4] = m4
-    m_row[k0 + 5] = m5
-    m_row[k0 + 6] = m6
-    m_row[k0 + 7] = m7
-    m_row[k0 + 8] = m8
-    m_row[k0 + 9] = m9
-    m_row[k0 + 10] = m10
-    m_row[k0 + 11] = m11
-    m_row[k0 + 12] = m12
-    m_row[k0 + 13] = m13
-    m_row[k0 + 14] = m14
-    m_row[k0 + 15] = m15
-    s_row[k0 + 0] = s0
-    s_row[k0 + 1] = s1
-    s_row[k0 + 2] = s2
-    s_row[k0 + 3] = s3
-    s_row[k0 + 4] = s4
-    s_row[k0 + 5] = s5
-    s_row[k0 + 6] = s6
-    s_row[k0 + 7] = s7
-    s_row[k0 + 8] = s8
-    s_row[k0 + 9] = s9
-    s_row[k0 + 10] = s10
-    s_row[k0 + 11] = s11
-    s_row[k0 + 12] = s12
-    s_row[k0 + 13] = s13
-    s_row[k0 + 14] = s14
-    s_row[k0 + 15] = s15
+
+
+_softplus16 = _kernel(
+    _generated(
+        _unit16_source("_softplus16", "_softplus"),
+        """``_softplus`` on the 16 columns ``k0:k0+16`` of row views: all loads, then the arithmetic, then all
+        stores (the views may alias for all LLVM knows, so only this order lets the SLP vectoriser combine them).""",
+    ),
+    inline="always",
+)
+_relu16 = _kernel(
+    _generated(_unit16_source("_relu16", "_relu"), """``_relu`` on 16 columns (see ``_softplus16``)."""),
+    inline="always",
+)
 
 
 @_kernel
@@ -307,8 +213,8 @@ def _activate(pot, mean, slope, start, stop, act):
     views (see ``_softplus16``), the rest one by one.
 
     A compiled call of its own, not inlined: its two 16-wide blocks expanded at each of its three call
-    sites cost most of a cold start's compilation (minutes); one call per layer and settle step is not
-    measurable (``benchmarks.ab_learn``)."""
+    sites would be most of a cold start's compilation, and one call per layer and settle step is not
+    measurable."""
     n_batch = pot.shape[0]
     width = stop - start
     w16 = width - width % 16
@@ -328,522 +234,94 @@ def _activate(pot, mean, slope, start, stop, act):
                 m_row[k], s_row[k] = _relu(p_row[k])
 
 
-@_kernel
-def _vm4(A, ac, k, M, out, oc, n0):
-    """Rows n0..n0+3: ``out[n, oc:oc+m] += A[n, ac:ac+k] @ M`` (M is (k, m)), blocks of 4 x 16 (then 8)
-    accumulators held in locals, so in registers, each row of M loaded once for four samples; the SLP
-    vectoriser turns each group of lines into vector operations; leftover columns by a plain loop. The
-    sample rows are viewed once and indexed unsigned (see :func:`_vm1`)."""
-    m = M.shape[1]
-    c0 = 0
-    while c0 + 16 <= m:
-        o0 = out[n0 + 0, oc + c0 : oc + c0 + 16]
-        o1 = out[n0 + 1, oc + c0 : oc + c0 + 16]
-        o2 = out[n0 + 2, oc + c0 : oc + c0 + 16]
-        o3 = out[n0 + 3, oc + c0 : oc + c0 + 16]
-        a0_0, a0_1, a0_2, a0_3, a0_4, a0_5, a0_6, a0_7, a0_8, a0_9, a0_10, a0_11, a0_12, a0_13, a0_14, a0_15 = (
-            o0[0],
-            o0[1],
-            o0[2],
-            o0[3],
-            o0[4],
-            o0[5],
-            o0[6],
-            o0[7],
-            o0[8],
-            o0[9],
-            o0[10],
-            o0[11],
-            o0[12],
-            o0[13],
-            o0[14],
-            o0[15],
-        )
-        a1_0, a1_1, a1_2, a1_3, a1_4, a1_5, a1_6, a1_7, a1_8, a1_9, a1_10, a1_11, a1_12, a1_13, a1_14, a1_15 = (
-            o1[0],
-            o1[1],
-            o1[2],
-            o1[3],
-            o1[4],
-            o1[5],
-            o1[6],
-            o1[7],
-            o1[8],
-            o1[9],
-            o1[10],
-            o1[11],
-            o1[12],
-            o1[13],
-            o1[14],
-            o1[15],
-        )
-        a2_0, a2_1, a2_2, a2_3, a2_4, a2_5, a2_6, a2_7, a2_8, a2_9, a2_10, a2_11, a2_12, a2_13, a2_14, a2_15 = (
-            o2[0],
-            o2[1],
-            o2[2],
-            o2[3],
-            o2[4],
-            o2[5],
-            o2[6],
-            o2[7],
-            o2[8],
-            o2[9],
-            o2[10],
-            o2[11],
-            o2[12],
-            o2[13],
-            o2[14],
-            o2[15],
-        )
-        a3_0, a3_1, a3_2, a3_3, a3_4, a3_5, a3_6, a3_7, a3_8, a3_9, a3_10, a3_11, a3_12, a3_13, a3_14, a3_15 = (
-            o3[0],
-            o3[1],
-            o3[2],
-            o3[3],
-            o3[4],
-            o3[5],
-            o3[6],
-            o3[7],
-            o3[8],
-            o3[9],
-            o3[10],
-            o3[11],
-            o3[12],
-            o3[13],
-            o3[14],
-            o3[15],
-        )
-        A0 = A[n0 + 0, ac : ac + k]
-        A1 = A[n0 + 1, ac : ac + k]
-        A2 = A[n0 + 2, ac : ac + k]
-        A3 = A[n0 + 3, ac : ac + k]
-        for i in range(np.uint64(k)):
-            row = M[i, c0 : c0 + 16]
-            x0 = A0[i]
-            x1 = A1[i]
-            x2 = A2[i]
-            x3 = A3[i]
-            a0_0 += x0 * row[0]
-            a0_1 += x0 * row[1]
-            a0_2 += x0 * row[2]
-            a0_3 += x0 * row[3]
-            a0_4 += x0 * row[4]
-            a0_5 += x0 * row[5]
-            a0_6 += x0 * row[6]
-            a0_7 += x0 * row[7]
-            a0_8 += x0 * row[8]
-            a0_9 += x0 * row[9]
-            a0_10 += x0 * row[10]
-            a0_11 += x0 * row[11]
-            a0_12 += x0 * row[12]
-            a0_13 += x0 * row[13]
-            a0_14 += x0 * row[14]
-            a0_15 += x0 * row[15]
-            a1_0 += x1 * row[0]
-            a1_1 += x1 * row[1]
-            a1_2 += x1 * row[2]
-            a1_3 += x1 * row[3]
-            a1_4 += x1 * row[4]
-            a1_5 += x1 * row[5]
-            a1_6 += x1 * row[6]
-            a1_7 += x1 * row[7]
-            a1_8 += x1 * row[8]
-            a1_9 += x1 * row[9]
-            a1_10 += x1 * row[10]
-            a1_11 += x1 * row[11]
-            a1_12 += x1 * row[12]
-            a1_13 += x1 * row[13]
-            a1_14 += x1 * row[14]
-            a1_15 += x1 * row[15]
-            a2_0 += x2 * row[0]
-            a2_1 += x2 * row[1]
-            a2_2 += x2 * row[2]
-            a2_3 += x2 * row[3]
-            a2_4 += x2 * row[4]
-            a2_5 += x2 * row[5]
-            a2_6 += x2 * row[6]
-            a2_7 += x2 * row[7]
-            a2_8 += x2 * row[8]
-            a2_9 += x2 * row[9]
-            a2_10 += x2 * row[10]
-            a2_11 += x2 * row[11]
-            a2_12 += x2 * row[12]
-            a2_13 += x2 * row[13]
-            a2_14 += x2 * row[14]
-            a2_15 += x2 * row[15]
-            a3_0 += x3 * row[0]
-            a3_1 += x3 * row[1]
-            a3_2 += x3 * row[2]
-            a3_3 += x3 * row[3]
-            a3_4 += x3 * row[4]
-            a3_5 += x3 * row[5]
-            a3_6 += x3 * row[6]
-            a3_7 += x3 * row[7]
-            a3_8 += x3 * row[8]
-            a3_9 += x3 * row[9]
-            a3_10 += x3 * row[10]
-            a3_11 += x3 * row[11]
-            a3_12 += x3 * row[12]
-            a3_13 += x3 * row[13]
-            a3_14 += x3 * row[14]
-            a3_15 += x3 * row[15]
-        o0[0] = a0_0
-        o0[1] = a0_1
-        o0[2] = a0_2
-        o0[3] = a0_3
-        o0[4] = a0_4
-        o0[5] = a0_5
-        o0[6] = a0_6
-        o0[7] = a0_7
-        o0[8] = a0_8
-        o0[9] = a0_9
-        o0[10] = a0_10
-        o0[11] = a0_11
-        o0[12] = a0_12
-        o0[13] = a0_13
-        o0[14] = a0_14
-        o0[15] = a0_15
-        o1[0] = a1_0
-        o1[1] = a1_1
-        o1[2] = a1_2
-        o1[3] = a1_3
-        o1[4] = a1_4
-        o1[5] = a1_5
-        o1[6] = a1_6
-        o1[7] = a1_7
-        o1[8] = a1_8
-        o1[9] = a1_9
-        o1[10] = a1_10
-        o1[11] = a1_11
-        o1[12] = a1_12
-        o1[13] = a1_13
-        o1[14] = a1_14
-        o1[15] = a1_15
-        o2[0] = a2_0
-        o2[1] = a2_1
-        o2[2] = a2_2
-        o2[3] = a2_3
-        o2[4] = a2_4
-        o2[5] = a2_5
-        o2[6] = a2_6
-        o2[7] = a2_7
-        o2[8] = a2_8
-        o2[9] = a2_9
-        o2[10] = a2_10
-        o2[11] = a2_11
-        o2[12] = a2_12
-        o2[13] = a2_13
-        o2[14] = a2_14
-        o2[15] = a2_15
-        o3[0] = a3_0
-        o3[1] = a3_1
-        o3[2] = a3_2
-        o3[3] = a3_3
-        o3[4] = a3_4
-        o3[5] = a3_5
-        o3[6] = a3_6
-        o3[7] = a3_7
-        o3[8] = a3_8
-        o3[9] = a3_9
-        o3[10] = a3_10
-        o3[11] = a3_11
-        o3[12] = a3_12
-        o3[13] = a3_13
-        o3[14] = a3_14
-        o3[15] = a3_15
-        c0 += 16
-    if c0 + 8 <= m:
-        o0 = out[n0 + 0, oc + c0 : oc + c0 + 8]
-        o1 = out[n0 + 1, oc + c0 : oc + c0 + 8]
-        o2 = out[n0 + 2, oc + c0 : oc + c0 + 8]
-        o3 = out[n0 + 3, oc + c0 : oc + c0 + 8]
-        a0_0, a0_1, a0_2, a0_3, a0_4, a0_5, a0_6, a0_7 = o0[0], o0[1], o0[2], o0[3], o0[4], o0[5], o0[6], o0[7]
-        a1_0, a1_1, a1_2, a1_3, a1_4, a1_5, a1_6, a1_7 = o1[0], o1[1], o1[2], o1[3], o1[4], o1[5], o1[6], o1[7]
-        a2_0, a2_1, a2_2, a2_3, a2_4, a2_5, a2_6, a2_7 = o2[0], o2[1], o2[2], o2[3], o2[4], o2[5], o2[6], o2[7]
-        a3_0, a3_1, a3_2, a3_3, a3_4, a3_5, a3_6, a3_7 = o3[0], o3[1], o3[2], o3[3], o3[4], o3[5], o3[6], o3[7]
-        A0 = A[n0 + 0, ac : ac + k]
-        A1 = A[n0 + 1, ac : ac + k]
-        A2 = A[n0 + 2, ac : ac + k]
-        A3 = A[n0 + 3, ac : ac + k]
-        for i in range(np.uint64(k)):
-            row = M[i, c0 : c0 + 8]
-            x0 = A0[i]
-            x1 = A1[i]
-            x2 = A2[i]
-            x3 = A3[i]
-            a0_0 += x0 * row[0]
-            a0_1 += x0 * row[1]
-            a0_2 += x0 * row[2]
-            a0_3 += x0 * row[3]
-            a0_4 += x0 * row[4]
-            a0_5 += x0 * row[5]
-            a0_6 += x0 * row[6]
-            a0_7 += x0 * row[7]
-            a1_0 += x1 * row[0]
-            a1_1 += x1 * row[1]
-            a1_2 += x1 * row[2]
-            a1_3 += x1 * row[3]
-            a1_4 += x1 * row[4]
-            a1_5 += x1 * row[5]
-            a1_6 += x1 * row[6]
-            a1_7 += x1 * row[7]
-            a2_0 += x2 * row[0]
-            a2_1 += x2 * row[1]
-            a2_2 += x2 * row[2]
-            a2_3 += x2 * row[3]
-            a2_4 += x2 * row[4]
-            a2_5 += x2 * row[5]
-            a2_6 += x2 * row[6]
-            a2_7 += x2 * row[7]
-            a3_0 += x3 * row[0]
-            a3_1 += x3 * row[1]
-            a3_2 += x3 * row[2]
-            a3_3 += x3 * row[3]
-            a3_4 += x3 * row[4]
-            a3_5 += x3 * row[5]
-            a3_6 += x3 * row[6]
-            a3_7 += x3 * row[7]
-        o0[0] = a0_0
-        o0[1] = a0_1
-        o0[2] = a0_2
-        o0[3] = a0_3
-        o0[4] = a0_4
-        o0[5] = a0_5
-        o0[6] = a0_6
-        o0[7] = a0_7
-        o1[0] = a1_0
-        o1[1] = a1_1
-        o1[2] = a1_2
-        o1[3] = a1_3
-        o1[4] = a1_4
-        o1[5] = a1_5
-        o1[6] = a1_6
-        o1[7] = a1_7
-        o2[0] = a2_0
-        o2[1] = a2_1
-        o2[2] = a2_2
-        o2[3] = a2_3
-        o2[4] = a2_4
-        o2[5] = a2_5
-        o2[6] = a2_6
-        o2[7] = a2_7
-        o3[0] = a3_0
-        o3[1] = a3_1
-        o3[2] = a3_2
-        o3[3] = a3_3
-        o3[4] = a3_4
-        o3[5] = a3_5
-        o3[6] = a3_6
-        o3[7] = a3_7
-        c0 += 8
-    for r in range(4):
-        for i in range(k):
-            x = A[n0 + r, ac + i]
-            for c in range(c0, m):
-                out[n0 + r, oc + c] += x * M[i, c]
+def _vm4_block(width: int, keyword: str) -> list[str]:
+    """:func:`_vm4`'s block of 4 rows x ``width`` columns (``keyword``: ``while`` repeats it)."""
+    rows, cols = range(4), range(width)
+    return [
+        f"    {keyword} c0 + {width} <= m:",
+        *(f"        o{r} = out[n0 + {r}, oc + c0 : oc + c0 + {width}]" for r in rows),
+        *(f"        {', '.join(f'a{r}_{j}' for j in cols)} = ({', '.join(f'o{r}[{j}]' for j in cols)})" for r in rows),
+        *(f"        A{r} = A[n0 + {r}, ac : ac + k]" for r in rows),
+        "        for i in range(np.uint64(k)):",
+        f"            row = M[i, c0 : c0 + {width}]",
+        *(f"            x{r} = A{r}[i]" for r in rows),
+        *(f"            a{r}_{j} += x{r} * row[{j}]" for r in rows for j in cols),
+        *(f"        o{r}[{j}] = a{r}_{j}" for r in rows for j in cols),
+        f"        c0 += {width}",
+    ]
 
 
-@_kernel
-def _vm1(A, ac, k, M, out, oc, n0):
-    """Row n0: ``out[n0, oc:oc+m] += A[n0, ac:ac+k] @ M``, blocks of 32, 16, 8 accumulators in locals.
+def _vm4_source() -> str:
+    return "\n".join(
+        [
+            "def _vm4(A, ac, k, M, out, oc, n0):",
+            "    m = M.shape[1]",
+            "    c0 = 0",
+            *_vm4_block(16, "while"),
+            *_vm4_block(8, "if"),
+            "    for r in range(4):",
+            "        for i in range(k):",
+            "            x = A[n0 + r, ac + i]",
+            "            for c in range(c0, m):",
+            "                out[n0 + r, oc + c] += x * M[i, c]",
+        ]
+    )
 
-    Indexed with unsigned integers (``np.uint64``), without a row view per input: numba wraps a negative
-    signed index (a compare and a select per access) and a slice normalises its bounds, work that cost
-    more than the multiply-adds here. The same arithmetic in the same order."""
-    m = M.shape[1]
-    c0 = 0
-    n = np.uint64(n0)
-    a = A[n0, ac : ac + k]
-    while c0 + 32 <= m:
-        cb = np.uint64(oc + c0)
-        mb = np.uint64(c0)
-        a0_0 = out[n, cb + np.uint64(0)]
-        a0_1 = out[n, cb + np.uint64(1)]
-        a0_2 = out[n, cb + np.uint64(2)]
-        a0_3 = out[n, cb + np.uint64(3)]
-        a0_4 = out[n, cb + np.uint64(4)]
-        a0_5 = out[n, cb + np.uint64(5)]
-        a0_6 = out[n, cb + np.uint64(6)]
-        a0_7 = out[n, cb + np.uint64(7)]
-        a0_8 = out[n, cb + np.uint64(8)]
-        a0_9 = out[n, cb + np.uint64(9)]
-        a0_10 = out[n, cb + np.uint64(10)]
-        a0_11 = out[n, cb + np.uint64(11)]
-        a0_12 = out[n, cb + np.uint64(12)]
-        a0_13 = out[n, cb + np.uint64(13)]
-        a0_14 = out[n, cb + np.uint64(14)]
-        a0_15 = out[n, cb + np.uint64(15)]
-        a0_16 = out[n, cb + np.uint64(16)]
-        a0_17 = out[n, cb + np.uint64(17)]
-        a0_18 = out[n, cb + np.uint64(18)]
-        a0_19 = out[n, cb + np.uint64(19)]
-        a0_20 = out[n, cb + np.uint64(20)]
-        a0_21 = out[n, cb + np.uint64(21)]
-        a0_22 = out[n, cb + np.uint64(22)]
-        a0_23 = out[n, cb + np.uint64(23)]
-        a0_24 = out[n, cb + np.uint64(24)]
-        a0_25 = out[n, cb + np.uint64(25)]
-        a0_26 = out[n, cb + np.uint64(26)]
-        a0_27 = out[n, cb + np.uint64(27)]
-        a0_28 = out[n, cb + np.uint64(28)]
-        a0_29 = out[n, cb + np.uint64(29)]
-        a0_30 = out[n, cb + np.uint64(30)]
-        a0_31 = out[n, cb + np.uint64(31)]
-        for i in range(np.uint64(k)):
-            x0 = a[i]
-            a0_0 += x0 * M[i, mb + np.uint64(0)]
-            a0_1 += x0 * M[i, mb + np.uint64(1)]
-            a0_2 += x0 * M[i, mb + np.uint64(2)]
-            a0_3 += x0 * M[i, mb + np.uint64(3)]
-            a0_4 += x0 * M[i, mb + np.uint64(4)]
-            a0_5 += x0 * M[i, mb + np.uint64(5)]
-            a0_6 += x0 * M[i, mb + np.uint64(6)]
-            a0_7 += x0 * M[i, mb + np.uint64(7)]
-            a0_8 += x0 * M[i, mb + np.uint64(8)]
-            a0_9 += x0 * M[i, mb + np.uint64(9)]
-            a0_10 += x0 * M[i, mb + np.uint64(10)]
-            a0_11 += x0 * M[i, mb + np.uint64(11)]
-            a0_12 += x0 * M[i, mb + np.uint64(12)]
-            a0_13 += x0 * M[i, mb + np.uint64(13)]
-            a0_14 += x0 * M[i, mb + np.uint64(14)]
-            a0_15 += x0 * M[i, mb + np.uint64(15)]
-            a0_16 += x0 * M[i, mb + np.uint64(16)]
-            a0_17 += x0 * M[i, mb + np.uint64(17)]
-            a0_18 += x0 * M[i, mb + np.uint64(18)]
-            a0_19 += x0 * M[i, mb + np.uint64(19)]
-            a0_20 += x0 * M[i, mb + np.uint64(20)]
-            a0_21 += x0 * M[i, mb + np.uint64(21)]
-            a0_22 += x0 * M[i, mb + np.uint64(22)]
-            a0_23 += x0 * M[i, mb + np.uint64(23)]
-            a0_24 += x0 * M[i, mb + np.uint64(24)]
-            a0_25 += x0 * M[i, mb + np.uint64(25)]
-            a0_26 += x0 * M[i, mb + np.uint64(26)]
-            a0_27 += x0 * M[i, mb + np.uint64(27)]
-            a0_28 += x0 * M[i, mb + np.uint64(28)]
-            a0_29 += x0 * M[i, mb + np.uint64(29)]
-            a0_30 += x0 * M[i, mb + np.uint64(30)]
-            a0_31 += x0 * M[i, mb + np.uint64(31)]
-        out[n, cb + np.uint64(0)] = a0_0
-        out[n, cb + np.uint64(1)] = a0_1
-        out[n, cb + np.uint64(2)] = a0_2
-        out[n, cb + np.uint64(3)] = a0_3
-        out[n, cb + np.uint64(4)] = a0_4
-        out[n, cb + np.uint64(5)] = a0_5
-        out[n, cb + np.uint64(6)] = a0_6
-        out[n, cb + np.uint64(7)] = a0_7
-        out[n, cb + np.uint64(8)] = a0_8
-        out[n, cb + np.uint64(9)] = a0_9
-        out[n, cb + np.uint64(10)] = a0_10
-        out[n, cb + np.uint64(11)] = a0_11
-        out[n, cb + np.uint64(12)] = a0_12
-        out[n, cb + np.uint64(13)] = a0_13
-        out[n, cb + np.uint64(14)] = a0_14
-        out[n, cb + np.uint64(15)] = a0_15
-        out[n, cb + np.uint64(16)] = a0_16
-        out[n, cb + np.uint64(17)] = a0_17
-        out[n, cb + np.uint64(18)] = a0_18
-        out[n, cb + np.uint64(19)] = a0_19
-        out[n, cb + np.uint64(20)] = a0_20
-        out[n, cb + np.uint64(21)] = a0_21
-        out[n, cb + np.uint64(22)] = a0_22
-        out[n, cb + np.uint64(23)] = a0_23
-        out[n, cb + np.uint64(24)] = a0_24
-        out[n, cb + np.uint64(25)] = a0_25
-        out[n, cb + np.uint64(26)] = a0_26
-        out[n, cb + np.uint64(27)] = a0_27
-        out[n, cb + np.uint64(28)] = a0_28
-        out[n, cb + np.uint64(29)] = a0_29
-        out[n, cb + np.uint64(30)] = a0_30
-        out[n, cb + np.uint64(31)] = a0_31
-        c0 += 32
-    if c0 + 16 <= m:
-        cb = np.uint64(oc + c0)
-        mb = np.uint64(c0)
-        a0_0 = out[n, cb + np.uint64(0)]
-        a0_1 = out[n, cb + np.uint64(1)]
-        a0_2 = out[n, cb + np.uint64(2)]
-        a0_3 = out[n, cb + np.uint64(3)]
-        a0_4 = out[n, cb + np.uint64(4)]
-        a0_5 = out[n, cb + np.uint64(5)]
-        a0_6 = out[n, cb + np.uint64(6)]
-        a0_7 = out[n, cb + np.uint64(7)]
-        a0_8 = out[n, cb + np.uint64(8)]
-        a0_9 = out[n, cb + np.uint64(9)]
-        a0_10 = out[n, cb + np.uint64(10)]
-        a0_11 = out[n, cb + np.uint64(11)]
-        a0_12 = out[n, cb + np.uint64(12)]
-        a0_13 = out[n, cb + np.uint64(13)]
-        a0_14 = out[n, cb + np.uint64(14)]
-        a0_15 = out[n, cb + np.uint64(15)]
-        for i in range(np.uint64(k)):
-            x0 = a[i]
-            a0_0 += x0 * M[i, mb + np.uint64(0)]
-            a0_1 += x0 * M[i, mb + np.uint64(1)]
-            a0_2 += x0 * M[i, mb + np.uint64(2)]
-            a0_3 += x0 * M[i, mb + np.uint64(3)]
-            a0_4 += x0 * M[i, mb + np.uint64(4)]
-            a0_5 += x0 * M[i, mb + np.uint64(5)]
-            a0_6 += x0 * M[i, mb + np.uint64(6)]
-            a0_7 += x0 * M[i, mb + np.uint64(7)]
-            a0_8 += x0 * M[i, mb + np.uint64(8)]
-            a0_9 += x0 * M[i, mb + np.uint64(9)]
-            a0_10 += x0 * M[i, mb + np.uint64(10)]
-            a0_11 += x0 * M[i, mb + np.uint64(11)]
-            a0_12 += x0 * M[i, mb + np.uint64(12)]
-            a0_13 += x0 * M[i, mb + np.uint64(13)]
-            a0_14 += x0 * M[i, mb + np.uint64(14)]
-            a0_15 += x0 * M[i, mb + np.uint64(15)]
-        out[n, cb + np.uint64(0)] = a0_0
-        out[n, cb + np.uint64(1)] = a0_1
-        out[n, cb + np.uint64(2)] = a0_2
-        out[n, cb + np.uint64(3)] = a0_3
-        out[n, cb + np.uint64(4)] = a0_4
-        out[n, cb + np.uint64(5)] = a0_5
-        out[n, cb + np.uint64(6)] = a0_6
-        out[n, cb + np.uint64(7)] = a0_7
-        out[n, cb + np.uint64(8)] = a0_8
-        out[n, cb + np.uint64(9)] = a0_9
-        out[n, cb + np.uint64(10)] = a0_10
-        out[n, cb + np.uint64(11)] = a0_11
-        out[n, cb + np.uint64(12)] = a0_12
-        out[n, cb + np.uint64(13)] = a0_13
-        out[n, cb + np.uint64(14)] = a0_14
-        out[n, cb + np.uint64(15)] = a0_15
-        c0 += 16
-    if c0 + 8 <= m:
-        cb = np.uint64(oc + c0)
-        mb = np.uint64(c0)
-        a0_0 = out[n, cb + np.uint64(0)]
-        a0_1 = out[n, cb + np.uint64(1)]
-        a0_2 = out[n, cb + np.uint64(2)]
-        a0_3 = out[n, cb + np.uint64(3)]
-        a0_4 = out[n, cb + np.uint64(4)]
-        a0_5 = out[n, cb + np.uint64(5)]
-        a0_6 = out[n, cb + np.uint64(6)]
-        a0_7 = out[n, cb + np.uint64(7)]
-        for i in range(np.uint64(k)):
-            x0 = a[i]
-            a0_0 += x0 * M[i, mb + np.uint64(0)]
-            a0_1 += x0 * M[i, mb + np.uint64(1)]
-            a0_2 += x0 * M[i, mb + np.uint64(2)]
-            a0_3 += x0 * M[i, mb + np.uint64(3)]
-            a0_4 += x0 * M[i, mb + np.uint64(4)]
-            a0_5 += x0 * M[i, mb + np.uint64(5)]
-            a0_6 += x0 * M[i, mb + np.uint64(6)]
-            a0_7 += x0 * M[i, mb + np.uint64(7)]
-        out[n, cb + np.uint64(0)] = a0_0
-        out[n, cb + np.uint64(1)] = a0_1
-        out[n, cb + np.uint64(2)] = a0_2
-        out[n, cb + np.uint64(3)] = a0_3
-        out[n, cb + np.uint64(4)] = a0_4
-        out[n, cb + np.uint64(5)] = a0_5
-        out[n, cb + np.uint64(6)] = a0_6
-        out[n, cb + np.uint64(7)] = a0_7
-        c0 += 8
-    for i in range(k):
-        x = a[i]
-        for c in range(c0, m):
-            out[n0, oc + c] += x * M[i, c]
+
+def _vm1_block(width: int, keyword: str) -> list[str]:
+    """:func:`_vm1`'s block of ``width`` columns."""
+    cols = range(width)
+    return [
+        f"    {keyword} c0 + {width} <= m:",
+        "        cb = np.uint64(oc + c0)",
+        "        mb = np.uint64(c0)",
+        *(f"        a0_{j} = out[n, cb + np.uint64({j})]" for j in cols),
+        "        for i in range(np.uint64(k)):",
+        "            x0 = a[i]",
+        *(f"            a0_{j} += x0 * M[i, mb + np.uint64({j})]" for j in cols),
+        *(f"        out[n, cb + np.uint64({j})] = a0_{j}" for j in cols),
+        f"        c0 += {width}",
+    ]
+
+
+def _vm1_source() -> str:
+    return "\n".join(
+        [
+            "def _vm1(A, ac, k, M, out, oc, n0):",
+            "    m = M.shape[1]",
+            "    c0 = 0",
+            "    n = np.uint64(n0)",
+            "    a = A[n0, ac : ac + k]",
+            *_vm1_block(32, "while"),
+            *_vm1_block(16, "if"),
+            *_vm1_block(8, "if"),
+            "    for i in range(k):",
+            "        x = a[i]",
+            "        for c in range(c0, m):",
+            "            out[n0, oc + c] += x * M[i, c]",
+        ]
+    )
+
+
+_vm4 = _kernel(
+    _generated(
+        _vm4_source(),
+        """Rows n0..n0+3: ``out[n, oc:oc+m] += A[n, ac:ac+k] @ M`` (M is (k, m)), blocks of 4 x 16 (then 8)
+        accumulators held in locals, so in registers, each row of M loaded once for four samples; the SLP
+        vectoriser turns each group of lines into vector operations; leftover columns by a plain loop. The
+        sample rows are viewed once and indexed unsigned (see :func:`_vm1`).""",
+    )
+)
+_vm1 = _kernel(
+    _generated(
+        _vm1_source(),
+        """Row n0: ``out[n0, oc:oc+m] += A[n0, ac:ac+k] @ M``, blocks of 32, 16, 8 accumulators in locals.
+
+        Indexed with unsigned integers (``np.uint64``), without a row view per input: numba wraps a negative
+        signed index (a compare and a select per access) and a slice normalises its bounds, work that cost
+        more than the multiply-adds here. The same arithmetic in the same order.""",
+    )
+)
 
 
 @_kernel(fastmath=_FM_SUM, inline="always")
@@ -1211,7 +689,7 @@ def online_update(
 ):  # fmt: skip
     """
     One online update (Algorithm 2, lines 12-19) of actor and critic in one call, for the per-step
-    algorithm, where Python's glue between the calls costs as much as a settle: :func:`settle` of
+    algorithm, where Python's glue between separate calls would rival the arithmetic: :func:`settle` of
     both (``a_h``/``c_h`` in place, outputs clamped), the critic's factor
     (:func:`sb3_mapprop.common.coagent.critic_coefficients`, same arithmetic), :func:`trace_step` of both,
     and the gradients' :func:`squared_norms`. The critic has a Gaussian head with one output.
@@ -1358,7 +836,7 @@ class KernelNetwork:
             self.head, self.temperature, self.out_var = HEAD_GAUSSIAN, 1.0, float(net.head.variance)
         self._first = net.weights[0]  # ParameterList indexing is slow; this is checked every step
         self._ptr = self._first.data_ptr()
-        # per-call constants, made once (each numpy call is about a microsecond at batch 1)
+        # per-call constants, made once (at batch 1 a numpy call rivals a kernel's arithmetic)
         self._out_std = float(np.sqrt(self.out_var))
         self._no_noise = np.zeros((0, 1, 1), dtype=np.float32)
         self._dummy_val = np.zeros((1, 1), dtype=np.float32)
@@ -1463,7 +941,7 @@ class KernelNetwork:
 @njit(cache=True)
 def all_finite(a, b):
     """Whether every entry of the float arrays ``a`` and ``b`` is finite (one compiled call for an env step's
-    observations and rewards, where two numpy sums cost several microseconds)."""
+    observations and rewards, instead of two numpy sums)."""
     for v in a.ravel():
         if not np.isfinite(v):
             return False

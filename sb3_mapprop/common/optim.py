@@ -10,11 +10,11 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
-from numba import njit
 from torch.optim import optimizer as torch_optimizer
 
 from sb3_mapprop.common import kernel
 from sb3_mapprop.common.buffers import _td_errors
+from sb3_mapprop.common.jit import njit
 
 
 # moments below this are flushed to zero: with zero gradients exp_avg decays by beta1 per step into
