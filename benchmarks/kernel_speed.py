@@ -172,12 +172,16 @@ class Step:
 
 
 def load_baseline(root: str):
-    """``sb3_mapprop/common/kernel.py`` and ``optim.py`` of another checkout, imported under other names."""
+    """``sb3_mapprop/common/kernel.py`` and ``optim.py`` (``sb3_mapprop/`` in older checkouts) of another
+    checkout, imported under other names."""
     import importlib.util
 
     mods = []
+    package = os.path.join(root, "sb3_mapprop", "common")
+    if not os.path.isdir(package):  # the layout before sb3_mapprop.common
+        package = os.path.join(root, "sb3_mapprop")
     for name in ("kernel", "optim"):
-        spec = importlib.util.spec_from_file_location(f"baseline_{name}", os.path.join(root, "sb3_mapprop", f"{name}.py"))
+        spec = importlib.util.spec_from_file_location(f"baseline_{name}", os.path.join(package, f"{name}.py"))
         mod = importlib.util.module_from_spec(spec)
         # registered first: numba's cache records the module by name and imports it again when it loads
         # the compiled code (an unregistered module is cached as '<dynamic>', which a later run cannot load)
@@ -291,6 +295,13 @@ def main() -> None:
         "process. Its rows read slow: unchanged code (sample, Adam) measured 1.4-1.7x slower this way; compare "
         "the settle with benchmarks.settle_ab (an A/A run there reads 0.94-1.01) or alternate separate runs",
     )
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=1,
+        help="with --baseline: measure baseline and new this many times each, alternating, and report each "
+        "row's best and the range of the per-round speed-ups (the noise to read a difference against)",
+    )
     args = parser.parse_args()
     th.set_num_threads(1)
     env = {k: os.environ[k] for k in ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE", "OPENBLAS_NUM_THREADS") if k in os.environ}
@@ -306,13 +317,23 @@ def main() -> None:
         )
     print()
     if args.baseline:
-        print("| batch | call | baseline us per call | new us per call | new us per sample | new GFLOP/s | speed-up |")
-        print("|---|---|---|---|---|---|---|")
+        print(
+            "| batch | call | baseline us per call | new us per call | new us per sample | new GFLOP/s | speed-up "
+            "| per-round range |"
+        )
+        print("|---|---|---|---|---|---|---|---|")
     else:
         print("| batch | call | us per call | us per sample | GFLOP/s |")
         print("|---|---|---|---|---|")
     for batch in args.batches:
-        results = {name: measure(batch, kmod, omod, args.min_time) for name, (kmod, omod) in steppers.items()}
+        rounds = [
+            {name: measure(batch, kmod, omod, args.min_time) for name, (kmod, omod) in steppers.items()}
+            for _ in range(args.rounds if args.baseline else 1)
+        ]
+        results = {  # each row's best round (a row: label, seconds, GFLOP/s)
+            name: [min(rows, key=lambda row: row[1]) for rows in zip(*(r[name] for r in rounds), strict=True)]
+            for name in steppers
+        }
         for i, (label, t, gf) in enumerate(results["new"]):
             per = "" if "Adam" in label or "norms" in label else f"{t / batch * 1e6:.1f}"
             gfs = "" if gf is None else f"{gf:.1f}"
@@ -320,8 +341,11 @@ def main() -> None:
                 # the whole step as MAPProp takes it is timed for this checkout only (it goes through the backend)
                 base_rows = results["baseline"]
                 tb = base_rows[i][1] if i < len(base_rows) else None
-                before, ratio = ("", "") if tb is None else (f"{tb * 1e6:.1f}", f"{tb / t:.1f}x")
-                print(f"| {batch} | {label} | {before} | {t * 1e6:.1f} | {per} | {gfs} | {ratio} |", flush=True)
+                before, ratio, spread = ("", "", "") if tb is None else (f"{tb * 1e6:.1f}", f"{tb / t:.2f}x", "")
+                if tb is not None and len(rounds) > 1:
+                    each = [r["baseline"][i][1] / r["new"][i][1] for r in rounds]
+                    spread = f"{min(each):.2f}-{max(each):.2f}x"
+                print(f"| {batch} | {label} | {before} | {t * 1e6:.1f} | {per} | {gfs} | {ratio} | {spread} |", flush=True)
             else:
                 print(f"| {batch} | {label} | {t * 1e6:.1f} | {per} | {gfs} |", flush=True)
     print()
