@@ -19,7 +19,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs
 from sb3_mapprop.async_mapprop.policies import AsyncMAPPropPolicy
 from sb3_mapprop.async_mapprop.state import AsyncRun
 from sb3_mapprop.common.backends import NETWORKS
-from sb3_mapprop.common.base_class import UNSUPPORTED, BaseMAPProp, check_env_output
+from sb3_mapprop.common.base_class import UNSUPPORTED, BaseMAPProp, check_env_output, explain_refusal
 from sb3_mapprop.common.buffers import MAPPropRolloutBuffer
 from sb3_mapprop.common.coagent import (
     SCHEDULES,
@@ -29,7 +29,7 @@ from sb3_mapprop.common.coagent import (
     async_td_error,
     gaussian_log_prob,
 )
-from sb3_mapprop.common.errors import refuse_step
+from sb3_mapprop.common.errors import NonFiniteUpdateError, refuse_step
 from sb3_mapprop.common.policies import CnnPolicy, MAPPropPolicy, MultiInputPolicy
 from sb3_mapprop.common.utils import check_real, refuse_unsupported
 from sb3_mapprop.mapprop.mapprop import check_mode
@@ -228,7 +228,10 @@ class AsyncMAPProp(BaseMAPProp):
         space = self.action_space
         bounds = (space.low, space.high) if isinstance(space, spaces.Box) else None
         for _ in range(n_rollout_steps):
-            actions, values, log_probs = self._act(obs)
+            try:
+                actions, values, log_probs = self._act(obs)
+            except NonFiniteUpdateError as error:  # the update with the last step's reward
+                raise explain_refusal(error, obs, self._async_run.reward) from error
             new_obs, rewards, dones, infos = env.step(actions if bounds is None else np.clip(actions, *bounds))
             check_env_output(new_obs, rewards)
             self.num_timesteps += env.num_envs
@@ -242,7 +245,10 @@ class AsyncMAPProp(BaseMAPProp):
                 obs, actions, rewards, episode_starts, values, log_probs,
                 units["actor"].hidden, units["critic"].hidden, units["critic"].output[:, 0],
             )  # fmt: skip
-            self._end_step(rewards, dones)
+            try:
+                self._end_step(rewards, dones)
+            except NonFiniteUpdateError as error:
+                raise explain_refusal(error, obs, rewards) from error
             obs, episode_starts = new_obs, dones
             self._last_obs, self._last_episode_starts = self.policy.check_obs(new_obs), dones
         callback.update_locals(locals())

@@ -96,6 +96,7 @@ class AsyncMAPPropPolicy(MAPPropPolicy):
         :param deterministic: take the output's mode instead of sampling it
         :return: the action(s) and the next state
         """
+        self.check_finite_observation(observation)
         obs_tensor, vectorized = self.obs_to_tensor(observation)
         with th.no_grad():
             x = self.features(obs_tensor)

@@ -23,6 +23,7 @@ from sb3_mapprop.common import defaults
 from sb3_mapprop.common.backends import NETWORKS
 from sb3_mapprop.common.buffers import MAPPropDictRolloutBuffer, MAPPropRolloutBuffer
 from sb3_mapprop.common.compat import legacy_modules
+from sb3_mapprop.common.errors import NonFiniteUpdateError
 from sb3_mapprop.common.kernel import all_finite
 from sb3_mapprop.common.policies import SUPPORTED_ACTION_SPACES, CnnPolicy, MAPPropPolicy, MultiInputPolicy
 from sb3_mapprop.common.traces import EligibilityTraces
@@ -36,6 +37,8 @@ from sb3_mapprop.common.vec_env import wrap_env
 
 SelfBaseMAPProp = TypeVar("SelfBaseMAPProp", bound="BaseMAPProp")
 
+# env steps between two of SB3's log tables when learn's log_interval is not given (as train.py's)
+LOG_EVERY = 2000
 # a base learning rate below this warns: A2C's 7e-4 leaves the upper layers at ~1e-7 per step
 LOW_BASE_RATE = 1e-3
 # A2C/PPO arguments without a meaning here, and why
@@ -71,6 +74,42 @@ def check_env_output(obs: VecEnvObs, rewards: np.ndarray) -> None:
                 "the env is the cause, nothing was learned from them (check its dynamics, or wrap it, e.g. in "
                 "VecCheckNan to find the step)"
             )
+
+
+def check_terminal_observation(terminal: Any, env_index: int) -> None:
+    """Refuse a non-finite final observation of a truncated episode before it is bootstrapped from."""
+    arrays = terminal.values() if isinstance(terminal, dict) else [terminal]
+    for array in arrays:
+        array = np.asarray(array)
+        if array.dtype.kind == "f" and not np.isfinite(array).all():
+            raise ValueError(
+                f"the environment returned non-finite observations (the terminal_observation of env {env_index}, "
+                f"{array.ravel()[~np.isfinite(array.ravel())][:3].tolist()}...): the env is the cause, nothing was "
+                "learned from them (check its dynamics, or wrap it, e.g. in VecCheckNan to find the step)"
+            )
+
+
+# inputs beyond this magnitude make a refused update the inputs' fault, not the learning rate's
+OUT_OF_SCALE = 1e6
+
+
+def explain_refusal(error: NonFiniteUpdateError, obs: VecEnvObs, rewards: np.ndarray) -> NonFiniteUpdateError:
+    """A refused update whose observations or rewards are far out of scale: an error that says so (normalise
+    them) instead of blaming the learning rate; ``error`` itself otherwise."""
+    arrays = list(obs.values()) if isinstance(obs, dict) else [obs]
+    largest = {
+        "observations": max(float(np.abs(np.asarray(a, dtype=np.float64)).max(initial=0.0)) for a in arrays),
+        "rewards": float(np.abs(np.asarray(rewards, dtype=np.float64)).max(initial=0.0)),
+    }
+    far = {what: value for what, value in largest.items() if value > OUT_OF_SCALE}
+    if not far:
+        return error
+    found = ", ".join(f"{what} up to {value:.3g}" for what, value in far.items())
+    return NonFiniteUpdateError(
+        f"refused an update: the inputs are out of scale ({found}, beyond {OUT_OF_SCALE:g}), so the networks' values "
+        "overflow whatever the learning rate; normalise them (SB3's VecNormalize, as the RL Zoo's normalize: true) "
+        f"or rescale the env (weights and optimizer state unchanged). The refusal: {error}"
+    )
 
 
 def _equal_lists(a: list[Any], b: list[Any]) -> bool:
@@ -248,7 +287,15 @@ class BaseMAPProp(OnPolicyAlgorithm):
         :param kwargs: SB3's ``load`` arguments (``custom_objects``, ``force_reset``...)
         """
         with legacy_modules():
-            return super().load(path, env=env, device=device, **kwargs)
+            model = super().load(path, env=env, device=device, **kwargs)
+        last = model._last_obs
+        n_last = None if last is None else len(next(iter(last.values())) if isinstance(last, dict) else last)
+        if n_last is not None and n_last != model.n_envs:
+            raise ValueError(
+                f"the saved model's last observation is of {n_last} envs, the env given has n_envs={model.n_envs}: "
+                "a run resumes (force_reset=False) only with as many envs; load with force_reset=True to start new episodes"
+            )
+        return model
 
     def _validate_hyperparameters(self) -> None:
         """Check (and normalise the types of) every shared scalar hyperparameter; an error names the parameter,
@@ -257,8 +304,12 @@ class BaseMAPProp(OnPolicyAlgorithm):
             self.learning_rate = check_real("learning_rate", self.learning_rate, low=0.0)
         for name, minimum in (("n_steps", 1), ("n_settle_steps", 0), ("lr_anneal_steps", 0)):
             setattr(self, name, check_integer(name, getattr(self, name), minimum))
+        self._stats_window_size = check_integer("stats_window_size", self._stats_window_size, 1)
         self.gamma = check_real("gamma", self.gamma, 0.0, 1.0)
         self.gae_lambda = check_real("gae_lambda", self.gae_lambda, 0.0, 1.0)
+        self.temperature = check_real("temperature", self.temperature, low=0.0)
+        if self.temperature <= 0:
+            raise ValueError(f"temperature must be > 0 (the softmax divides by it), got {self.temperature}")
 
     def _setup_learn(self, *args: Any, **kwargs: Any) -> tuple[int, BaseCallback]:
         total_timesteps, callback = super()._setup_learn(*args, **kwargs)
@@ -340,6 +391,11 @@ class BaseMAPProp(OnPolicyAlgorithm):
         same_scales = key is not None and _equal_lists(scales, key[2])
         if same_scales and base == key[0] and frac == key[1]:  # type: ignore[index]
             return  # nothing changed since the last update
+        if not 0.0 <= base < math.inf:  # also NaN
+            raise ValueError(
+                f"the learning_rate schedule gave {base} at progress_remaining {self._current_progress_remaining:.4f}: "
+                "a rate must be a finite number >= 0 (a negative one would step uphill)"
+            )
         groups = self.policy.optimizer.param_groups
         if not same_scales:
             start = {name: getattr(self, f"{name}_lr_scales") for name in NETWORKS}
@@ -378,6 +434,7 @@ class BaseMAPProp(OnPolicyAlgorithm):
         for idx, done in enumerate(dones):
             if done and infos[idx].get("terminal_observation") is not None and infos[idx].get("TimeLimit.truncated", False):
                 terminal = infos[idx]["terminal_observation"]
+                check_terminal_observation(terminal, idx)
                 if isinstance(terminal, dict):
                     terminal_obs: VecEnvObs = {key: np.expand_dims(value, 0) for key, value in terminal.items()}
                 else:
@@ -403,11 +460,13 @@ class BaseMAPProp(OnPolicyAlgorithm):
         self: SelfBaseMAPProp,
         total_timesteps: int,
         callback: MaybeCallback = None,
-        log_interval: int = 100,
+        log_interval: int | None = None,
         tb_log_name: str = "MAPProp",
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfBaseMAPProp:
+        if log_interval is None:  # SB3's table about every LOG_EVERY env steps
+            log_interval = max(1, round(LOG_EVERY / (self.n_steps * self.n_envs)))
         super().learn(
             total_timesteps=total_timesteps,
             callback=callback,

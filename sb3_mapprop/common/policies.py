@@ -27,7 +27,7 @@ from sb3_mapprop.common.coagent import (
     OutputHead,
 )
 from sb3_mapprop.common.optim import KernelAdam, StepGuard
-from sb3_mapprop.common.utils import check_positive_list, refuse_unsupported
+from sb3_mapprop.common.utils import check_integer, check_positive_list, check_real, refuse_unsupported
 
 SUPPORTED_ACTION_SPACES = (spaces.Discrete, spaces.Box, spaces.MultiDiscrete, spaces.MultiBinary)
 
@@ -152,8 +152,8 @@ class MAPPropPolicy(BasePolicy):
         **unsupported: Any,
     ) -> None:
         refuse_unsupported("MAPPropPolicy", unsupported, UNSUPPORTED_POLICY_ARGUMENTS)
-        if isinstance(noise_sample_freq, bool) or int(noise_sample_freq) != noise_sample_freq or noise_sample_freq < 1:
-            raise ValueError(f"noise_sample_freq must be an integer >= 1, got {noise_sample_freq!r}")
+        noise_sample_freq = check_integer("noise_sample_freq", noise_sample_freq, 1)
+        temperature = check_real("temperature", temperature, low=0.0)
         if use_sde:
             raise ValueError("use_sde is not supported by MAPPropPolicy (exploration comes from its stochastic units)")
         if optimizer_kwargs is None:
@@ -177,7 +177,7 @@ class MAPPropPolicy(BasePolicy):
         pi_arch, vf_arch = parse_net_arch(net_arch)
         if activation_fn not in ACTIVATIONS:
             raise ValueError(f"activation_fn must be one of {ACTIVATIONS}, got {activation_fn!r}")
-        if not (np.isfinite(temperature) and temperature > 0):
+        if temperature <= 0:
             raise ValueError(f"temperature must be > 0, got {temperature}")
         self.net_arch = net_arch
         if actor_variances is None:
@@ -320,6 +320,34 @@ class MAPPropPolicy(BasePolicy):
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
         _, action, _ = self.actor.sample(self.features(observation), deterministic=deterministic)  # type: ignore[arg-type]
         return action
+
+    @staticmethod
+    def check_finite_observation(observation: np.ndarray | dict[str, np.ndarray]) -> None:
+        """Refuse a non-finite observation before it reaches the networks (its action would be meaningless)."""
+        arrays = observation.values() if isinstance(observation, dict) else [observation]
+        for array in arrays:
+            array = np.asarray(array)
+            if array.dtype.kind == "f" and not np.isfinite(array).all():
+                bad = array.ravel()[~np.isfinite(array.ravel())][:3].tolist()
+                raise ValueError(f"the observation passed to predict is not finite ({bad}...): no action is defined for it")
+
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """SB3's ``predict``, refusing a non-finite observation.
+
+        :param observation: the observation(s)
+        :param state: passed through (the policy is not recurrent)
+        :param episode_start: unused
+        :param deterministic: propagate the means and take the output's mode instead of sampling
+        :return: the action(s) and ``state``
+        """
+        self.check_finite_observation(observation)
+        return super().predict(observation, state, episode_start, deterministic)
 
     def output_actions(self, values: np.ndarray) -> np.ndarray:
         """The actor output's stored values (``(n, values)`` floats) as actions of the action space."""

@@ -37,22 +37,37 @@ def check_positive_list(name: str, values: Sequence[float], length: int, minimum
     return floats
 
 
+def _number(name: str, value: object, what: str) -> object:
+    """A numeric string as its number (PyYAML reads ``1e3``, without a dot, as a string, as in RL-Zoo files and
+    ``-params``); anything else as it is."""
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            raise ValueError(f"{name} must be {what}, got {value!r}") from None
+    return value
+
+
 def check_integer(name: str, value: object, minimum: int) -> int:
-    """An integer hyperparameter (not a bool, not a float with a fraction) of at least ``minimum``."""
+    """An integer hyperparameter (not a bool, not a float with a fraction, not inf or NaN) of at least ``minimum``;
+    a numeric string is taken."""
+    what = f"an integer >= {minimum}"
+    value = _number(name, value, what)
     if (
         isinstance(value, (bool, np.bool_))
         or not isinstance(value, (int, float, np.integer, np.floating))
+        or not np.isfinite(value)
         or value != int(value)
+        or int(value) < minimum
     ):
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    if int(value) < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+        raise ValueError(f"{name} must be {what}, got {value!r}")
     return int(value)
 
 
 def check_real(name: str, value: object, low: float = -np.inf, high: float = np.inf) -> float:
-    """A finite real hyperparameter in ``[low, high]``."""
+    """A finite real hyperparameter in ``[low, high]``; a numeric string is taken."""
     bounds = f"in [{low}, {high}]" if np.isfinite(high) else f">= {low}"
+    value = _number(name, value, f"a finite number {bounds}")
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise ValueError(f"{name} must be a finite number {bounds}, got {value!r}")
     if not (np.isfinite(value) and low <= value <= high):

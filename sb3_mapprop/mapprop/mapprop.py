@@ -17,10 +17,11 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs
 
 from sb3_mapprop.common import defaults
 from sb3_mapprop.common.backends import OnlineSettings, PolicySample, RatePlan
-from sb3_mapprop.common.base_class import UNSUPPORTED, BaseMAPProp, check_env_output
+from sb3_mapprop.common.base_class import UNSUPPORTED, BaseMAPProp, check_env_output, explain_refusal
+from sb3_mapprop.common.errors import NonFiniteUpdateError
 from sb3_mapprop.common.buffers import MAPPropRolloutBuffer
 from sb3_mapprop.common.policies import MAPPropPolicy
-from sb3_mapprop.common.utils import check_real, refuse_unsupported
+from sb3_mapprop.common.utils import check_integer, check_real, refuse_unsupported
 
 SelfMAPProp = TypeVar("SelfMAPProp", bound="MAPProp")
 
@@ -172,6 +173,7 @@ class MAPProp(BaseMAPProp):
         if self.critic_rule not in CRITIC_RULES:
             raise ValueError(f"critic_rule must be one of {CRITIC_RULES}, got {self.critic_rule!r}")
         self.settle_noise = check_real("settle_noise", self.settle_noise, low=0.0)
+        self.noise_sample_freq = check_integer("noise_sample_freq", self.noise_sample_freq, 1)
 
     def _policy_kwargs(self) -> dict[str, Any]:
         if "noise_sample_freq" in self.policy_kwargs:
@@ -255,7 +257,10 @@ class MAPProp(BaseMAPProp):
                 self._pending = (new_obs, next_sample)
                 # the rates SB3's learn loop would set before a train() after this step
                 self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
-                learner.step(obs, sample, rollout_buffer, next_sample.values, dones)
+                try:
+                    learner.step(obs, sample, rollout_buffer, next_sample.values, dones)
+                except NonFiniteUpdateError as error:
+                    raise explain_refusal(error, obs, rewards) from error
                 obs, episode_starts = new_obs, dones
                 self._last_obs, self._last_episode_starts = self.policy.check_obs(new_obs), dones
         finally:
