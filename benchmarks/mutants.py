@@ -32,6 +32,7 @@ class Mutant(NamedTuple):
 
 
 MUTANTS = [
+    # the compiled kernels
     Mutant(
         "kernel forward sample uses layer 1's noise std for every hidden layer",
         "sb3_mapprop/common/kernel.py",
@@ -51,47 +52,54 @@ MUTANTS = [
         "inv_env = _F1",
     ),
     Mutant(
-        "traces reset at every rollout, not only at episode starts",
-        "sb3_mapprop/mapprop/mapprop.py",
-        "decay = (decay_rate * (1.0 - buf.episode_starts[t]))",
-        "decay = (decay_rate * (1.0 - buf.episode_starts[t]) * (t > 0))",
+        "compiled step: traces reset at every rollout, not only at episode starts",
+        "sb3_mapprop/common/optim.py",
+        "decay[e] = decay_rate * (np.float32(1.0) - starts[t, e])",
+        "decay[e] = decay_rate * (np.float32(1.0) - starts[t, e]) * (t > 0)",
+    ),
+    # options silently dropped on the compiled path (through learn)
+    Mutant(
+        "compiled learner ignores critic_rule",
+        "sb3_mapprop/common/backends/compiled.py",
+        'reference = settings.critic_rule == "reference"',
+        "reference = False",
     ),
     Mutant(
-        "the pending forward sample H_t is not reused",
-        "sb3_mapprop/mapprop/mapprop.py",
-        "if self._pending is not None and self._pending[0] is obs:",
+        "compiled learner ignores n_settle_steps",
+        "sb3_mapprop/common/backends/compiled.py",
+        "self._head = (settings.n_settle_steps, reference,",
+        "self._head = (20, reference,",
+    ),
+    Mutant(
+        "compiled learner ignores gamma",
+        "sb3_mapprop/common/backends/compiled.py",
+        "np.float32(settings.gamma), np.float32(settings.gamma * settings.gae_lambda), frac,",
+        "np.float32(0.98), np.float32(settings.gamma * settings.gae_lambda), frac,",
+    ),
+    Mutant(
+        "compiled learner ignores gae_lambda",
+        "sb3_mapprop/common/backends/compiled.py",
+        "np.float32(settings.gamma * settings.gae_lambda), frac,",
+        "np.float32(settings.gamma * 0.95), frac,",
+    ),
+    Mutant(
+        "compiled learner ignores the critic's settle step sizes",
+        "sb3_mapprop/common/backends/compiled.py",
+        'c.step_array(settings.step_sizes["critic"])',
+        "c.step_array([0.5 * v for v in c.variances[:-1]])",
+    ),
+    Mutant(
+        "compiled learner keeps stale Adam arguments after load_state_dict",
+        "sb3_mapprop/common/backends/compiled.py",
+        "if self.adam_args is None or self.adam_state is not optimizer.state:",
+        "if self.adam_args is None:",
+    ),
+    # the generic learner and the torch backend
+    Mutant(
+        "generic learner: the non-finite guard is off",
+        "sb3_mapprop/common/backends/base.py",
+        "if not math.isfinite(sum(listed)) and not np.isfinite(squares).all():",
         "if False:",
-    ),
-    Mutant(
-        "GAE actor update's sign flipped",
-        "sb3_mapprop/mapprop/mapprop.py",
-        "                    advantages,\n                    data.returns - data.old_values,",
-        "                    -advantages,\n                    data.returns - data.old_values,",
-    ),
-    Mutant(
-        "GAE critic uses A* instead of A* - A_bar",
-        "sb3_mapprop/mapprop/mapprop.py",
-        "                    data.returns - data.old_values,",
-        "                    data.returns,",
-    ),
-    Mutant(
-        "advantage normalisation flips the sign",
-        "sb3_mapprop/mapprop/mapprop.py",
-        "advantages = (advantages - advantages.mean())",
-        "advantages = (advantages.mean() - advantages)",
-    ),
-    Mutant("n_epochs ignored", "sb3_mapprop/mapprop/mapprop.py", "for _ in range(self.n_epochs):", "for _ in range(1):"),
-    Mutant(
-        "batch_size ignored",
-        "sb3_mapprop/mapprop/mapprop.py",
-        "for data in buf.get(self.batch_size):",
-        "for data in buf.get(None):",
-    ),
-    Mutant(
-        "truncated episodes not bootstrapped",
-        "sb3_mapprop/mapprop/mapprop.py",
-        "rewards[idx] += self.gamma * self.policy.sample(terminal_obs).values[0]",
-        "rewards[idx] += 0.0 * self.policy.sample(terminal_obs).values[0]",
     ),
     Mutant(
         "torch backend's mean over envs dropped",
@@ -100,16 +108,10 @@ MUTANTS = [
         "scaled = delta",
     ),
     Mutant(
-        "critic_rule left out of the save",
-        "sb3_mapprop/mapprop/mapprop.py",
-        '            "_residual_sums",\n        ]',
-        '            "_residual_sums",\n            "critic_rule",\n        ]',
-    ),
-    Mutant(
-        "the sampler's state is not saved",
-        "sb3_mapprop/mapprop/mapprop.py",
-        "self._sampler_state = self.policy._rng.bit_generator.state",
-        "self._sampler_state = None",
+        "torch backend ignores settle noise",
+        "sb3_mapprop/common/backends/torch.py",
+        "noise=None if noise is None else self._tensor(noise)",
+        "noise=None",
     ),
     Mutant(
         "the paper's critic coefficient has the wrong sign",
@@ -117,25 +119,105 @@ MUTANTS = [
         "return output - mean_before",
         "return mean_before - output",
     ),
+    # the algorithm
+    Mutant(
+        "the pending forward sample H_t is not reused",
+        "sb3_mapprop/mapprop/mapprop.py",
+        "if self._pending is not None and self._pending[0] is obs:",
+        "if False:",
+    ),
+    Mutant(
+        "truncated episodes not bootstrapped",
+        "sb3_mapprop/common/base_class.py",
+        "rewards[idx] += self.gamma * self.policy.sample(terminal_obs).values[0]",
+        "rewards[idx] += 0.0 * self.policy.sample(terminal_obs).values[0]",
+    ),
+    Mutant(
+        "critic_rule left out of the save",
+        "sb3_mapprop/mapprop/mapprop.py",
+        '"_residual_sums", "_online_settings"',
+        '"_residual_sums", "_online_settings", "critic_rule"',
+    ),
+    Mutant(
+        "noise_sample_freq left out of the save",
+        "sb3_mapprop/mapprop/mapprop.py",
+        '"_residual_sums", "_online_settings"',
+        '"_residual_sums", "_online_settings", "noise_sample_freq"',
+    ),
+    Mutant(
+        "the sampler's state is not saved",
+        "sb3_mapprop/common/base_class.py",
+        "self._sampler_state = self.policy._rng.bit_generator.state",
+        "self._sampler_state = None",
+    ),
     Mutant(
         "learning-rate annealing never progresses",
-        "sb3_mapprop/mapprop/mapprop.py",
+        "sb3_mapprop/common/base_class.py",
         "return min(1.0, self.num_timesteps / self.n_envs / self.lr_anneal_steps)",
         "return min(0.0, self.num_timesteps / self.n_envs / self.lr_anneal_steps)",
     ),
-    Mutant("the non-finite guard is off", "sb3_mapprop/mapprop/mapprop.py", "if not np.isfinite(squares).all():", "if False:"),
+    Mutant(
+        "a schedule turning negative is not refused",
+        "sb3_mapprop/common/base_class.py",
+        "if not 0.0 <= base < math.inf:  # also NaN",
+        "if False:",
+    ),
+    Mutant(
+        "a truncated episode's final observation is not checked",
+        "sb3_mapprop/common/base_class.py",
+        "                check_terminal_observation(terminal, idx)\n",
+        "",
+    ),
+    Mutant(
+        "a numeric string is not converted",
+        "sb3_mapprop/common/utils.py",
+        "            return float(value)\n        except ValueError:",
+        "            return value\n        except ValueError:",
+    ),
+    Mutant(
+        "learn's log rate ignores the number of envs",
+        "sb3_mapprop/common/base_class.py",
+        "round(LOG_EVERY / (self.n_steps * self.n_envs))",
+        "round(LOG_EVERY / self.n_steps)",
+    ),
     Mutant(
         "default settle step a quarter of the variance, not a half",
         "sb3_mapprop/common/defaults.py",
         "SETTLE_STEP_FRACTION = 0.5",
         "SETTLE_STEP_FRACTION = 0.25",
     ),
+    # the asynchronous algorithm
     Mutant(
-        "torch backend ignores settle noise",
-        "sb3_mapprop/common/backends.py",
-        "noise=None if noise is None else self._tensor(noise)",
-        "noise=None",
+        "async: the episode's last TD error reaches only the output layers",
+        "sb3_mapprop/async_mapprop/async_mapprop.py",
+        'backend.async_deliver(name, deltas, dones, self.traces, events[name], "all", run.units[name])',
+        'backend.async_deliver(name, deltas, dones, self.traces, events[name], "output", run.units[name])',
     ),
+    Mutant(
+        "async: the units are not reset at an episode's end",
+        "sb3_mapprop/async_mapprop/async_mapprop.py",
+        "        run.reset(dones)\n        self.traces.reset(np.flatnonzero(dones))",
+        "        self.traces.reset(np.flatnonzero(dones))",
+    ),
+    Mutant(
+        "async: no fresh state when SB3 resets the env",
+        "sb3_mapprop/async_mapprop/async_mapprop.py",
+        "        self._reset_started(episode_starts)\n",
+        "",
+    ),
+    Mutant(
+        "async: the traces are discounted at every tick whatever async_trace_discount says",
+        "sb3_mapprop/async_mapprop/async_mapprop.py",
+        'if self.async_trace_discount == "step":',
+        "if False:",
+    ),
+    Mutant(
+        "async policy: predict skips the clamped phase",
+        "sb3_mapprop/async_mapprop/policies.py",
+        "for clamped in (False, True):",
+        "for clamped in (False,):",
+    ),
+    # the rest of the package
     Mutant(
         "zoo sampler ignores its variance ratio",
         "sb3_mapprop/zoo.py",

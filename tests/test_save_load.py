@@ -31,6 +31,8 @@ NON_DEFAULT = dict(
     actor_settle_lr=(0.02, 0.04),
     critic_settle_lr=(0.01, 0.03),
     settle_noise=0.01,
+    noise_sample_freq=3,
+    learning_rate=2e-2,
     policy_kwargs={"net_arch": [16, 8], "optimizer_kwargs": {"eps": 1e-7}},
 )
 

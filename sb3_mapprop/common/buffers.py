@@ -22,7 +22,7 @@ _EXTRA = ("actor_hidden", "critic_hidden", "critic_output")
 @njit(cache=True)
 def _td_errors(rewards, values, next_values, next_dones, gamma, out):
     """``out = rewards + gamma * next_values * (1 - next_dones) - values`` in numpy's float32 order, plus 0
-    as there (-0.0 becomes 0.0); at one env one compiled call costs less than numpy's five."""
+    as there (-0.0 becomes 0.0); one compiled call instead of numpy's five."""
     for e in range(out.size):
         next_non_terminal = np.float32(1.0) - np.float32(next_dones[e])
         out[e] = (rewards[e] + gamma * next_values[e] * next_non_terminal - values[e]) + np.float32(0.0)

@@ -35,7 +35,7 @@ _PREFIX = "numba-"
 _STALE_AFTER_S = 3600.0
 NOTICE = (
     "sb3_mapprop: compiling the MAP-propagation kernels, once per install and network depth "
-    "(about 2 minutes on a first run; cached afterwards)..."
+    "(about a minute, longer on a busy machine; cached on disk afterwards)..."
 )
 _noticed = False
 

@@ -1,10 +1,10 @@
 """A lean CPU kernel for tiny batches: the same mathematics as :mod:`sb3_mapprop.common.coagent`, compiled.
 
-The paper's online algorithm updates after every environment step (batch 1). There the cost of the
-torch version is not arithmetic (about 0.4 MFLOP per step for two [64, 32] networks at N = 20) but the
-dispatch of hundreds of tiny tensor operations. These numba functions run a whole settle, a whole
-forward sample, or a whole trace update as one compiled call, on numpy views that share memory with
-the torch parameters, so the torch optimizer and ``state_dict`` still see the same weights.
+The paper's online algorithm updates after every environment step (batch 1). There the torch version is bound
+by the dispatch of hundreds of tiny tensor operations, not by its arithmetic (docs: performance). These numba
+functions run a whole settle, a whole forward sample, or a whole trace update as one compiled call, on numpy
+views that share memory with the torch parameters, so the torch optimizer and ``state_dict`` still see the
+same weights.
 
 Only the softplus/relu hidden units with a softmax or linear Gaussian head are compiled; every other
 configuration uses the torch path. ``tests/test_kernel.py`` holds the two implementations equal.
@@ -318,8 +318,8 @@ _vm1 = _kernel(
         """Row n0: ``out[n0, oc:oc+m] += A[n0, ac:ac+k] @ M``, blocks of 32, 16, 8 accumulators in locals.
 
         Indexed with unsigned integers (``np.uint64``), without a row view per input: numba wraps a negative
-        signed index (a compare and a select per access) and a slice normalises its bounds, work that cost
-        more than the multiply-adds here. The same arithmetic in the same order.""",
+        signed index (a compare and a select per access) and a slice normalises its bounds, work of the size
+        of the multiply-adds here. The same arithmetic in the same order.""",
     )
 )
 
@@ -834,9 +834,9 @@ class KernelNetwork:
             self.head, self.temperature, self.out_var = HEAD_CATEGORICAL, float(net.head.temperature), 1.0
         else:
             self.head, self.temperature, self.out_var = HEAD_GAUSSIAN, 1.0, float(net.head.variance)
-        self._first = net.weights[0]  # ParameterList indexing is slow; this is checked every step
+        self._first = net.weights[0]  # held: checked every step, without ParameterList indexing
         self._ptr = self._first.data_ptr()
-        # per-call constants, made once (at batch 1 a numpy call rivals a kernel's arithmetic)
+        # per-call constants, made once (at batch 1 a numpy call is of the size of a kernel's arithmetic)
         self._out_std = float(np.sqrt(self.out_var))
         self._no_noise = np.zeros((0, 1, 1), dtype=np.float32)
         self._dummy_val = np.zeros((1, 1), dtype=np.float32)

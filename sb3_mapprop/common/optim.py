@@ -19,7 +19,7 @@ from sb3_mapprop.common.jit import njit
 
 # moments below this are flushed to zero: with zero gradients exp_avg decays by beta1 per step into
 # denormals within a few hundred steps (and exp_avg_sq more slowly), where every multiply takes a
-# microcode assist (6x slower steps measured); what they would add to a step is below lr * 1e-21
+# microcode assist (docs: performance); what they would add to a step is below lr * 1e-21
 _TINY = np.float32(1e-30)
 _TINY_GRAD = np.float32(1e-15)  # below this g * g (< 1e-30) would itself be denormal-bound: taken as 0
 _CHECK = np.bool_(True)  # not a literal True: adam_step is compiled once for this and Python's bool
@@ -88,7 +88,7 @@ def _adam_f32_finite(p, g, m, v, beta1, beta2, step_size, bias2_sqrt, eps):
         vi = v[i] * b2 + one_m_b2 * g2
         mi = mi if abs(mi) > _TINY else zero
         vi = vi if vi > _TINY else zero
-        # accumulated, not an early return: a loop without exits vectorises (2.5x faster here)
+        # accumulated, not an early return: a loop without exits vectorises
         ok &= np.isfinite(p[i] + neg_step * mi / (np.sqrt(vi) / b2s + e))
     return ok
 
@@ -306,7 +306,7 @@ class KernelAdam(th.optim.Adam):
     the parent's step. Its state dict is Adam's, so checkpoints load in either.
 
     The per-step online algorithm makes one optimizer step per environment step over 12 tiny
-    tensors; torch's own step costs about 1 ms there (0.45 ms fused), this one a few microseconds.
+    tensors, where torch's step is dispatch, not arithmetic (docs: performance).
 
     With ``master_weights`` the steps accumulate in a float64 copy of every parameter (state key
     ``"master"``), rounded into the float32 parameter after each step. The reference code runs in
@@ -449,7 +449,7 @@ class KernelAdam(th.optim.Adam):
             return None
         group = self.param_groups[0]
         betas, eps = group["betas"], group["eps"]
-        for other in self.param_groups:  # a plain loop: any() over a generator costs 4x as much per step
+        for other in self.param_groups:  # a plain loop, not any() over a generator: read every step
             if other["betas"] != betas or other["eps"] != eps:
                 return None
         return flat
@@ -505,8 +505,8 @@ class KernelAdam(th.optim.Adam):
 
     def step_unhooked(self) -> None:
         """
-        :meth:`step` without torch's per-step profiler record and hook dispatch, which at batch 1 cost
-        more than the compiled update itself. The caller holds ``torch.no_grad`` and has checked
+        :meth:`step` without torch's per-step profiler record and hook dispatch (at batch 1 they outweigh
+        the compiled update). The caller holds ``torch.no_grad`` and has checked
         :meth:`has_step_hooks`; anything the compiled step does not cover goes through :meth:`step`.
         """
         flat = self._compiled()
@@ -570,8 +570,8 @@ class StepGuard:
     """
     Takes an optimizer step and keeps it only if every resulting parameter is finite; otherwise the
     parameters and the optimizer's state stay (or are put back) as they were. :class:`KernelAdam`'s
-    compiled step is checked before it is taken (:meth:`KernelAdam.checked_step`, a few microseconds);
-    any other step is snapshotted with torch and undone (slower, the same guarantee).
+    compiled step is checked before it is taken (:meth:`KernelAdam.checked_step`); any other step is
+    snapshotted with torch and undone (the same guarantee).
 
     :param optimizer: the optimizer
     """

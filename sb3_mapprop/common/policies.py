@@ -243,9 +243,9 @@ class MAPPropPolicy(BasePolicy):
     def set_training_mode(self, mode: bool) -> None:
         # Nothing here is trained by gradients, so a features extractor stays in eval mode for good (set at
         # construction): an update then sees the same features the action was sampled from, a BatchNorm
-        # extractor works at batch 1, Dropout stays off. The networks have no mode-dependent layers, and
-        # nn.Module.train's recursion costs more than a settle: only the flag is set.
-        self.__dict__["training"] = mode  # nn.Module.__setattr__ costs microseconds; a bool needs none of it
+        # extractor works at batch 1, Dropout stays off. The networks have no mode-dependent layers: only the
+        # flag is set, without nn.Module.train's recursion or __setattr__ (called every rollout)
+        self.__dict__["training"] = mode
 
     @property
     def backend(self) -> Backend:

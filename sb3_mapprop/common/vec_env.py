@@ -1,12 +1,11 @@
 """A :class:`DummyVecEnv` whose per-step copies cost less, with the same results.
 
-SB3's ``DummyVecEnv`` returns ``deepcopy`` of its observation buffer and of its info dicts every step:
-about 12 of the ~180 us an online MAPProp step takes on CartPole-v1 (``benchmarks/speed.py``, plain-loop
-table). Numeric arrays and info dicts of immutable values are copied directly here; anything else (an
-object array, a ``terminal_observation``, Monitor's ``episode`` dict) still goes through ``deepcopy``,
-so what a caller receives is an independent copy exactly as before. Its ``step_wait`` is SB3's loop with
-those copies taken directly (a single array observation is its buffer's copy, without building an
-``OrderedDict`` and ``dict_to_obs`` each step).
+SB3's ``DummyVecEnv`` returns ``deepcopy`` of its observation buffer and of its info dicts every step, a
+measurable part of an online step on CartPole-v1 (docs: performance). Numeric arrays and info dicts of
+immutable values are copied directly here; anything else (an object array, a ``terminal_observation``,
+Monitor's ``episode`` dict) still goes through ``deepcopy``, so what a caller receives is an independent copy
+exactly as before. Its ``step_wait`` is SB3's loop with those copies taken directly (a single array
+observation is its buffer's copy, without building an ``OrderedDict`` and ``dict_to_obs`` each step).
 """
 
 from __future__ import annotations

@@ -71,8 +71,8 @@ class KernelBackend(Backend):
         return self._sample_into(x, self._sample_outputs(x.shape[0]))
 
     def sample_next(self, obs: VecEnvObs) -> PolicySample:
-        """:meth:`sample` into one of two sets of arrays kept per batch size, taken in turn: returning new
-        arrays from the compiled call cost as much as computing the sample."""
+        """:meth:`sample` into one of two sets of arrays kept per batch size, taken in turn, instead of new
+        arrays from every compiled call (docs: performance)."""
         x = self.features(obs)
         pair = self._reused_outputs.get(x.shape[0])
         if pair is None:
@@ -101,7 +101,7 @@ class KernelBackend(Backend):
             actor, critic = self._sample_constants()
             self._sample_bundle = kernel.make_bundle((rng, *actor, *critic))
             self._bundled_rng = rng
-        # the noise is drawn inside the compiled call (four numpy generator calls cost as much as the sample)
+        # the noise is drawn inside the compiled call, not by four numpy generator calls
         kernel.sample_pair_into(self._sample_bundle, x, outputs)
         return self._policy_sample(x, outputs)
 
