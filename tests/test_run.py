@@ -9,7 +9,7 @@ import torch
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import SubprocVecEnv
 
-from sb3_mapprop import MAPProp, NonFiniteUpdateError
+from sb3_mapprop import AsyncMAPProp, MAPProp, NonFiniteUpdateError
 
 TRAIN_KEYS = {
     "train/actor_update_norm",
@@ -28,10 +28,9 @@ def params_of(model):
 
 @pytest.mark.parametrize("env_id", ["CartPole-v1", "Pendulum-v1"])
 @pytest.mark.parametrize("n_envs", [1, 4])
-@pytest.mark.parametrize("mode", ["online", "gae"])
-def test_short_learn(env_id, n_envs, mode):
+def test_short_learn(env_id, n_envs):
     env = make_vec_env(env_id, n_envs=n_envs, seed=0)
-    model = MAPProp("MlpPolicy", env, mode=mode, n_steps=4, seed=0)
+    model = MAPProp("MlpPolicy", env, n_steps=4, seed=0)
     before = params_of(model)
     model.learn(200)
     assert model.num_timesteps >= 200
@@ -69,8 +68,8 @@ def test_train_uses_no_backward(monkeypatch):
 
     monkeypatch.setattr(torch.autograd, "backward", forbidden)
     monkeypatch.setattr(torch.Tensor, "backward", forbidden)
-    for kwargs in ({"mode": "online"}, {"mode": "gae"}, {"policy_kwargs": {"use_fast_kernel": False}}):
-        model = MAPProp("MlpPolicy", "CartPole-v1", n_steps=4, seed=0, **kwargs)
+    for algo, kwargs in ((MAPProp, {}), (MAPProp, {"policy_kwargs": {"use_fast_kernel": False}}), (AsyncMAPProp, {})):
+        model = algo("MlpPolicy", "CartPole-v1", n_steps=4, seed=0, **kwargs)
         before = params_of(model)
         model.learn(40)
         assert any(not torch.equal(a, b) for a, b in zip(before, params_of(model), strict=True))

@@ -22,7 +22,7 @@ from optuna.distributions import CategoricalDistribution, FloatDistribution
 from optuna.trial import FixedTrial
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from sb3_mapprop import MAPProp
+from sb3_mapprop import AsyncMAPProp, MAPProp
 from sb3_mapprop.zoo import (
     N_ENVS_CHOICES,
     RETRY_CLAIM_PREFIX,
@@ -191,7 +191,7 @@ def test_train_with_zoo_flags_then_tensorboard_enjoy_and_plot(tmp_path):
 
 
 def test_the_asynchronous_variant_trains_evaluates_and_enjoys_through_the_zoo(tmp_path):
-    """``--algo mapprop_async``: hyperparams/mapprop_async.yml (Table 4), the stateful policy in the zoo's
+    """``--algo mapprop_async``: AsyncMAPProp, hyperparams/mapprop_async.yml (Table 4), the stateful policy in the zoo's
     EvalCallback and enjoy (both pass the state back), TensorBoard's train/ keys."""
     run(
         ["--algo", "mapprop_async", "--env", "CartPole-v1", "-n", "200", "--seed", "1", "-f", "logs",
@@ -202,9 +202,9 @@ def test_the_asynchronous_variant_trains_evaluates_and_enjoys_through_the_zoo(tm
     run_dir = tmp_path / "logs" / "mapprop_async" / "CartPole-v1_1"
     assert (run_dir / "evaluations.npz").exists()
     config = (run_dir / "CartPole-v1" / "config.yml").read_text()
-    assert "async" in config and "0.997" in config
-    model = MAPProp.load(run_dir / "CartPole-v1.zip")
-    assert model.mode == "async" and model.policy.is_stateful and model.n_settle_steps == 3
+    assert "0.997" in config  # Table 4's lambda
+    model = AsyncMAPProp.load(run_dir / "CartPole-v1.zip")
+    assert model.policy.is_stateful and model.n_settle_steps == 3
     acc = EventAccumulator(str(next((tmp_path / "tb" / "CartPole-v1").glob("MAPProp_*"))))
     acc.Reload()
     assert {"train/actor_update_norm", "train/mean_advantage", "rollout/ep_rew_mean"} <= set(acc.Tags()["scalars"])
