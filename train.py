@@ -115,7 +115,11 @@ def train_args(args: list[str]) -> list[str]:
     :data:`sb3_mapprop.zoo.STOCHASTIC_EVAL`.
     """
     register()  # the --algo choices include MAPProp's names
-    parsed = zoo_train_parser().parse_args(args)
+    parser = zoo_train_parser()
+    parsed = parser.parse_args(args)
+    conf = parsed.conf_file  # a .yml, .yaml or .py file, or else a module name for the zoo to import
+    if conf is not None and conf.endswith((".yml", ".yaml", ".py")) and not Path(conf).is_file():
+        parser.error(f"argument -conf/--conf-file: no such file: {conf!r}")
     # train.py's own flags done here; an abbreviated one stays, the run's parser reads it again
     args = [a for a in args if a not in ("--no-progress", "--stochastic-eval")]
     algo = parsed.algo

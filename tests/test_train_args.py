@@ -56,6 +56,7 @@ def zoo_sees(monkeypatch, tmp_path):
     "args, algo, config",
     [
         (["--env", "CartPole-v1", "--conf-file=my.yml"], "mapprop", "my.yml"),
+        (["--env", "CartPole-v1", "--conf-file=my.yaml"], "mapprop", "my.yaml"),
         (["--env", "CartPole-v1", "--conf", "my.yml"], "mapprop", "my.yml"),  # argparse's abbreviation
         (["--env", "CartPole-v1", "-conf", "my.yml"], "mapprop", "my.yml"),
         (["--env", "CartPole-v1", "--algo=ppo"], "ppo", None),
@@ -67,7 +68,9 @@ def zoo_sees(monkeypatch, tmp_path):
         (["--algo", "ppo", "--env", "CartPole-v1", "--algo=mapprop"], "mapprop", HYPERPARAMS / "mapprop.yml"),
     ],
 )
-def test_algo_and_conf_file_in_every_form_argparse_reads(zoo_sees, args, algo, config):
+def test_algo_and_conf_file_in_every_form_argparse_reads(zoo_sees, tmp_path, args, algo, config):
+    for name in ("my.yml", "my.yaml"):
+        (tmp_path / name).write_text("CartPole-v1: {}\n")
     seen = zoo_sees(args)
     assert seen["algo"] == algo
     assert seen["config"] == (None if config is None else str(config))
@@ -79,6 +82,13 @@ def test_algo_without_a_value_is_argparses_usage_error(zoo_sees, capsys):
     assert exit_info.value.code == 2
     err = capsys.readouterr().err
     assert "usage:" in err and "argument --algo: expected one argument" in err
+
+
+def test_a_missing_conf_file_is_a_usage_error_naming_it(zoo_sees, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        zoo_sees(["--env", "CartPole-v1", "--conf", "mine.yml"])
+    assert exit_info.value.code == 2
+    assert "argument -conf/--conf-file: no such file: 'mine.yml'" in capsys.readouterr().err
 
 
 def test_an_unknown_algorithm_is_refused_naming_the_choices(zoo_sees, capsys):
