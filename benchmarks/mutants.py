@@ -67,8 +67,8 @@ MUTANTS = [
     Mutant(
         "compiled learner ignores n_settle_steps",
         "sb3_mapprop/common/backends/compiled.py",
-        "self._head = (settings.n_settle_steps, reference,",
-        "self._head = (20, reference,",
+        "self._constants = (settings.n_settle_steps, reference,",
+        "self._constants = (20, reference,",
     ),
     Mutant(
         "compiled learner ignores gamma",

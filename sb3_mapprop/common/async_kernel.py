@@ -219,59 +219,29 @@ def _pop(queue, queue_len, e, layer, zw, zb, gw, gb, n_envs):
 
 
 @_jit
-def async_phase(
-    x,
-    Ws,
-    bs,
-    offs,
-    uoffs,
-    inv_var,
-    steps,
-    act,
-    head,
-    inv_t,
-    out_std,
-    inv_out_var,
-    hidden,
-    output,
-    sampled,
-    momentum,
-    queue,
-    queue_len,
-    clamped,
-    deterministic,
-    critic,
-    beta,
-    alpha,
-    eps,
-    decay,
-    n_ticks,
-    normal,
-    uniform,
-    schedule,
-    update_prob,
-    has_traces,
-    Zw,
-    Zb,
-    Gw,
-    Gb,
-    events,
-    n_envs,
-):
+def async_phase(x, network, units, phase, draws, learning):
     """
     N' ticks of Algorithm 3 on every env, in place (see :meth:`sb3_mapprop.common.backends.Backend.async_phase`).
 
-    :param hidden, output, sampled, momentum, queue, queue_len: the :class:`UnitState` arrays
-    :param normal: ``(ticks, n, potentials)`` standard normal draws of a sampled Gaussian output, else empty
-    :param uniform: ``(ticks, n, 1)`` uniform draws of a sampled softmax output, else empty
-    :param schedule: ``(ticks, n, hidden layers)`` uniform draws of the random schedule, else empty (every
-        layer updates at every tick)
-    :param has_traces: whether to keep the traces ``Zw``/``Zb`` and apply queued TD errors to ``Gw``/``Gb``
-        (otherwise these are not touched)
-    :param events: per layer, set where a TD error was applied
-    :param n_envs: the traces' envs (a TD error adds ``-delta z / n_envs``)
+    :param x: the network's input, ``(n, features)``
+    :param network: ``(Ws, bs, offs, uoffs, inv_var, steps, act, head, inv_t, out_std, inv_out_var)``: the
+        weights, layout, inverse variances, settle step sizes, activation, head and its constants
+    :param units: ``(hidden, output, sampled, momentum, queue, queue_len)``, the :class:`UnitState` arrays
+    :param phase: ``(clamped, deterministic, critic, beta, alpha, eps, decay, n_ticks, update_prob)``
+    :param draws: ``(normal, uniform, schedule)``: ``(ticks, n, potentials)`` standard normal draws of a
+        sampled Gaussian output, ``(ticks, n, 1)`` uniform draws of a sampled softmax output, ``(ticks, n,
+        hidden layers)`` uniform draws of the random schedule; each empty where unused (the paper's schedule
+        updates every layer at every tick)
+    :param learning: ``(has_traces, Zw, Zb, Gw, Gb, events, n_envs)``: whether to keep the traces ``Zw``/``Zb``
+        and apply queued TD errors to ``Gw``/``Gb`` (otherwise these are not touched), per layer whether a TD
+        error was applied, and the traces' envs (a TD error adds ``-delta z / n_envs``)
     :return: the output layer's potential after the phase, ``(n, potentials)``
     """
+    Ws, bs, offs, uoffs, inv_var, steps, act, head, inv_t, out_std, inv_out_var = network
+    hidden, output, sampled, momentum, queue, queue_len = units
+    clamped, deterministic, critic, beta, alpha, eps, decay, n_ticks, update_prob = phase
+    normal, uniform, schedule = draws
+    has_traces, Zw, Zb, Gw, Gb, events, n_envs = learning
     n = x.shape[0]
     n_hidden = len(Ws) - 1
     n_h = offs[n_hidden]

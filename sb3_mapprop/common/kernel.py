@@ -680,23 +680,26 @@ def trace_step(x, h, offs, uoffs, sig, coef, decay, delta, Zw, Zb, Gw, Gb):
 
 
 @_kernel
-def online_update(
-    x, delta, decay, n_steps, reference_rule, eps, noise, flat_grads,
-    a_Ws, a_bs, a_h, a_offs, a_uoffs, a_var, a_steps, a_act, a_head, a_idx, a_val, a_temp, a_out_var,
-    a_Zw, a_Zb, a_Gw, a_Gb,
-    c_Ws, c_bs, c_h, c_offs, c_uoffs, c_var, c_steps, c_act, c_out, c_before, c_out_var,
-    c_Zw, c_Zb, c_Gw, c_Gb,
-):  # fmt: skip
+def online_update(x, delta, decay, settings, actor, a_h, a_idx, a_val, critic, c_h, c_out, c_before):
     """
     One online update (Algorithm 2, lines 12-19) of actor and critic in one call, for the per-step
-    algorithm, where Python's glue between separate calls would rival the arithmetic: :func:`settle` of
-    both (``a_h``/``c_h`` in place, outputs clamped), the critic's factor
+    algorithm: :func:`settle` of both (``a_h``/``c_h`` in place, outputs clamped), the critic's factor
     (:func:`sb3_mapprop.common.coagent.critic_coefficients`, same arithmetic), :func:`trace_step` of both,
     and the gradients' :func:`squared_norms`. The critic has a Gaussian head with one output.
 
-    :param reference_rule: the critic's ``"reference"`` factor (else ``"paper"``'s ``A - A_bar``)
+    :param x: the networks' input; ``delta`` the TD error and ``decay`` the traces' decay, per env
+    :param settings: ``(n_steps, reference_rule, eps, noise, flat_grads)``: N, the critic's ``"reference"``
+        factor (else ``"paper"``'s ``A - A_bar``) and its epsilon, the settle noise, every gradient flat
+    :param actor: the actor's constants (``KernelBackend.network_constants``); ``critic`` the same for the critic
+        (its ``head`` and ``temperature`` unread)
+    :param a_h: the actor's hidden sample, settled in place; ``a_idx``/``a_val`` its clamped action (an index
+        for a softmax head, values otherwise)
+    :param c_h: the critic's hidden sample; ``c_out`` its sampled output, ``c_before`` its value at the sample
     :return: ``(actor residual, critic residual, squared norms)``: the residuals are batch means
     """
+    n_steps, reference_rule, eps, noise, flat_grads = settings
+    a_Ws, a_bs, a_offs, a_uoffs, a_var, a_steps, a_act, a_head, a_temp, a_out_var, a_Zw, a_Zb, a_Gw, a_Gb = actor
+    c_Ws, c_bs, c_offs, c_uoffs, c_var, c_steps, c_act, _, _, c_out_var, c_Zw, c_Zb, c_Gw, c_Gb = critic
     n = x.shape[0]
     _, a_sig, a_res = settle(
         x, a_Ws, a_bs, a_h, a_offs, a_uoffs, a_var, a_steps, a_act, a_head, a_idx, a_val, a_temp, a_out_var, n_steps,

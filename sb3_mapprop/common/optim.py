@@ -224,15 +224,14 @@ def online_td_step_bundled(
     :return: ``(squared norms, bad)``: ``bad`` is -1 when the step was taken, -2 when a gradient was not finite
         (no step), else the index of the first parameter the step would have made non-finite (no step)
     """
-    head, a_static, a_layout, a_tail, c_static, c_layout, c_tail, adam_args, n_actor, plan = bundle.items
+    settings, actor, critic, adam_args, n_actor, plan = bundle.items
     annealed_rates(adam_args[5], plan, frac)
     _td_errors(rewards[t], values[t], next_values, next_dones, gamma, delta)
     for e in range(decay.size):
         decay[e] = decay_rate * (np.float32(1.0) - starts[t, e])
     a_res, c_res, squares = kernel.online_update(
-        x, delta, decay, *head, *a_static, a_h, *a_layout, a_idx, a_val, *a_tail,
-        *c_static, c_h, *c_layout, c_out, c_before, *c_tail,
-    )  # fmt: skip
+        x, delta, decay, settings, actor, a_h, a_idx, a_val, critic, c_h, c_out, c_before
+    )
     for value in squares:
         if not np.isfinite(value):
             return squares, -2

@@ -229,45 +229,15 @@ class KernelBackend(Backend):
         else:
             (zw, zb), n_envs = traces.numpy_views(name), traces.n_envs
         empty = self._empty3
-        return async_kernel.async_phase(
-            x,
-            k.Ws,
-            k.bs,
-            k.offs,
-            k.uoffs,
-            inv_var,
-            steps,
-            k.act,
-            k.head,
-            inv_t,
-            k._out_std,
-            inv_out_var,
-            units.hidden,
-            units.output,
-            units.sampled,
-            units.momentum,
-            units.queue,
-            units.queue_len,
-            clamped,
-            deterministic,
-            name == "critic",
-            settings.beta,
-            settings.alpha,
-            settings.eps,
-            decay,
-            settings.n_ticks,
-            empty if normal is None else normal,
-            empty if uniform is None else uniform,
-            empty if schedule is None else schedule,
-            settings.update_prob,
-            traces is not None,
-            zw,
-            zb,
-            gw,
-            gb,
-            events,
-            n_envs,
-        )
+        network = (k.Ws, k.bs, k.offs, k.uoffs, inv_var, steps, k.act, k.head, inv_t, k._out_std, inv_out_var)
+        unit_arrays = (units.hidden, units.output, units.sampled, units.momentum, units.queue, units.queue_len)
+        phase = (
+            clamped, deterministic, name == "critic", settings.beta, settings.alpha, settings.eps, decay,
+            settings.n_ticks, settings.update_prob,
+        )  # fmt: skip
+        draws = tuple(empty if d is None else d for d in (normal, uniform, schedule))
+        learning = (traces is not None, zw, zb, gw, gb, events, n_envs)
+        return async_kernel.async_phase(x, network, unit_arrays, phase, draws, learning)
 
     def async_deliver(
         self,
@@ -321,6 +291,18 @@ class KernelBackend(Backend):
         kept.begin(rates)
         return kept
 
+    def network_constants(self, name: str, step_sizes: np.ndarray, traces: EligibilityTraces) -> tuple:
+        """One network's constants for :func:`sb3_mapprop.common.kernel.online_update` (its ``actor`` or
+        ``critic`` tuple): weights, layout, variances, settle step sizes, activation, head, temperature, output
+        variance, traces and gradients.
+
+        :param step_sizes: the settle step sizes as the kernel's array (``KernelNetwork.step_array``)
+        """
+        k = self.kernels[name]
+        zw, zb = traces.numpy_views(name)
+        gw, gb = self._layer_grads[name]
+        return (k.Ws, k.bs, k.offs, k.uoffs, k.variances, step_sizes, k.act, k.head, k.temperature, k.out_var, zw, zb, gw, gb)
+
     def _online_args(
         self,
         x: np.ndarray,
@@ -338,18 +320,11 @@ class KernelBackend(Backend):
         a_h = np.array(batch.actor_hidden, dtype=np.float32, order="C")
         c_h = np.array(batch.critic_hidden, dtype=np.float32, order="C")
         a_idx, a_val = a.clamped(batch.actions, n)
-        a_zw, a_zb = traces.numpy_views("actor")
-        c_zw, c_zb = traces.numpy_views("critic")
-        a_gw, a_gb = self._layer_grads["actor"]
-        c_gw, c_gb = self._layer_grads["critic"]
-        return (
-            x, batch.delta, batch.decay, n_steps, critic_rule == "reference", np.float32(1e-6), a._no_noise,
-            self._flat_grads,
-            a.Ws, a.bs, a_h, a.offs, a.uoffs, a.variances, a.step_array(step_sizes["actor"]), a.act, a.head, a_idx,
-            a_val, a.temperature, a.out_var, a_zw, a_zb, a_gw, a_gb,
-            c.Ws, c.bs, c_h, c.offs, c.uoffs, c.variances, c.step_array(step_sizes["critic"]), c.act,
-            np.asarray(batch.critic_output, dtype=np.float32).reshape(n), batch.values, c.out_var, c_zw, c_zb, c_gw, c_gb,
-        )  # fmt: skip
+        settings = (n_steps, critic_rule == "reference", np.float32(1e-6), a._no_noise, self._flat_grads)
+        actor = self.network_constants("actor", a.step_array(step_sizes["actor"]), traces)
+        critic = self.network_constants("critic", c.step_array(step_sizes["critic"]), traces)
+        c_out = np.asarray(batch.critic_output, dtype=np.float32).reshape(n)
+        return x, batch.delta, batch.decay, settings, actor, a_h, a_idx, a_val, critic, c_h, c_out, batch.values
 
     def zero_gradients(self) -> None:
         for g in self._flat_grads:
@@ -380,17 +355,13 @@ class CompiledOnlineLearner(OnlineLearner):
         # what it was gathered from, held (so the ids stay theirs) for gathered_from
         self._sources = self._sources_of(settings, traces)
         self._key = (settings.n_settle_steps, settings.critic_rule, *map(id, self._sources))
-        (a_zw, a_zb), (c_zw, c_zb), a_steps, c_steps = self._sources
-        a_gw, a_gb = backend._layer_grads["actor"]
-        c_gw, c_gb = backend._layer_grads["critic"]
+        _, _, a_steps, c_steps = self._sources
         reference = settings.critic_rule == "reference"
-        self._head = (settings.n_settle_steps, reference, np.float32(1e-6), a._no_noise, backend._flat_grads)
-        self._actor_static = (a.Ws, a.bs)
-        self._actor_layout = (a.offs, a.uoffs, a.variances, a_steps, a.act, a.head)
-        self._actor_tail = (a.temperature, a.out_var, a_zw, a_zb, a_gw, a_gb)
-        self._critic_static = (c.Ws, c.bs)
-        self._critic_layout = (c.offs, c.uoffs, c.variances, c_steps, c.act)
-        self._critic_tail = (c.out_var, c_zw, c_zb, c_gw, c_gb)
+        self._constants = (settings.n_settle_steps, reference, np.float32(1e-6), a._no_noise, backend._flat_grads)
+        self._networks = (
+            backend.network_constants("actor", a_steps, traces),
+            backend.network_constants("critic", c_steps, traces),
+        )
         self._categorical = a.head == kernel.HEAD_CATEGORICAL
         self._dummy_idx = np.zeros(1, dtype=np.int64)
         self._decay = np.zeros(1, dtype=np.float32)
@@ -460,10 +431,7 @@ class CompiledOnlineLearner(OnlineLearner):
         only when ``adam_args`` holds other objects (they are gathered every rollout, mostly the same ones)."""
         kept = self._bundled_adam
         if self._bundled is None or kept is None or not _same_objects(kept, adam_args):
-            self._bundled = kernel.make_bundle((
-                self._head, self._actor_static, self._actor_layout, self._actor_tail, self._critic_static,
-                self._critic_layout, self._critic_tail, adam_args, self.n_actor, self._rate_plan,
-            ))  # fmt: skip
+            self._bundled = kernel.make_bundle((self._constants, *self._networks, adam_args, self.n_actor, self._rate_plan))
         self._bundled_adam = adam_args  # the same objects: later steps of the rollout pass this tuple
         return self._bundled
 
