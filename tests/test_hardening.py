@@ -60,7 +60,7 @@ def test_the_former_mode_argument():
     [
         ({"n_steps": True}, "n_steps must be an integer"),
         ({"n_settle_steps": 2.5}, "n_settle_steps must be an integer"),
-        ({"gamma": "0.9"}, "gamma must be a finite number"),
+        ({"gamma": "ninety"}, "gamma must be a finite number"),
         ({"actor_variances": (1e-50, 0.1, 0.1)}, "actor_variances must be finite and > 1e-30"),
         ({"policy_kwargs": {"net_arch": [64.5, 32]}}, "each a positive integer"),
         ({"policy_kwargs": {"net_arch": {"pi": [8, -1]}}}, "net_arch pi must list hidden layer widths"),

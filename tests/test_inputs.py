@@ -118,12 +118,20 @@ def test_a_schedule_that_turns_negative_is_refused_before_it_steps_uphill(algo):
 @pytest.mark.parametrize("kwargs", [{"obs_scale": 1e18}, {"reward": 1e30}, {"obs_scale": 1e39}])
 def test_inputs_far_out_of_scale_are_named_not_the_learning_rate(algo, kwargs):
     """Finite inputs far out of scale make the update overflow: the error names them and VecNormalize (1e39 does
-    not fit in float32: the networks see inf). The weights stay as they were."""
+    not fit in float32: the networks see inf). The refused step changed no weight."""
     model = algo("MlpPolicy", make_vec_env(lambda: ScaledEnv(**kwargs), n_envs=1), n_steps=1, seed=0, **SMALL)
-    before = [p.detach().clone() for p in model.policy.parameters()]
+    latest: list[th.Tensor] = []
+
+    class Weights(BaseCallback):
+        """The weights at every env step, before its update."""
+
+        def _on_step(self) -> bool:
+            latest[:] = [p.detach().clone() for p in self.model.policy.parameters()]
+            return True
+
     with pytest.raises(NonFiniteUpdateError, match=r"out of scale .*VecNormalize"):
-        model.learn(20)
-    assert all(th.isfinite(p).all() for p in model.policy.parameters()) and len(before) == 6
+        model.learn(20, callback=Weights())
+    assert latest and all(th.equal(a, b) for a, b in zip(latest, model.policy.parameters(), strict=True))
 
 
 def test_async_units_and_traces_start_fresh_when_sb3_resets_the_env():
