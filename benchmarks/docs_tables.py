@@ -171,6 +171,23 @@ def tuning_table() -> list[str]:
     return lines
 
 
+def speed_table(env: str = "CartPole-v1") -> list[str]:
+    """``benchmarks.speed``'s stored table: steps per second and the ratios (with their range over repeats)."""
+    data = json.loads((RESULTS / "speed" / f"{env}.json").read_text())
+    lines = [
+        "| case | MAPProp steps/s | A2C steps/s | PPO steps/s | MAPProp / A2C | MAPProp / PPO |",
+        "|---|---|---|---|---|---|",
+    ]
+    for row in data["rows"]:
+        ratios = [
+            f"{row[f'ratio_{algo}']:.2f} ({row[f'ratio_{algo}_range'][0]:.2f}-{row[f'ratio_{algo}_range'][1]:.2f})"
+            for algo in ("a2c", "ppo")
+        ]
+        speeds = " | ".join(f"{row[f'{algo}_steps_per_s']:.0f}" for algo in ("mapprop", "a2c", "ppo"))
+        lines.append(f"| {row['case']} | {speeds} | {' | '.join(ratios)} |")
+    return lines
+
+
 def continuous_control_table() -> list[str]:
     from benchmarks import reproduce
 
@@ -231,6 +248,7 @@ GENERATORS: dict[str, Callable[[], list[str]]] = {
     "rl_zoo_tuned": lambda: rl_table(ZOO_TUNED, per_run=True),
     "async_table4": lambda: rl_table(ASYNC_TABLE4, per_run=True),
     "continuous_control": continuous_control_table,
+    "speed": speed_table,
     "async_results": lambda: rl_table(
         [*((t, "mapprop_async") for t in TASKS), ("MountainCarContinuous-v0", "mapprop_async_rescale")], per_run=True
     ),
