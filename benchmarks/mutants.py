@@ -246,10 +246,9 @@ def scratch_copy(dest: Path) -> None:
         if src.is_file():
             (dest / name).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(src, dest / name)
-    # numba's compiled kernels (valid for the copies: copy2 keeps the time stamps they are keyed on)
-    cache = ROOT / "sb3_mapprop" / "__pycache__"
-    if cache.is_dir():
-        shutil.copytree(cache, dest / "sb3_mapprop" / "__pycache__", dirs_exist_ok=True)
+    # numba's compiled kernels, keyed by their sources (sb3_mapprop.common.jit): valid for the unchanged copies
+    for cache in (ROOT / "sb3_mapprop").rglob("__pycache__"):
+        shutil.copytree(cache, dest / cache.relative_to(ROOT), dirs_exist_ok=True)
 
 
 def run_tests(workdir: Path, tests: list[str], timeout: float) -> tuple[bool, float]:
@@ -285,7 +284,7 @@ def main() -> None:
                 print(f"{number:2d} STALE   {mutant.description} ({mutant.path}: text not found)", flush=True)
                 continue
             target.write_text(original.replace(mutant.old, mutant.new, 1))
-            # Python's and numba's caches are keyed on the source file's time stamp: a mutated file recompiles
+            # a mutated kernel source gives another numba cache key: it recompiles
             failed, seconds = run_tests(work, args.tests, args.timeout)
             target.write_text(original)
             caught += failed

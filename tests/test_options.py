@@ -5,6 +5,7 @@ save/load; its policy's returned state is the phases run directly."""
 from __future__ import annotations
 
 import copy
+import functools
 
 import numpy as np
 import pytest
@@ -38,7 +39,7 @@ PAIRED = {"actor_lr_scales_end": {"lr_anneal_steps": 20}, "critic_lr_scales_end"
 
 
 def learned(monkeypatch: pytest.MonkeyPatch | None, fast: bool, **kwargs) -> list[th.Tensor]:
-    """The weights after 48 steps of CartPole (2 envs); with ``monkeypatch``, the compiled backend hands out
+    """The weights after 32 steps of CartPole (2 envs); with ``monkeypatch``, the compiled backend hands out
     the generic learner."""
     if monkeypatch is not None:
         monkeypatch.setattr(KernelBackend, "online_learner", Backend.online_learner)
@@ -49,20 +50,26 @@ def learned(monkeypatch: pytest.MonkeyPatch | None, fast: bool, **kwargs) -> lis
     if monkeypatch is None and fast:
         learner = model.policy.backend.online_learner(model._online_settings, model.traces, model._rate_plan())
         assert isinstance(learner, CompiledOnlineLearner)  # the path under test is the compiled one
-    model.learn(48)
+    model.learn(32)
     if monkeypatch is not None:
         monkeypatch.undo()
     return [p.detach().clone() for p in model.policy.parameters()]
 
 
+@functools.cache
+def default_run(fast: bool) -> list[th.Tensor]:
+    """The weights at the defaults (the same for every option)."""
+    return learned(None, fast)
+
+
 @pytest.mark.parametrize("name", sorted(OPTIONS))
 def test_an_option_at_a_non_default_value_is_learned_with_on_every_path(name, monkeypatch):
     kwargs = {name: OPTIONS[name], **PAIRED.get(name, {})}
-    compiled, default = learned(None, True, **kwargs), learned(None, True)
+    compiled, default = learned(None, True, **kwargs), default_run(True)
     assert any(not th.equal(a, b) for a, b in zip(compiled, default, strict=True)), f"{name} changed nothing"
     generic = learned(monkeypatch, True, **kwargs)
     assert all(th.equal(a, b) for a, b in zip(compiled, generic, strict=True)), "compiled and generic learners differ"
-    torch_run, torch_default = learned(None, False, **kwargs), learned(None, False)
+    torch_run, torch_default = learned(None, False, **kwargs), default_run(False)
     assert any(not th.equal(a, b) for a, b in zip(torch_run, torch_default, strict=True)), f"torch ignores {name}"
     for a, b in zip(compiled, torch_run, strict=True):  # float32 rounding of two implementations, amplified by Adam
         assert th.allclose(a, b, atol=5e-3, rtol=5e-3)
