@@ -240,12 +240,12 @@ def measure(batch: int, kmod, omod, min_time: float) -> list[tuple[str, float, f
 
 
 def fused_step(batch: int):
-    """The online mode's two compiled calls per env step, through the backend (with their Python): the
-    forward sample at the next observation (``sample_next``), then the rollout's ``OnlineStepper.step``
-    (:meth:`KernelBackend.online_step` in a checkout without them)."""
+    """The online algorithm's two compiled calls per env step, through the backend (with their Python): the
+    forward sample at the next observation (``sample_next``), then the learner's one call
+    (``CompiledOnlineLearner.step``: the TD error, the update and the checked Adam step)."""
     from sb3_mapprop import MAPProp
-    from sb3_mapprop.common.backends import KernelBackend, OnlineBatch
-    from sb3_mapprop.common.traces import EligibilityTraces
+    from sb3_mapprop.common.backends import KernelBackend, RatePlan
+    from sb3_mapprop.common.buffers import MAPPropRolloutBuffer
 
     model = MAPProp("MlpPolicy", "CartPole-v1", n_settle_steps=N_SETTLE, temperature=2.0, seed=0,
                     actor_variances=[0.03, 0.1, 0.1], critic_variances=[0.03, 0.1, 0.1])  # fmt: skip
@@ -253,34 +253,25 @@ def fused_step(batch: int):
     assert isinstance(backend, KernelBackend)
     for group in policy.optimizer.param_groups:
         group["lr"] = 1e-7  # the timed steps repeat one update: keep the weights where they are
-    traces = EligibilityTraces({"actor": policy.actor, "critic": policy.critic}, batch)
+    traces = type(model.traces)({"actor": policy.actor, "critic": policy.critic}, batch)
+    learner = backend.online_learner(model._online_settings, traces, RatePlan(lambda: None, True, None, lambda: 1.0))
+    buf = MAPPropRolloutBuffer(
+        1, model.observation_space, model.action_space, gamma=model.gamma, gae_lambda=0.0, n_envs=batch,
+        actor_hidden_dim=sum(policy.actor.hidden_sizes), critic_hidden_dim=sum(policy.critic.hidden_sizes),
+    )  # fmt: skip
     rng = np.random.default_rng(0)
     obs = rng.standard_normal((batch, 4)).astype(np.float32)
     first = backend.sample(obs)
-    delta, decay = (rng.standard_normal(batch) * 0.1).astype(np.float32), np.full(batch, 0.93, np.float32)
-    sizes = {name: model.settle_step_sizes(name) for name in ("actor", "critic")}
-    online = OnlineBatch(
-        first.actions, first.actor_hidden, first.critic_hidden, first.critic_output, first.values, delta, decay
-    )
-    backend.online_update(backend.features(obs), online, N_SETTLE, sizes, model.critic_rule, traces)
-    policy.optimizer.checked_step()  # the first step makes the optimizer's flat state
-
-    if hasattr(backend, "sample_next") and hasattr(backend, "online_stepper"):
-        # the rollouts' path: the next sample into reused arrays, then the per-rollout stepper's one call
-        stepper = backend.online_stepper(N_SETTLE, sizes, model.critic_rule, traces)
-        adam_args = policy.optimizer.step_arguments()
-        x = backend.features(obs)
-
-        def run() -> None:
-            backend.sample_next(obs)
-            stepper.step(x, first, delta, decay, adam_args)
-
-        return run
+    rewards, starts, dones = np.ones(batch, np.float32), np.zeros(batch, np.float32), np.zeros(batch, bool)
+    buf.add_sample(
+        obs, first.actions, rewards, starts, first.values, first.log_probs, first.actor_hidden, first.critic_hidden,
+        first.critic_output,
+    )  # fmt: skip
+    learner.step(obs, first, buf, first.values, dones)  # the first step makes the optimizer's flat state
 
     def run() -> None:
-        backend.sample(obs)
-        backend.online_step(backend.features(obs), online, N_SETTLE, sizes, model.critic_rule, traces,
-                            policy.optimizer.step_arguments())  # fmt: skip
+        backend.sample_next(obs)
+        learner.step(obs, first, buf, first.values, dones)
 
     return run
 
@@ -291,9 +282,9 @@ def main() -> None:
     parser.add_argument("--min-time", type=float, default=0.3, help="rough seconds per measurement")
     parser.add_argument(
         "--baseline",
-        help="another checkout's root (e.g. a `git worktree` of an older commit): time its kernels too, in this "
-        "process. Its rows read slow: unchanged code (sample, Adam) measured 1.4-1.7x slower this way; compare "
-        "the settle with benchmarks.settle_ab (an A/A run there reads 0.94-1.01) or alternate separate runs",
+        help="another checkout's root (e.g. `git archive` of an older commit, unpacked): time its kernels too, in this "
+        "process. Its rows read slow: unchanged code (sample, Adam) measured 1.4-1.7x slower this way; alternate "
+        "separate runs (--rounds) to compare",
     )
     parser.add_argument(
         "--rounds",

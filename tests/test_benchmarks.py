@@ -244,3 +244,12 @@ def test_sb3_suite_runs_only_the_a2c_cases_with_mapprop_in_a2cs_place(tmp_path):
     sb3_suite.run_variant("mapprop", folder, files, timeout=60)
     results = json.loads((folder / "report.json").read_text())["results"]
     assert sb3_suite.tally(results)["passed"] == 2 and len(results) == 2  # test_both[PPO] is not run
+
+
+def test_kernel_speed_times_the_step_as_mapprop_takes_it():
+    """The whole-step row of benchmarks.kernel_speed runs the learner's compiled call (its Adam state made)."""
+    from benchmarks import kernel_speed
+
+    run = kernel_speed.fused_step(2)
+    run()
+    run()
