@@ -1,6 +1,5 @@
 """The README's main job as a new user sees it: a progress bar, a log table at a human rate, a summary at the end."""
 
-import importlib.util
 import re
 import subprocess
 import sys
@@ -17,14 +16,6 @@ SMALL = ["-params", "n_envs:1", "n_settle_steps:2", "policy_kwargs:dict(net_arch
          "critic_lr_scales:[2.0,0.002]", "critic_lr_scales_end:[0.2,0.0002]"]  # fmt: skip
 
 
-def _train_module():
-    spec = importlib.util.spec_from_file_location("train_script", ROOT / "train.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def run(args, cwd):
     proc = subprocess.run([*TRAIN, *args], cwd=cwd, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -36,8 +27,8 @@ def tables(out):
     return [int(m) for m in re.findall(r"\|\s+total_timesteps\s+\|\s+(\d+)\s+\|", out)]
 
 
-def test_progress_bar_by_default_and_user_flags_override():
-    train = _train_module()
+def test_progress_bar_by_default_and_user_flags_override(train_module):
+    train = train_module
     assert "--progress" in train.train_args(["--env", "CartPole-v1"])
     assert "--progress" not in train.train_args(["--env", "CartPole-v1", "--no-progress"])
     assert "--no-progress" not in train.train_args(["--env", "CartPole-v1", "--no-progress"])  # not a zoo flag
@@ -48,14 +39,14 @@ def test_progress_bar_by_default_and_user_flags_override():
     assert "--conf-file" not in args and "--algo" not in args
 
 
-def test_stochastic_eval_flag_reaches_the_experiment_manager(monkeypatch, tmp_path):
+def test_stochastic_eval_flag_reaches_the_experiment_manager(monkeypatch, tmp_path, train_module):
     import argparse
 
     import rl_zoo3.train
 
     from sb3_mapprop import zoo
 
-    train = _train_module()
+    train = train_module
     monkeypatch.setattr(zoo, "STOCHASTIC_EVAL", False)
     args = train.train_args(["--env", "MountainCarContinuous-v0", "--stochastic-eval"])
     assert "--stochastic-eval" not in args and zoo.STOCHASTIC_EVAL

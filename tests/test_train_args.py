@@ -9,16 +9,8 @@ ROOT = Path(__file__).resolve().parent.parent
 HYPERPARAMS = ROOT / "hyperparams"
 
 
-def _train_module():
-    spec = importlib.util.spec_from_file_location("train_script", ROOT / "train.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 @pytest.fixture
-def zoo_sees(monkeypatch, tmp_path):
+def zoo_sees(monkeypatch, tmp_path, train_module):
     """Run train.py's ``train`` up to the zoo's ExperimentManager; return what the zoo was given."""
     import rl_zoo3.train
 
@@ -42,7 +34,7 @@ def zoo_sees(monkeypatch, tmp_path):
     monkeypatch.setattr(rl_zoo3.train, "ExperimentManager", Recorder)
     monkeypatch.setattr(zoo, "STOCHASTIC_EVAL", False)
     monkeypatch.chdir(tmp_path)
-    train = _train_module()
+    train = train_module
 
     def run(args):
         seen.clear()
@@ -119,12 +111,12 @@ def test_stochastic_eval_reaches_the_zoo_and_is_not_a_zoo_argument(zoo_sees):
     assert zoo.STOCHASTIC_EVAL and seen["algo"] == "mapprop"
 
 
-def test_plot_output_reads_as_argparse_does(monkeypatch, tmp_path, capsys):
+def test_plot_output_reads_as_argparse_does(monkeypatch, tmp_path, capsys, train_module):
     import importlib
     import sys
 
     plot_module = importlib.import_module("rl_zoo3.plots.plot_train")  # the package's name is the function
-    train = _train_module()
+    train = train_module
     with pytest.raises(SystemExit) as exit_info:  # no value: a usage error naming the flag, not an IndexError
         train.plot(["-a", "mapprop", "-e", "CartPole-v1", "--output"])
     assert exit_info.value.code == 2 and "argument --output: expected one argument" in capsys.readouterr().err

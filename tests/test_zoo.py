@@ -38,14 +38,6 @@ TRAIN = [sys.executable, str(ROOT / "train.py")]
 POSTGRES_URL = os.environ.get("MAPPROP_TEST_POSTGRES_URL")
 
 
-def _train_module():
-    spec = importlib.util.spec_from_file_location("train_script", ROOT / "train.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def run(args, cwd, timeout=300, env=None):
     proc = subprocess.run([*TRAIN, *args], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -230,7 +222,6 @@ ZOO_KEYS = {"n_timesteps", "policy", "n_envs", "env_wrapper", "normalize"}
 def test_every_yaml_entry_builds_the_model_it_says(name):
     """Each entry's settings are MAPProp's own keywords and reach the model (a typo'd key would fail here,
     not after a long run)."""
-    import importlib.util
 
     import yaml
 
@@ -297,7 +288,7 @@ def test_the_best_trial_prints_as_the_yaml_entry_it_ran():
     )
 
 
-def test_optimize_leaves_no_run_folder_for_enjoy_to_pick(monkeypatch, tmp_path):
+def test_optimize_leaves_no_run_folder_for_enjoy_to_pick(monkeypatch, tmp_path, train_module):
     """The study's setup (hyperparameters, an env for the spaces) runs for real; the trials do not."""
     import rl_zoo3.train
 
@@ -309,12 +300,12 @@ def test_optimize_leaves_no_run_folder_for_enjoy_to_pick(monkeypatch, tmp_path):
     monkeypatch.setattr(zoo, "STOCHASTIC_EVAL", False)
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(sys, "argv", ["train.py"])
-    _train_module().train(["--env", "CartPole-v1", "-optimize", "--n-trials", "1", "-f", "logs", "--no-progress"])
+    train_module.train(["--env", "CartPole-v1", "-optimize", "--n-trials", "1", "-f", "logs", "--no-progress"])
     assert studies == [1]
     assert not list((tmp_path / "logs").rglob("CartPole-v1_*")), sorted(map(str, (tmp_path / "logs").rglob("*")))
 
 
-def test_enjoy_skips_a_later_run_folder_without_a_model(tmp_path):
+def test_enjoy_skips_a_later_run_folder_without_a_model(tmp_path, train_module):
     """Folders left by a stopped run (or by tuning before it made none): ``--exp-id 0`` means the latest with a model."""
     import argparse
 
@@ -323,7 +314,7 @@ def test_enjoy_skips_a_later_run_folder_without_a_model(tmp_path):
         (runs / f"CartPole-v1_{exp_id}" / "CartPole-v1").mkdir(parents=True)
     (runs / "CartPole-v1_2" / "CartPole-v1.zip").write_bytes(b"")
     (runs / "CartPole-v1_3" / "best_model.zip").write_bytes(b"")
-    train = _train_module()
+    train = train_module
 
     def latest(**flags):
         parsed = argparse.Namespace(env="CartPole-v1", folder=str(tmp_path / "logs"), algo="mapprop", exp_id=0,
