@@ -253,3 +253,14 @@ def test_kernel_speed_times_the_step_as_mapprop_takes_it():
     run = kernel_speed.fused_step(2)
     run()
     run()
+
+
+def test_every_mutant_applies_to_the_current_code():
+    """benchmarks.mutants' file names text that is in the code (a stale mutant measures nothing)."""
+    from benchmarks.mutants import ROOT, load_mutants
+
+    mutants = load_mutants()
+    assert len(mutants) >= 30
+    for mutant in mutants:
+        assert mutant.old in (ROOT / mutant.path).read_text(), mutant.description
+        assert mutant.old != mutant.new
