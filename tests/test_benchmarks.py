@@ -264,3 +264,12 @@ def test_every_mutant_applies_to_the_current_code():
     for mutant in mutants:
         assert mutant.old in (ROOT / mutant.path).read_text(), mutant.description
         assert mutant.old != mutant.new
+
+
+def test_fingerprint_runs_are_reproducible():
+    """benchmarks.fingerprint's runs (MAPProp and AsyncMAPProp) give the same returns and weights twice."""
+    from benchmarks import fingerprint
+
+    for extra in ({"n_steps": 2}, {"async": True, "n_settle_steps": 2}):
+        first = fingerprint.run("CartPole-v1", 2, 60, extra)
+        assert fingerprint.run("CartPole-v1", 2, 60, extra) == first and len(first[1]) == 16
