@@ -231,3 +231,35 @@ mapprop_defaults_norm_100k:
   algo: mapprop
   entry: {policy: MlpPolicy, normalize: true}
   steps: 100000
+  runs: {Pendulum-v1: 1, Swimmer-v4: 1}
+# one change each from mapprop_defaults_norm_100k: the output layers' rates 100x (the defaults' 1e-6 suits a
+# softmax head, not a Gaussian one); the zoo's Pendulum gamma 0.9
+mapprop_norm_out100_100k:
+  algo: mapprop
+  entry:
+    policy: MlpPolicy
+    normalize: true
+    actor_lr_scales: [1.0, 1.0e-3, 1.0e-2]
+    critic_lr_scales: [2.0, 2.0e-3, 2.0e-2]
+  steps: 100000
+  runs: {Pendulum-v1: 1, Swimmer-v4: 1}
+mapprop_norm_gamma09_100k:
+  algo: mapprop
+  entry: {policy: MlpPolicy, normalize: true, gamma: 0.9}
+  steps: 100000
+  runs: {Pendulum-v1: 1}
+# the two changes together, and gamma 0.9 alone at the full budget
+mapprop_norm_gamma09_out100_100k:
+  algo: mapprop
+  entry:
+    policy: MlpPolicy
+    normalize: true
+    gamma: 0.9
+    actor_lr_scales: [1.0, 1.0e-3, 1.0e-2]
+    critic_lr_scales: [2.0, 2.0e-3, 2.0e-2]
+  steps: 100000
+  runs: {Pendulum-v1: 1}
+mapprop_norm_gamma09:
+  algo: mapprop
+  entry: {policy: MlpPolicy, normalize: true, gamma: 0.9}
+  runs: {Pendulum-v1: 1}
