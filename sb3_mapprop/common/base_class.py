@@ -32,6 +32,7 @@ from sb3_mapprop.common.utils import (
     check_integer,
     check_positive_list,
     check_real,
+    non_finite_values,
 )
 from sb3_mapprop.common.vec_env import wrap_env
 
@@ -67,26 +68,24 @@ def check_env_output(obs: VecEnvObs, rewards: np.ndarray) -> None:
         return  # the per-step case: one compiled check of both arrays
     arrays = [rewards, *(obs.values() if isinstance(obs, dict) else obs if isinstance(obs, tuple) else [obs])]
     for array in arrays:
-        if array.dtype.kind == "f" and not math.isfinite(float(array.sum())) and not np.isfinite(array).all():
-            what = "rewards" if array is rewards else "observations"
-            raise ValueError(
-                f"the environment returned non-finite {what} ({array.ravel()[~np.isfinite(array.ravel())][:3].tolist()}...): "
-                "the env is the cause, nothing was learned from them (check its dynamics, or wrap it, e.g. in "
-                "VecCheckNan to find the step)"
-            )
+        bad = non_finite_values(array)
+        if bad is not None:
+            _refuse_env_output("rewards" if array is rewards else "observations", bad)
+
+
+def _refuse_env_output(what: str, bad: list[float]) -> None:
+    raise ValueError(
+        f"the environment returned non-finite {what} ({bad}...): the env is the cause, nothing was learned from them "
+        "(check its dynamics, or wrap it, e.g. in VecCheckNan to find the step)"
+    )
 
 
 def check_terminal_observation(terminal: Any, env_index: int) -> None:
     """Refuse a non-finite final observation of a truncated episode before it is bootstrapped from."""
-    arrays = terminal.values() if isinstance(terminal, dict) else [terminal]
-    for array in arrays:
-        array = np.asarray(array)
-        if array.dtype.kind == "f" and not np.isfinite(array).all():
-            raise ValueError(
-                f"the environment returned non-finite observations (the terminal_observation of env {env_index}, "
-                f"{array.ravel()[~np.isfinite(array.ravel())][:3].tolist()}...): the env is the cause, nothing was "
-                "learned from them (check its dynamics, or wrap it, e.g. in VecCheckNan to find the step)"
-            )
+    for array in terminal.values() if isinstance(terminal, dict) else [terminal]:
+        bad = non_finite_values(array)
+        if bad is not None:
+            _refuse_env_output(f"observations (the terminal_observation of env {env_index})", bad)
 
 
 # inputs beyond this magnitude make a refused update the inputs' fault, not the learning rate's

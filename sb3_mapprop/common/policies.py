@@ -27,7 +27,7 @@ from sb3_mapprop.common.coagent import (
     OutputHead,
 )
 from sb3_mapprop.common.optim import KernelAdam, StepGuard
-from sb3_mapprop.common.utils import check_integer, check_positive_list, check_real, refuse_unsupported
+from sb3_mapprop.common.utils import check_integer, check_positive_list, check_real, non_finite_values, refuse_unsupported
 
 SUPPORTED_ACTION_SPACES = (spaces.Discrete, spaces.Box, spaces.MultiDiscrete, spaces.MultiBinary)
 
@@ -326,9 +326,8 @@ class MAPPropPolicy(BasePolicy):
         """Refuse a non-finite observation before it reaches the networks (its action would be meaningless)."""
         arrays = observation.values() if isinstance(observation, dict) else [observation]
         for array in arrays:
-            array = np.asarray(array)
-            if array.dtype.kind == "f" and not np.isfinite(array).all():
-                bad = array.ravel()[~np.isfinite(array.ravel())][:3].tolist()
+            bad = non_finite_values(array)
+            if bad is not None:
                 raise ValueError(f"the observation passed to predict is not finite ({bad}...): no action is defined for it")
 
     def predict(

@@ -8,6 +8,15 @@ import numpy as np
 from stable_baselines3.common.utils import explained_variance
 
 
+def non_finite_values(array: np.ndarray) -> list[float] | None:
+    """The first few non-finite values of a float array (for an error message), None where it is finite or not float."""
+    array = np.asarray(array)
+    if array.dtype.kind != "f" or np.isfinite(array).all():
+        return None
+    flat = array.ravel()
+    return flat[~np.isfinite(flat)][:3].tolist()
+
+
 def check_positive_list(name: str, values: Sequence[float], length: int, minimum: float = 0.0) -> list[float]:
     """Validate a per-layer list: ``length`` numbers, all finite and > ``minimum``.
 
