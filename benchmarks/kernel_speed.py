@@ -2,9 +2,11 @@
 arithmetic rate against a same-process single-thread sgemm.
 
     python -m benchmarks.kernel_speed            # CartPole shapes: obs 4, hidden [64, 32], N = 20
+    python -m benchmarks.kernel_speed --obs-dim 11 --hidden 256 256    # Hopper-v4's input, wider layers
 
 Networks: the CartPole actor (softmax head, 2 actions, T = 2) and critic (one Gaussian unit), both
-hidden [64, 32], softplus, variances (0.03, 0.1), settle steps 0.5 * variance.
+hidden [64, 32] (or ``--hidden``; the whole-step row through MAPProp is CartPole's only), softplus,
+variances (0.03, 0.1), settle steps 0.5 * variance.
 
 FLOPs of a settle, counted from the matrix products only (2 per multiply-add; activations,
 transcendentals, the softmax and the element-wise updates are not counted), per sample::
@@ -95,15 +97,15 @@ class Step:
     """The kernel calls of one online env step at a given batch: sample actor and critic, settle both,
     the trace step of both, squared norms of the 12 gradients, one Adam step over the 12 parameters."""
 
-    def __init__(self, batch: int, seed: int = 0, kmod=kernel, omod=None) -> None:
+    def __init__(self, batch: int, seed: int = 0, kmod=kernel, omod=None, obs_dim: int = 4, hidden=(64, 32)) -> None:
         import sb3_mapprop.common.optim as optim
 
         omod = omod or optim
         self.K, self.O = kmod, omod
-        self.actor, self.critic = networks()
+        self.actor, self.critic = networks(obs_dim, hidden)
         self.ka, self.kc = kmod.KernelNetwork(self.actor), kmod.KernelNetwork(self.critic)
         self.rng = np.random.default_rng(seed)
-        self.obs = self.rng.standard_normal((batch, 4)).astype(np.float32)
+        self.obs = self.rng.standard_normal((batch, obs_dim)).astype(np.float32)
         # the algorithm's order: W^1, b^1, W^2, b^2, ... of the actor, then of the critic
         params = [p for net in (self.actor, self.critic) for w, b in zip(net.weights, net.biases, strict=True) for p in (w, b)]
         # as MAPProp's backend allocates them: views into one buffer where this checkout does so
@@ -191,9 +193,12 @@ def load_baseline(root: str):
     return mods[0], mods[1]
 
 
-def measure(batch: int, kmod, omod, min_time: float) -> list[tuple[str, float, float | None]]:
+def measure(
+    batch: int, kmod, omod, min_time: float, obs_dim: int = 4, hidden=(64, 32)
+) -> list[tuple[str, float, float | None]]:
     """Every row of the table for one kernel implementation: (label, seconds per call, GFLOP/s or None)."""
-    s = Step(batch, kmod=kmod, omod=omod)
+    s = Step(batch, kmod=kmod, omod=omod, obs_dim=obs_dim, hidden=hidden)
+    cartpole = (obs_dim, tuple(hidden)) == (4, (64, 32))
     (ha, _, ia, _), (hc, _, _, vc) = s.sample()
     rows = []
     t = timeit(s.sample, min_time)
@@ -233,7 +238,7 @@ def measure(batch: int, kmod, omod, min_time: float) -> list[tuple[str, float, f
     rows.append(("whole kernel step (sample, settle, trace, norms, checked Adam kernel)", t, None))
     t = timeit(lambda: s.full(wrapper=True), min_time)
     rows.append(("the same with KernelAdam.checked_step", t, None))
-    if kmod is kernel and hasattr(kernel, "online_update"):
+    if kmod is kernel and hasattr(kernel, "online_update") and cartpole:
         t = timeit(fused_step(batch), min_time)
         rows.append(("whole step as MAPProp takes it: sample, then update + checked Adam in one call", t, None))
     return rows
@@ -280,6 +285,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 8, 32])
     parser.add_argument("--min-time", type=float, default=0.3, help="rough seconds per measurement")
+    parser.add_argument("--obs-dim", type=int, default=4, help="input size of both networks (Hopper-v4: 11)")
+    parser.add_argument("--hidden", type=int, nargs="+", default=[64, 32], help="hidden sizes of both networks")
     parser.add_argument(
         "--baseline",
         help="another checkout's root (e.g. `git archive` of an older commit, unpacked): time its kernels too, in this "
@@ -299,6 +306,7 @@ def main() -> None:
     print(f"numpy {np.__version__}, torch {th.__version__}, env {env or '{}'}; best of 5, us = microseconds")
     g_small, g_large = sgemm_gflops(32, 64, 32), sgemm_gflops(256, 256, 256)
     print(f"sgemm, 1 thread: (32x64)@(64x32) {g_small:.1f} GFLOP/s, (256x256)@(256x256) {g_large:.1f} GFLOP/s")
+    print(f"networks: obs {args.obs_dim}, hidden {args.hidden}, N = {N_SETTLE}")
     steppers = {"new": (kernel, None)}
     if args.baseline:
         steppers = {"baseline": load_baseline(args.baseline), "new": (kernel, None)}
@@ -318,7 +326,10 @@ def main() -> None:
         print("|---|---|---|---|---|")
     for batch in args.batches:
         rounds = [
-            {name: measure(batch, kmod, omod, args.min_time) for name, (kmod, omod) in steppers.items()}
+            {
+                name: measure(batch, kmod, omod, args.min_time, args.obs_dim, args.hidden)
+                for name, (kmod, omod) in steppers.items()
+            }
             for _ in range(args.rounds if args.baseline else 1)
         ]
         results = {  # each row's best round (a row: label, seconds, GFLOP/s)

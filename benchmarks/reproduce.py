@@ -18,11 +18,13 @@ interrupted and resumed.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import multiprocessing as mp
 import pickle
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -181,6 +183,32 @@ def run_one(
     return run_summary(path)
 
 
+@contextlib.contextmanager
+def zoo_model(task: str, algo: str, seed: int, budget: int, variants: str | Path | None = None) -> Iterator[tuple[Any, Any]]:
+    """The RL Zoo's ExperimentManager and the model it builds for a variant on a task (its env wrappers,
+    normalisation and schedules over ``budget`` env steps), on one torch thread."""
+    import torch as th
+
+    th.set_num_threads(1)
+    zoo_algo, overrides, entry = variant(algo, variants)
+    if zoo_algo.startswith("mapprop"):
+        from sb3_mapprop.zoo import register
+
+        register()
+    import rl_zoo3.train
+
+    with tempfile.TemporaryDirectory() as log_folder, tempfile.TemporaryDirectory() as config_folder:
+        args = argparse.Namespace(algo=zoo_algo, env=task, seed=seed)
+        config = zoo_config(zoo_algo, task, entry, config_folder, budget)
+        # n_timesteps: the zoo's schedules span the budget
+        manager = rl_zoo3.train.ExperimentManager(
+            args, zoo_algo, task, log_folder, n_timesteps=budget, eval_freq=-1, seed=seed, verbose=0, device="cpu",
+            config=config, hyperparams=dict(overrides), log_interval=-2,
+        )  # fmt: skip
+        model, _ = manager.setup_experiment()
+        yield manager, model
+
+
 def run_steps(
     task: str, algo: str, seed: int, results: str, steps: int | None = None, variants: str | Path | None = None
 ) -> str:
@@ -191,14 +219,6 @@ def run_steps(
     with fresh episodes.
     """
     import torch as th
-
-    th.set_num_threads(1)
-    zoo_algo, overrides, entry = variant(algo, variants)
-    if zoo_algo.startswith("mapprop"):
-        from sb3_mapprop.zoo import register
-
-        register()
-    import rl_zoo3.train
     from stable_baselines3.common.vec_env import VecNormalize
 
     budget = step_budget(task, algo, variants, steps)
@@ -217,15 +237,7 @@ def run_steps(
 
     log = EpisodeLog(checkpoint, every=STEP_CHECKPOINT_EVERY, returns=None if state is None else state["returns"],
                      lengths=None if state is None else state["lengths"])  # fmt: skip
-    with tempfile.TemporaryDirectory() as log_folder, tempfile.TemporaryDirectory() as config_folder:
-        args = argparse.Namespace(algo=zoo_algo, env=task, seed=seed)
-        config = zoo_config(zoo_algo, task, entry, config_folder, budget)
-        # n_timesteps: the zoo's schedules span the budget
-        manager = rl_zoo3.train.ExperimentManager(
-            args, zoo_algo, task, log_folder, n_timesteps=budget, eval_freq=-1, seed=seed, verbose=0, device="cpu",
-            config=config, hyperparams=dict(overrides), log_interval=-2,
-        )  # fmt: skip
-        model, _ = manager.setup_experiment()
+    with zoo_model(task, algo, seed, budget, variants) as (manager, model):
         if state is not None:
             model.set_parameters(th.load(path.parent / CHECKPOINTS / state["model"]), exact_match=True, device="cpu")
             if hasattr(model, "weights"):  # ARS steps from its own copy of the policy's weights

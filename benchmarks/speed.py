@@ -5,6 +5,7 @@ the ratio. The table is printed and written to ``benchmarks/results/speed/<env>.
     python -m benchmarks.speed                          # CartPole-v1
     python -m benchmarks.speed --n-steps-online 64      # also online MAPProp in rollouts of 64 steps
     python -m benchmarks.speed --cold-start --algos mapprop async   # the first learn on a new install
+    python -m benchmarks.speed --env Hopper-v4 --zoo mapprop_hopper ppo a2c   # variants with their zoo settings
 
 ``--cold-start``: the first ``learn`` in a process whose numba cache is empty (what a new install pays
 once), then in a second process loading that cache, and the compiled functions the time goes to (their
@@ -91,6 +92,37 @@ def versus_baselines(env_id: str, seconds: float, repeats: int, n_steps_online: 
     return rows
 
 
+def zoo_settings(env_id: str, variants: list[str], seconds: float, repeats: int) -> list[dict]:
+    """Steps/s of each variant of benchmarks/variants/reproduce.yml with its RL Zoo settings on ``env_id``
+    (the zoo's envs, normalisation, network sizes and rollouts, as ``benchmarks.reproduce`` runs them), timed
+    alternating in this process on one torch thread; each repeat's ratio to the last variant (the first one:
+    MAPProp's) is recorded."""
+    import contextlib
+
+    from benchmarks.reproduce import STEPS, zoo_model
+
+    with contextlib.ExitStack() as stack:
+        models = {name: stack.enter_context(zoo_model(env_id, name, 0, STEPS.get(env_id, 1_000_000)))[1] for name in variants}
+        units = {name: model.n_envs * getattr(model, "n_steps", 1) for name, model in models.items()}
+        rates: dict[str, list[float]] = {name: [] for name in models}
+        for name, model in models.items():  # warm-up (and kernel compilation)
+            model.learn(units[name] * max(1, 2000 // units[name]))
+        for _ in range(repeats):
+            for name, model in models.items():
+                probe = steps_per_second(model, units[name] * max(1, 1000 // units[name]))
+                rates[name].append(
+                    steps_per_second(model, max(units[name], int(probe * seconds) // units[name] * units[name]))
+                )
+    first = variants[0]
+    row: dict = {"env": env_id, **{f"{k}_steps_per_s": float(np.median(v)) for k, v in rates.items()}}
+    for name in variants[1:]:
+        ratio = np.array(rates[first]) / np.array(rates[name])
+        row[f"ratio_{name}"], row[f"ratio_{name}_range"] = float(np.median(ratio)), [float(ratio.min()), float(ratio.max())]
+    print(f"| {env_id} | " + " | ".join(f"{row[f'{k}_steps_per_s']:.0f}" for k in variants)
+          + " | " + " | ".join(f"{row[f'ratio_{k}']:.2f}" for k in variants[1:]) + " |", flush=True)  # fmt: skip
+    return [row]
+
+
 ALGOS = {"mapprop": MAPProp, "async": AsyncMAPProp}
 
 
@@ -153,8 +185,24 @@ def main() -> None:
     parser.add_argument("--cold-start", action="store_true", help="time the first learn with an empty numba cache")
     parser.add_argument("--algos", nargs="+", default=["mapprop"], choices=list(ALGOS), help="with --cold-start, in order")
     parser.add_argument("--steps", type=int, default=200, help="with --cold-start: steps of each first learn")
+    parser.add_argument(
+        "--zoo", nargs="+", default=None, metavar="VARIANT",
+        help="time these variants of benchmarks/variants/reproduce.yml with their zoo settings on --env instead "
+        "(MAPProp's first; the ratios are to it), written to benchmarks/results/speed/zoo_<env>.json",
+    )  # fmt: skip
     parser.add_argument("--first-learn", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.zoo:
+        th.set_num_threads(1)
+        print(f"torch {th.__version__}, {args.env}, the zoo's settings, {args.repeats} alternating repeats")
+        columns = [f"{v} steps/s" for v in args.zoo] + [f"{args.zoo[0]} / {v}" for v in args.zoo[1:]]
+        print(f"| env | {' | '.join(columns)} |")
+        print("|---" * (2 * len(args.zoo)) + "|")
+        rows = zoo_settings(args.env, args.zoo, args.seconds, args.repeats)
+        meta = {"env": args.env, "variants": args.zoo, "repeats": args.repeats, "seconds": args.seconds,
+                "torch": th.__version__, "host": host()}  # fmt: skip
+        write_json_atomic(args.out or RESULTS / "speed" / f"zoo_{args.env}.json", {**meta, "rows": rows})
+        return
     if args.first_learn:  # the child of --cold-start
         print(json.dumps(first_learn(args.env, args.algos, args.steps)))
         return

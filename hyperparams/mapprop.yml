@@ -103,3 +103,10 @@ Pendulum-v1:
   learning_rate: !!float 1e-2
   actor_lr_scales: [0.4, 4.0e-4, 4.0e-6]
   critic_lr_scales: [1.0, 1.0e-3, 1.0e-4]
+
+# MuJoCo locomotion (1M env steps in benchmarks/reproduce.py): the library's defaults with the zoo's normalisation
+# of observations and rewards, the base entries of the tuning studies (docs: continuous control)
+Hopper-v4:
+  n_timesteps: !!float 1e6
+  policy: 'MlpPolicy'
+  normalize: true

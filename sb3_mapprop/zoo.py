@@ -66,6 +66,11 @@ ALGO_NAMES = (ALGO_NAME, ASYNC_ALGO_NAME, TUNED_ALGO_NAME)
 HEARTBEAT_INTERVAL = int(os.environ.get("MAPPROP_OPTUNA_HEARTBEAT_INTERVAL", "10"))
 HEARTBEAT_GRACE = int(os.environ.get("MAPPROP_OPTUNA_HEARTBEAT_GRACE", "30"))
 N_ENVS_CHOICES = [1, 2, 4]
+# Box action spaces (the zoo passes their dimension as n_actions, 0 for the others) also draw the hidden sizes
+NET_ARCH_CHOICES = {"64-32": [64, 32], "64-64": [64, 64], "128-128": [128, 128]}
+GAMMA_CHOICES = [0.95, 0.98, 0.99, 0.995]
+# Box actions: also the short horizon the zoo gives Pendulum-v1 (0.9) and the long one of its MuJoCo PPO (0.999)
+BOX_GAMMA_CHOICES = [0.9, 0.95, 0.98, 0.99, 0.995, 0.999]
 # about how many env steps between two of SB3's log tables in `train.py` (mapprop's default --log-interval)
 LOG_EVERY_STEPS = 2000
 # evaluations (the EvalCallback, and the trials' objective when tuning) sample their actions instead of
@@ -159,6 +164,17 @@ def sample_mapprop_params(trial: optuna.Trial, n_actions: int, n_envs: int, addi
     layer, one from it to the output layer). ``n_steps`` is not sampled: the online mode learns the same
     from every rollout length (it sets only when callbacks and logs run), so the entry's own or the
     default (64 steps online) applies.
+
+    With Box actions (``n_actions > 0``, the zoo's convention) the Gaussian head's variance, the exploration
+    noise, is drawn on its own (``out_var``) and so are the hidden sizes (``net_arch``, one of
+    :data:`NET_ARCH_CHOICES`); gamma has a wider choice (:data:`BOX_GAMMA_CHOICES`); the softmax
+    temperature, which a Gaussian head ignores, is not drawn.
+
+    :param trial: the Optuna trial
+    :param n_actions: the action dimension of a Box action space, 0 for the others
+    :param n_envs: the number of envs (drawn by the experiment manager)
+    :param additional_args: the zoo's extra arguments (unused)
+    :return: MAPProp's keyword arguments
     """
     var1 = trial.suggest_float("var1", 1e-3, 0.3, log=True)
     var_ratio = trial.suggest_float("var_ratio", 1.0, 10.0, log=True)
@@ -169,8 +185,16 @@ def sample_mapprop_params(trial: optuna.Trial, n_actions: int, n_envs: int, addi
     # the output layer's rate relative to the second layer's (the YAML's [1, 1e-3, 1e-4] has 0.1 there)
     lr_decay_out = trial.suggest_float("lr_decay_out", 1e-4, 1.0, log=True)
     critic_lr_mult = trial.suggest_float("critic_lr_mult", 0.5, 4.0, log=True)
+    if n_actions > 0:
+        head = {
+            "out_var": trial.suggest_float("out_var", 1e-2, 1.0, log=True),
+            "net_arch": trial.suggest_categorical("net_arch", list(NET_ARCH_CHOICES)),
+        }
+    else:
+        head = {"temperature": trial.suggest_float("temperature", 0.5, 8.0, log=True)}
     return convert_mapprop_params(
         {
+            **head,
             "var1": var1,
             "var_ratio": var_ratio,
             "critic_var1": critic_var1,
@@ -180,9 +204,8 @@ def sample_mapprop_params(trial: optuna.Trial, n_actions: int, n_envs: int, addi
             "lr_decay_out": lr_decay_out,
             "critic_lr_mult": critic_lr_mult,
             "n_settle_steps": trial.suggest_categorical("n_settle_steps", [5, 10, 20, 40]),
-            "temperature": trial.suggest_float("temperature", 0.5, 8.0, log=True),
             "gae_lambda": trial.suggest_categorical("gae_lambda", [0.8, 0.9, 0.95, 0.97, 0.99]),
-            "gamma": trial.suggest_categorical("gamma", [0.95, 0.98, 0.99, 0.995]),
+            "gamma": trial.suggest_categorical("gamma", BOX_GAMMA_CHOICES if n_actions > 0 else GAMMA_CHOICES),
             "n_envs": trial.suggest_categorical("n_envs", N_ENVS_CHOICES),
         }
     )
@@ -196,9 +219,12 @@ def convert_mapprop_params(sampled_params: dict[str, Any]) -> dict[str, Any]:
     lr, decay, critic_mult = params.pop("lr"), params.pop("lr_decay"), params.pop("critic_lr_mult")
     decay_out = params.pop("lr_decay_out", decay)  # studies made before it existed: the output layer by lr_decay
     params.pop("n_envs", None)  # n_envs is read by the zoo from the hyperparameters, not by MAPProp
+    out_var = params.pop("out_var", var1 * ratio)
+    if "net_arch" in params:
+        params["policy_kwargs"] = {"net_arch": list(NET_ARCH_CHOICES[params.pop("net_arch")])}
     params.update(
         learning_rate=lr,
-        actor_variances=[var1, var1 * ratio, var1 * ratio],
+        actor_variances=[var1, var1 * ratio, out_var],
         critic_variances=[cvar1, cvar1 * cratio, cvar1 * cratio],
         actor_lr_scales=[1.0, decay, decay * decay_out],
         critic_lr_scales=[critic_mult, critic_mult * decay, critic_mult * decay * decay_out],

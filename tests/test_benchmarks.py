@@ -255,6 +255,32 @@ def test_kernel_speed_times_the_step_as_mapprop_takes_it():
     run()
 
 
+def test_kernel_speed_at_other_sizes_counts_the_flops_of_those_networks():
+    """``--obs-dim`` / ``--hidden``: the timed networks have those shapes, the FLOP count follows them."""
+    from benchmarks import kernel_speed
+
+    s = kernel_speed.Step(2, obs_dim=11, hidden=(256, 256))
+    assert [w.shape for w in s.ka.Ws] == [(11, 256), (256, 256), (256, 2)]
+    n = kernel_speed.N_SETTLE
+    assert kernel_speed.settle_flops(s.kc, n) == 2 * 11 * 256 + 2 * (n + 1) * 2 * (256 * 256 + 256)
+    s.full()
+    rows = kernel_speed.measure(1, kernel_speed.kernel, None, 0.01, obs_dim=11, hidden=(256, 256))
+    labels = [label for label, _, _ in rows]
+    assert "settle critic N=20" in labels and not any("as MAPProp takes it" in label for label in labels)
+    assert all(t > 0 for _, t, _ in rows)
+
+
+def test_speed_with_zoo_settings_times_each_variant_and_the_ratio_to_the_first(tmp_path):
+    """``benchmarks.speed --zoo``: each variant built by the zoo (A2C's 8 envs on Pendulum-v1), timed in turn."""
+    from benchmarks import speed
+
+    rows = speed.zoo_settings("Pendulum-v1", ["mapprop_defaults_norm_100k", "a2c"], seconds=0.1, repeats=2)
+    (row,) = rows
+    assert row["mapprop_defaults_norm_100k_steps_per_s"] > 0 and row["a2c_steps_per_s"] > 0
+    low, high = row["ratio_a2c_range"]
+    assert low <= row["ratio_a2c"] <= high
+
+
 def test_every_mutant_applies_to_the_current_code():
     """benchmarks.mutants' file names text that is in the code (a stale mutant measures nothing)."""
     from benchmarks.mutants import ROOT, load_mutants

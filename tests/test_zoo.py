@@ -84,7 +84,7 @@ def test_sampler_kwargs_follow_the_sampled_values():
     values = {"var1": 0.02, "var_ratio": 3.0, "critic_var1": 0.005, "critic_var_ratio": 7.0, "lr": 0.01,
               "lr_decay": 0.05, "lr_decay_out": 0.2, "critic_lr_mult": 2.5, "n_settle_steps": 10, "temperature": 2.0,
               "gae_lambda": 0.9, "gamma": 0.98, "n_envs": 2}  # fmt: skip
-    kwargs = sample_mapprop_params(FixedTrial(values), n_actions=2, n_envs=1, additional_args={})
+    kwargs = sample_mapprop_params(FixedTrial(values), n_actions=0, n_envs=1, additional_args={})
     assert set(kwargs) == set(expected_kwargs(values))  # the raw draws and n_envs (read by the zoo) do not reach MAPProp
     assert kwargs["actor_variances"] == pytest.approx([0.02, 0.06, 0.06])
     assert kwargs["critic_variances"] == pytest.approx([0.005, 0.035, 0.035])
@@ -106,18 +106,41 @@ def test_sampler_kwargs_follow_the_sampled_values():
     assert (model.n_settle_steps, model.gamma, model.gae_lambda, model.n_steps) == (10, 0.98, 0.9, 64)
 
 
+@pytest.mark.filterwarnings("error")
+def test_sampler_with_box_actions_draws_the_gaussian_variance_and_the_widths_not_the_temperature():
+    values = {"var1": 0.02, "var_ratio": 3.0, "critic_var1": 0.005, "critic_var_ratio": 7.0, "lr": 0.01,
+              "lr_decay": 0.05, "lr_decay_out": 0.2, "critic_lr_mult": 2.5, "n_settle_steps": 10, "out_var": 0.25,
+              "net_arch": "64-64", "gae_lambda": 0.9, "gamma": 0.9, "n_envs": 1}  # fmt: skip
+    kwargs = sample_mapprop_params(FixedTrial(values), n_actions=1, n_envs=1, additional_args={})
+    assert "temperature" not in kwargs
+    assert kwargs["gamma"] == 0.9  # the wider choice of Box actions (FixedTrial warns, an error here, off its choices)
+    assert kwargs["actor_variances"] == pytest.approx([0.02, 0.06, 0.25])  # the head's own variance
+    assert kwargs["critic_variances"] == pytest.approx([0.005, 0.035, 0.035])
+    assert kwargs["policy_kwargs"] == {"net_arch": [64, 64]}
+    model = MAPProp("MlpPolicy", "Pendulum-v1", **kwargs)
+    assert model.policy.actor.head.variance == pytest.approx(0.25)
+    assert model.policy.actor.hidden_sizes == model.policy.critic.hidden_sizes == [64, 64]
+    # the stored trial converts back to what it ran (``--trial-id``, the best-trial entry)
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=1))
+    trial = study.ask()
+    drawn = sample_mapprop_params(trial, n_actions=3, n_envs=1, additional_args={})
+    study.tell(trial, 0.0)
+    assert set(study.trials[0].params) == (set(SEARCH_SPACE) - {"temperature"}) | {"out_var", "net_arch"}
+    assert convert_mapprop_params(study.trials[0].params) == drawn
+
+
 def test_a_study_with_trials_that_drew_n_steps_goes_on_with_the_sampler():
     """Studies whose trials drew n_steps (0.1.0's sampler): TPE goes on from their trials (a parameter absent
     from later trials is allowed), and the new trials do not draw it."""
     study = optuna.create_study(sampler=optuna.samplers.TPESampler(n_startup_trials=2, seed=0), direction="maximize")
     for value in range(4):  # trials as 0.1.0's sampler made them
         trial = study.ask()
-        sample_mapprop_params(trial, n_actions=2, n_envs=1, additional_args={})
+        sample_mapprop_params(trial, n_actions=0, n_envs=1, additional_args={})
         trial.suggest_categorical("n_steps", [1, 2, 4, 8])
         study.tell(trial, float(value))
     for _ in range(3):
         trial = study.ask()
-        kwargs = sample_mapprop_params(trial, n_actions=2, n_envs=1, additional_args={})
+        kwargs = sample_mapprop_params(trial, n_actions=0, n_envs=1, additional_args={})
         study.tell(trial, 1.0)
         assert "n_steps" not in trial.params and "n_steps" not in kwargs
     assert all(t.state == optuna.trial.TrialState.COMPLETE for t in study.trials)
@@ -129,7 +152,7 @@ def test_sampler_in_a_real_study_draws_the_declared_space_and_converts_like_tria
         trial = study.ask()
         # the ExperimentManager draws n_envs first, with its own call: the sampler's must be the same distribution
         n_envs = trial.suggest_categorical("n_envs", N_ENVS_CHOICES)
-        kwargs = sample_mapprop_params(trial, n_actions=2, n_envs=n_envs, additional_args={})
+        kwargs = sample_mapprop_params(trial, n_actions=0, n_envs=n_envs, additional_args={})
         study.tell(trial, 0.0)
         frozen = study.trials[-1]
         assert frozen.distributions == SEARCH_SPACE
@@ -274,7 +297,7 @@ def test_the_best_trial_prints_as_the_yaml_entry_it_ran():
 
     study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=3))
     trial = study.ask()
-    kwargs = sample_mapprop_params(trial, n_actions=2, n_envs=1, additional_args={})
+    kwargs = sample_mapprop_params(trial, n_actions=0, n_envs=1, additional_args={})
     study.tell(trial, 1.0)
     base = yaml.safe_load((ROOT / "hyperparams" / "mapprop.yml").read_text())["CartPole-v1"]
     text = best_trial_entry("CartPole-v1", base, study.best_trial.params)
