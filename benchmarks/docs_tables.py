@@ -188,10 +188,38 @@ def speed_table(env: str = "CartPole-v1") -> list[str]:
     return lines
 
 
+def zoo_speed_table() -> list[str]:
+    """``benchmarks.speed --zoo``'s stored rows, one per task: each variant's steps/s with its zoo settings and
+    MAPProp's ratio to each peer (median, range over the alternating repeats)."""
+    lines = []
+    for path in sorted((RESULTS / "speed").glob("zoo_*.json")):
+        data = json.loads(path.read_text())
+        first, peers = data["variants"][0], data["variants"][1:]
+        if not lines:
+            lines = [
+                f"| task | {' | '.join(f'{v} steps/s' for v in data['variants'])} | "
+                f"{' | '.join(f'MAPProp / {v}' for v in peers)} |",
+                "|---" * (1 + len(data["variants"]) + len(peers)) + "|",
+            ]
+        for row in data["rows"]:
+            speeds = " | ".join(f"{row[f'{v}_steps_per_s']:,.0f}" for v in data["variants"])
+            ratios = " | ".join(
+                f"{row[f'ratio_{v}']:.2f} ({row[f'ratio_{v}_range'][0]:.2f}-{row[f'ratio_{v}_range'][1]:.2f})" for v in peers
+            )
+            lines.append(f"| {row['env']} ({first}) | {speeds} | {ratios} |")
+    return lines
+
+
 def continuous_control_table() -> list[str]:
     from benchmarks import reproduce
 
     return reproduce.mujoco_table(reproduce.load_results(RESULTS), list(reproduce.ALGOS), caption=False)
+
+
+def continuous_control_attempts() -> list[str]:
+    from benchmarks import reproduce
+
+    return reproduce.mujoco_attempts_table(reproduce.load_results(RESULTS), list(reproduce.ALGOS))
 
 
 PAPER = ["mapprop", "mapprop_n0", "a2c", "ppo"]
@@ -248,6 +276,8 @@ GENERATORS: dict[str, Callable[[], list[str]]] = {
     "rl_zoo_tuned": lambda: rl_table(ZOO_TUNED, per_run=True),
     "async_table4": lambda: rl_table(ASYNC_TABLE4, per_run=True),
     "continuous_control": continuous_control_table,
+    "continuous_control_attempts": continuous_control_attempts,
+    "continuous_control_speed": zoo_speed_table,
     "speed": speed_table,
     "async_results": lambda: rl_table(
         [*((t, "mapprop_async") for t in TASKS), ("MountainCarContinuous-v0", "mapprop_async_rescale")], per_run=True

@@ -352,8 +352,8 @@ def main() -> None:
                 print(f"| {batch} | {label} | {t * 1e6:.1f} | {per} | {gfs} |", flush=True)
     print()
     print(
-        f"settle FLOPs per sample (CartPole actor, N={N_SETTLE}): "
-        f"{settle_flops(kernel.KernelNetwork(networks()[0]), N_SETTLE)}"
+        f"settle FLOPs per sample (the actor, obs {args.obs_dim}, hidden {args.hidden}, N={N_SETTLE}): "
+        f"{settle_flops(kernel.KernelNetwork(networks(args.obs_dim, args.hidden)[0]), N_SETTLE)}"
     )
 
 

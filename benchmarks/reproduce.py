@@ -48,7 +48,8 @@ DEFAULT_VARIANTS = ROOT / "benchmarks" / "variants" / "reproduce.yml"
 def load_variants(path: Path | str = DEFAULT_VARIANTS) -> dict[str, dict[str, Any]]:
     """A variants file: name -> ``algo`` (the zoo's algorithm), ``hyperparams`` (overrides of its entry),
     ``entry`` (optional, the whole entry instead), ``runs`` (task -> number of stored seeds) and ``steps``
-    (optional, the budget on the continuous-control tasks instead of ``STEPS``).
+    (optional, the budget on the continuous-control tasks instead of ``STEPS``), ``about`` (optional, what the
+    variant changes, one line for the docs' tables).
     Keys starting with ``_`` hold YAML anchors, not variants."""
     import yaml
 
@@ -57,7 +58,7 @@ def load_variants(path: Path | str = DEFAULT_VARIANTS) -> dict[str, dict[str, An
         if name.startswith("_"):
             del variants[name]
             continue
-        unknown = set(v) - {"algo", "hyperparams", "entry", "runs", "steps"}
+        unknown = set(v) - {"algo", "hyperparams", "entry", "runs", "steps", "about"}
         if "algo" not in v or unknown:
             raise ValueError(f"{path}: variant {name} needs an algo and knows no {sorted(unknown)}")
         unknown_tasks = set(v.get("runs", {})) - set(TASKS)
@@ -522,8 +523,10 @@ def mujoco_table(table: Table, names: list[str], caption: bool = True) -> list[s
     MAPProp's best variant and the peers at the step budget, the caption first; empty when no run has finished."""
     rows = []
     for task in STEPS:
+        # MAPProp's best variant at the task's whole budget (shorter runs are attempts: mujoco_attempts_table)
         scored = [(np.mean([r["final_eval"] for r in runs]), algo) for algo in names if algo.startswith("mapprop")
-                  for runs in [complete_runs(table, task, algo)] if runs]  # fmt: skip
+                  for runs in [[r for r in complete_runs(table, task, algo) if r["budget_steps"] >= STEPS[task]]]
+                  if runs]  # fmt: skip
         cols = {"MAPProp": max(scored)[1] if scored else None, **PEERS}
         done = {col: complete_runs(table, task, algo) if algo else [] for col, algo in cols.items()}
         if not any(done.values()):
@@ -554,9 +557,28 @@ def mujoco_table(table: Table, names: list[str], caption: bool = True) -> list[s
     ]
 
 
+def mujoco_attempts_table(table: Table, names: list[str]) -> list[str]:
+    """Every MAPProp variant run on a continuous-control task, in the variants file's order: its budget, runs,
+    the final model's deterministic return (mean ± std over runs), steps/s and the variant's description."""
+    rows = []
+    for task in STEPS:
+        for algo in names:
+            runs = complete_runs(table, task, algo) if algo.startswith("mapprop") else []
+            if not runs:
+                continue
+            speed = np.mean([r["steps"] / r["wall_s"] for r in runs])
+            rows.append(f"| {task} | `{algo}` | {runs[0]['budget_steps']:,} | {_final_eval_cell(runs)} | "
+                        f"{', '.join(str(r['seed']) for r in runs)} | {speed:,.0f} | {VARIANTS.get(algo, {}).get('about', '')} |")  # fmt: skip
+    if not rows:
+        return []
+    return ["| task | variant | budget (env steps) | final eval | seeds | steps/s | what it changes |",
+            "|---|---|---|---|---|---|---|", *rows]  # fmt: skip
+
+
 def mujoco_curves(table: Table, names: list[str], figures: Path, points: int = 200) -> list[Path]:
     """One PNG per continuous-control task: the running mean of the last 100 training episode returns against
-    env steps, mean and std over runs (ARS's episodes are those of its perturbed policies)."""
+    env steps, mean and std over runs (ARS's episodes are those of its perturbed policies), of every variant
+    run at the task's whole budget."""
     plt = _pyplot()
     figures.mkdir(parents=True, exist_ok=True)
     written = []
@@ -564,7 +586,7 @@ def mujoco_curves(table: Table, names: list[str], figures: Path, points: int = 2
         fig, ax = plt.subplots(figsize=(6, 4))
         plotted = False
         for algo in names:
-            runs = [r for r in complete_runs(table, task, algo) if r["returns"]]
+            runs = [r for r in complete_runs(table, task, algo) if r["returns"] and r["budget_steps"] >= STEPS[task]]
             if not runs:
                 continue
             end = min(int(np.sum(r["lengths"])) for r in runs)

@@ -170,30 +170,43 @@ def test_variants_file_entry_and_overrides(tmp_path):
 
 
 def test_mujoco_table_and_curves(tmp_path):
-    def write(algo, seed, final_eval, wall_s):
+    def write(algo, seed, final_eval, wall_s, budget=1_000_000):
         reproduce.write_json_atomic(
             reproduce.result_path(tmp_path, "Swimmer-v4", algo, seed),
-            dict(task="Swimmer-v4", algo=algo, seed=seed, budget_steps=2000, steps=2000, returns=[1.0, 3.0],
-                 lengths=[1000, 1000], wall_s=wall_s, complete=True, final_eval=final_eval),
+            dict(task="Swimmer-v4", algo=algo, seed=seed, budget_steps=budget, steps=budget, returns=[1.0, 3.0],
+                 lengths=[budget // 2, budget // 2], wall_s=wall_s, complete=True, final_eval=final_eval),
         )  # fmt: skip
 
     for seed, value in ((0, 10.0), (1, 20.0)):
         write("ars", seed, value, 4.0)
         write("ppo", seed, 2 * value, 8.0)
     write("mapprop_defaults_norm", 0, 5.0, 2.0)
-    write("mapprop", 0, 7.0, 2.0)  # the best MAPProp variant stands for it
+    write("mapprop", 0, 7.0, 2.0)  # the best MAPProp variant at the whole budget stands for it
+    write("mapprop_norm_out100_100k", 0, 9.0, 1.0, budget=100_000)  # better, but a shorter budget: an attempt
     table = reproduce.report(tmp_path, tmp_path / "figures")
-    row = "| Swimmer-v4 | 7.0 ± 0.0 (1) mapprop | 15.0 ± 5.0 (2) | - | 30.0 ± 10.0 (2) | 2,000 | 0, 1 | 2 / 4 / - / 8 |"
+    row = "| Swimmer-v4 | 7.0 ± 0.0 (1) mapprop | 15.0 ± 5.0 (2) | - | 30.0 ± 10.0 (2) | 1,000,000 | 0, 1 | 2 / 4 / - / 8 |"
     assert row in table
     assert (tmp_path / "figures" / "rl_Swimmer-v4.png").stat().st_size > 0
     bare = reproduce.mujoco_table(reproduce.load_results(tmp_path), list(reproduce.ALGOS), caption=False)
     assert bare[0].startswith("| task | MAPProp | ARS | A2C | PPO |") and len(bare) == 3
     assert reproduce.mujoco_table({}, list(reproduce.ALGOS)) == []
+    # every MAPProp variant is an attempt, with its budget, speed and what the variants file says it changes
+    attempts = reproduce.mujoco_attempts_table(reproduce.load_results(tmp_path), list(reproduce.ALGOS))
+    about = reproduce.VARIANTS["mapprop_norm_out100_100k"]["about"]
+    assert f"| Swimmer-v4 | `mapprop_norm_out100_100k` | 100,000 | 9.0 ± 0.0 (1) | 0 | 100,000 | {about} |" in attempts
+    assert len(attempts) == 2 + 3 and not any("`ars`" in line or "`ppo`" in line for line in attempts)
+
+
+def test_variants_file_refuses_a_key_it_does_not_know(tmp_path):
+    path = tmp_path / "variants.yml"
+    path.write_text("mine:\n  algo: mapprop\n  abuot: a typo\n")
+    with pytest.raises(ValueError, match=r"variant mine needs an algo and knows no \['abuot'\]"):
+        reproduce.load_variants(path)
 
 
 def test_every_stored_result_has_its_variant():
-    """Each result file of the paper's tasks is reproduced by `--algos <its name>` with the default variants file."""
-    for task in reproduce.EPISODES:
+    """Each result file is reproduced by `--algos <its name>` with the default variants file."""
+    for task in reproduce.TASKS:
         for path in (reproduce.DEFAULT_RESULTS / task).glob("*_seed*.json"):
             algo, seed = path.stem.rsplit("_seed", 1)
             assert algo in reproduce.VARIANTS, path

@@ -7,6 +7,7 @@
 #     runs: the stored runs, task: number of seeds (seeds 0 to n - 1); `python -m benchmarks.reproduce` with no
 #       --seeds runs these (skipping the finished ones)
 #     steps: (optional) the budget in env steps on the continuous-control tasks (default 1M)
+#     about: (optional) what the variant changes, one line for the docs' tables
 #
 # On the paper's tasks a MAPProp run uses the paper's single env in rollouts of one step (n_envs 1, n_steps 1)
 # unless its hyperparams say otherwise.
@@ -226,9 +227,11 @@ ars:
 # at 100k
 mapprop_defaults_norm:
   algo: mapprop
+  about: the library's defaults, the zoo's normalisation of observations and rewards
   entry: {policy: MlpPolicy, normalize: true}
 mapprop_defaults_norm_100k:
   algo: mapprop
+  about: the library's defaults, the zoo's normalisation of observations and rewards
   entry: {policy: MlpPolicy, normalize: true}
   steps: 100000
   runs: {Pendulum-v1: 1, Swimmer-v4: 1}
@@ -236,6 +239,7 @@ mapprop_defaults_norm_100k:
 # softmax head, not a Gaussian one); the zoo's Pendulum gamma 0.9
 mapprop_norm_out100_100k:
   algo: mapprop
+  about: "output layers' rates 100x (actor [1, 1e-3, 1e-2], critic [2, 2e-3, 2e-2])"
   entry:
     policy: MlpPolicy
     normalize: true
@@ -245,12 +249,14 @@ mapprop_norm_out100_100k:
   runs: {Pendulum-v1: 1, Swimmer-v4: 1}
 mapprop_norm_gamma09_100k:
   algo: mapprop
+  about: gamma 0.9 (the zoo's for Pendulum-v1)
   entry: {policy: MlpPolicy, normalize: true, gamma: 0.9}
   steps: 100000
   runs: {Pendulum-v1: 1}
 # the two changes together, and gamma 0.9 alone at the full budget
 mapprop_norm_gamma09_out100_100k:
   algo: mapprop
+  about: gamma 0.9 and the output layers' rates 100x
   entry:
     policy: MlpPolicy
     normalize: true
@@ -261,5 +267,63 @@ mapprop_norm_gamma09_out100_100k:
   runs: {Pendulum-v1: 1}
 mapprop_norm_gamma09:
   algo: mapprop
+  about: gamma 0.9 (the zoo's for Pendulum-v1)
   entry: {policy: MlpPolicy, normalize: true, gamma: 0.9}
+  runs: {Pendulum-v1: 1}
+
+# the Hopper-v4 study (benchmarks/results/tuning/zoo/Hopper-v4/optuna.db, mapprop-hopper-100k): its trials
+# as entries (the study's base: the library's defaults with the zoo's normalize), values rounded
+mapprop_hopper_t1:
+  algo: mapprop
+  about: "trial 1 of the Hopper-v4 study (100k steps: 205.3): 2 envs, N 10, gamma 0.999, lambda 0.9, out_var 0.18"
+  entry:
+    policy: MlpPolicy
+    normalize: true
+    n_envs: 2
+    n_settle_steps: 10
+    gamma: 0.999
+    gae_lambda: 0.9
+    learning_rate: 0.00126427
+    actor_variances: [0.00883324, 0.00960719, 0.182124]
+    critic_variances: [0.160567, 1.53666, 1.53666]
+    actor_lr_scales: [1.0, 0.0469502, 0.000953331]
+    critic_lr_scales: [2.34151, 0.109934, 0.00223223]
+    policy_kwargs: {net_arch: [64, 32]}
+  runs: {Hopper-v4: 1}
+_hopper_t19: &hopper_t19
+  policy: MlpPolicy
+  normalize: true
+  n_envs: 2
+  n_settle_steps: 10
+  gamma: 0.999
+  gae_lambda: 0.95
+  learning_rate: 0.00382093
+  actor_variances: [0.0031253, 0.0086883, 0.522339]
+  critic_variances: [0.0351622, 0.306265, 0.306265]
+  actor_lr_scales: [1.0, 0.0310072, 0.00339534]
+  critic_lr_scales: [0.920291, 0.0285357, 0.0031247]
+  policy_kwargs: {net_arch: [64, 32]}
+mapprop_hopper_t19:
+  algo: mapprop
+  about: "trial 19 of the Hopper-v4 study (100k steps: 485.6): 2 envs, N 10, gamma 0.999, lambda 0.95, out_var 0.52; on the other tasks as it is"
+  entry: *hopper_t19
+  runs: {Hopper-v4: 3}
+# Pendulum-v1: gamma 0.9 (the best lead at 100k) with the per-layer rates annealed linearly to a tenth over
+# the first 500k steps (the 1M run of gamma 0.9 alone fell back from its 100k figure)
+mapprop_norm_gamma09_anneal:
+  algo: mapprop
+  about: "gamma 0.9, the per-layer rates annealed to a tenth over 500k steps"
+  entry:
+    policy: MlpPolicy
+    normalize: true
+    gamma: 0.9
+    actor_lr_scales_end: [0.1, 1.0e-4, 1.0e-5]
+    critic_lr_scales_end: [0.2, 2.0e-4, 2.0e-5]
+    lr_anneal_steps: 500000
+  runs: {Pendulum-v1: 1}
+# Pendulum-v1: Hopper-v4's trial 19 with the zoo's Pendulum gamma 0.9
+mapprop_hopper_t19_gamma09:
+  algo: mapprop
+  about: "Hopper-v4's trial 19 with gamma 0.9"
+  entry: {<<: *hopper_t19, gamma: 0.9}
   runs: {Pendulum-v1: 1}
