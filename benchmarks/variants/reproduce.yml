@@ -308,6 +308,23 @@ mapprop_hopper_t19:
   about: "trial 19 of the Hopper-v4 study (100k steps: 485.6): 2 envs, N 10, gamma 0.999, lambda 0.95, out_var 0.52; on the other tasks as it is"
   entry: *hopper_t19
   runs: {Hopper-v4: 3}
+mapprop_hopper_t25:
+  algo: mapprop
+  about: "trial 25 of the Hopper-v4 study (100k steps: 1024.9): 2 envs, N 10, gamma 0.999, lambda 0.95, out_var 0.13, the upper layers' rates 1e-4 and 5e-6 of the first's"
+  entry:
+    policy: MlpPolicy
+    normalize: true
+    n_envs: 2
+    n_settle_steps: 10
+    gamma: 0.999
+    gae_lambda: 0.95
+    learning_rate: 0.00113274
+    actor_variances: [0.00470144, 0.00869859, 0.127855]
+    critic_variances: [0.00977378, 0.0933193, 0.0933193]
+    actor_lr_scales: [1.0, 0.000131587, 5.52517e-06]
+    critic_lr_scales: [0.785438, 0.000103354, 4.33968e-06]
+    policy_kwargs: {net_arch: [64, 32]}
+  runs: {Hopper-v4: 3}
 # Pendulum-v1: gamma 0.9 (the best lead at 100k) with the per-layer rates annealed linearly to a tenth over
 # the first 500k steps (the 1M run of gamma 0.9 alone fell back from its 100k figure)
 mapprop_norm_gamma09_anneal:
