@@ -310,7 +310,7 @@ mapprop_hopper_t19:
   runs: {Hopper-v4: 3}
 mapprop_hopper_t25:
   algo: mapprop
-  about: "trial 25 of the Hopper-v4 study (100k steps: 1024.9): 2 envs, N 10, gamma 0.999, lambda 0.95, out_var 0.13, the upper layers' rates 1e-4 and 5e-6 of the first's"
+  about: "trial 25 of the Hopper-v4 study (100k steps: 1024.9): 2 envs, N 10, gamma 0.999, lambda 0.95, out_var 0.13, the upper layers' rates 1e-4 and 5e-6 of the first's; on the other tasks as it is"
   entry:
     policy: MlpPolicy
     normalize: true
@@ -324,7 +324,7 @@ mapprop_hopper_t25:
     actor_lr_scales: [1.0, 0.000131587, 5.52517e-06]
     critic_lr_scales: [0.785438, 0.000103354, 4.33968e-06]
     policy_kwargs: {net_arch: [64, 32]}
-  runs: {Hopper-v4: 3}
+  runs: {Hopper-v4: 3, Swimmer-v4: 1, HalfCheetah-v4: 1, Walker2d-v4: 1}
 # Pendulum-v1: gamma 0.9 (the best lead at 100k) with the per-layer rates annealed linearly to a tenth over
 # the first 500k steps (the 1M run of gamma 0.9 alone fell back from its 100k figure)
 mapprop_norm_gamma09_anneal:
@@ -343,4 +343,4 @@ mapprop_hopper_t19_gamma09:
   algo: mapprop
   about: "Hopper-v4's trial 19 with gamma 0.9"
   entry: {<<: *hopper_t19, gamma: 0.9}
-  runs: {Pendulum-v1: 1}
+  runs: {Pendulum-v1: 3}
