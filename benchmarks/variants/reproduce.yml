@@ -344,3 +344,10 @@ mapprop_hopper_t19_gamma09:
   about: "Hopper-v4's trial 19 with gamma 0.9"
   entry: {<<: *hopper_t19, gamma: 0.9}
   runs: {Pendulum-v1: 3}
+# Pendulum-v1: the same with 4 envs (each update averages 4 envs' steps: less noise per update, a quarter
+# of the updates)
+mapprop_hopper_t19_gamma09_4envs:
+  algo: mapprop
+  about: "Hopper-v4's trial 19 with gamma 0.9 and 4 envs"
+  entry: {<<: *hopper_t19, gamma: 0.9, n_envs: 4}
+  runs: {Pendulum-v1: 1}
