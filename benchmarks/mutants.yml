@@ -125,8 +125,12 @@
   new: 'for clamped in (False,):'
 - description: zoo sampler ignores its variance ratio
   path: sb3_mapprop/zoo.py
-  old: actor_variances=[var1, var1 * ratio, var1 * ratio]
-  new: actor_variances=[var1, var1, var1]
+  old: actor_variances=[var1, var1 * ratio, out_var]
+  new: actor_variances=[var1, var1, out_var]
+- description: zoo sampler's Gaussian head ignores its own variance
+  path: sb3_mapprop/zoo.py
+  old: out_var = params.pop("out_var", var1 * ratio)
+  new: out_var = params.pop("out_var", var1 * ratio) * 0 + var1 * ratio
 - description: diagnostics callback's update sign flipped
   path: sb3_mapprop/callbacks.py
   old: weight_updates = [signal.reshape(-1, 1, 1) * gw

@@ -211,3 +211,14 @@ def test_every_stored_result_has_its_variant():
             algo, seed = path.stem.rsplit("_seed", 1)
             assert algo in reproduce.VARIANTS, path
             assert int(seed) < reproduce.VARIANTS[algo]["runs"][task], path
+
+
+@pytest.mark.parametrize(("task", "variant"), [("Hopper-v4", "mapprop_hopper_t25"), ("Pendulum-v1", "mapprop_hopper_t19_gamma09")])
+def test_the_tuned_continuous_control_entries_are_the_measured_variants(task, variant):
+    """hyperparams/mapprop_tuned.yml's entry is the variant whose runs the docs report for it."""
+    import yaml
+
+    entry = yaml.safe_load((reproduce.ROOT / "hyperparams" / "mapprop_tuned.yml").read_text())[task]
+    assert entry.pop("n_timesteps") == reproduce.STEPS[task]
+    assert entry == reproduce.VARIANTS[variant]["entry"]
+    assert reproduce.VARIANTS[variant]["runs"][task] >= 3  # the reproduction on 3 seeds the study did not use

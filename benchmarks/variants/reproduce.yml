@@ -308,22 +308,23 @@ mapprop_hopper_t19:
   about: "trial 19 of the Hopper-v4 study (100k steps: 485.6): 2 envs, N 10, gamma 0.999, lambda 0.95, out_var 0.52; on the other tasks as it is"
   entry: *hopper_t19
   runs: {Hopper-v4: 3}
+_hopper_t25: &hopper_t25
+  policy: MlpPolicy
+  normalize: true
+  n_envs: 2
+  n_settle_steps: 10
+  gamma: 0.999
+  gae_lambda: 0.95
+  learning_rate: 0.00113274
+  actor_variances: [0.00470144, 0.00869859, 0.127855]
+  critic_variances: [0.00977378, 0.0933193, 0.0933193]
+  actor_lr_scales: [1.0, 0.000131587, 5.52517e-06]
+  critic_lr_scales: [0.785438, 0.000103354, 4.33968e-06]
+  policy_kwargs: {net_arch: [64, 32]}
 mapprop_hopper_t25:
   algo: mapprop
   about: "trial 25 of the Hopper-v4 study (100k steps: 1024.9): 2 envs, N 10, gamma 0.999, lambda 0.95, out_var 0.13, the upper layers' rates 1e-4 and 5e-6 of the first's; on the other tasks as it is"
-  entry:
-    policy: MlpPolicy
-    normalize: true
-    n_envs: 2
-    n_settle_steps: 10
-    gamma: 0.999
-    gae_lambda: 0.95
-    learning_rate: 0.00113274
-    actor_variances: [0.00470144, 0.00869859, 0.127855]
-    critic_variances: [0.00977378, 0.0933193, 0.0933193]
-    actor_lr_scales: [1.0, 0.000131587, 5.52517e-06]
-    critic_lr_scales: [0.785438, 0.000103354, 4.33968e-06]
-    policy_kwargs: {net_arch: [64, 32]}
+  entry: *hopper_t25
   runs: {Hopper-v4: 3, Swimmer-v4: 1, HalfCheetah-v4: 1, Walker2d-v4: 1}
 # Pendulum-v1: gamma 0.9 (the best lead at 100k) with the per-layer rates annealed linearly to a tenth over
 # the first 500k steps (the 1M run of gamma 0.9 alone fell back from its 100k figure)
@@ -351,3 +352,10 @@ mapprop_hopper_t19_gamma09_4envs:
   about: "Hopper-v4's trial 19 with gamma 0.9 and 4 envs"
   entry: {<<: *hopper_t19, gamma: 0.9, n_envs: 4}
   runs: {Pendulum-v1: 1}
+# Hopper-v4: trial 25 with the actor's noise held over 4 steps (exploration correlated in time, as on
+# MountainCarContinuous-v0), on the seed where trial 25 stalled
+mapprop_hopper_t25_nsf4:
+  algo: mapprop
+  about: "Hopper-v4's trial 25 with the actor's noise held over 4 steps (noise_sample_freq 4)"
+  entry: {<<: *hopper_t25, noise_sample_freq: 4}
+  runs: {Hopper-v4: 2}
