@@ -14,6 +14,7 @@ import warnings
 from pathlib import Path
 from urllib.parse import urlsplit
 
+import gymnasium as gym
 import numpy as np
 import optuna
 import pytest
@@ -251,6 +252,8 @@ def test_every_yaml_entry_builds_the_model_it_says(name):
     for env_id, hp in yaml.safe_load((ROOT / "hyperparams" / name).read_text()).items():
         if env_id.startswith("LunarLander") and importlib.util.find_spec("Box2D") is None:
             continue
+        if "mujoco" in str(gym.spec(env_id).entry_point) and importlib.util.find_spec("mujoco") is None:
+            continue  # the mujoco extra is not installed
         model = MAPProp(hp["policy"], env_id, **{k: v for k, v in hp.items() if k not in ZOO_KEYS})
         for key in ("gamma", "gae_lambda", "n_steps", "n_settle_steps"):
             assert key not in hp or getattr(model, key) == hp[key], (env_id, key)
