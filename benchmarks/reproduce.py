@@ -567,8 +567,9 @@ def mujoco_attempts_table(table: Table, names: list[str]) -> list[str]:
             if not runs:
                 continue
             speed = np.mean([r["steps"] / r["wall_s"] for r in runs])
+            about = VARIANTS.get(algo, {}).get("about", "")
             rows.append(f"| {task} | `{algo}` | {runs[0]['budget_steps']:,} | {_final_eval_cell(runs)} | "
-                        f"{', '.join(str(r['seed']) for r in runs)} | {speed:,.0f} | {VARIANTS.get(algo, {}).get('about', '')} |")  # fmt: skip
+                        f"{', '.join(str(r['seed']) for r in runs)} | {speed:,.0f} | {about} |")  # fmt: skip
     if not rows:
         return []
     return ["| task | variant | budget (env steps) | final eval | seeds | steps/s | what it changes |",

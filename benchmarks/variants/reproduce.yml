@@ -307,7 +307,7 @@ mapprop_hopper_t19:
   algo: mapprop
   about: "trial 19 of the Hopper-v4 study (100k steps: 485.6): 2 envs, N 10, gamma 0.999, lambda 0.95, out_var 0.52; on the other tasks as it is"
   entry: *hopper_t19
-  runs: {Hopper-v4: 3}
+  runs: {Hopper-v4: 1}
 _hopper_t25: &hopper_t25
   policy: MlpPolicy
   normalize: true
@@ -325,7 +325,7 @@ mapprop_hopper_t25:
   algo: mapprop
   about: "trial 25 of the Hopper-v4 study (100k steps: 1024.9): 2 envs, N 10, gamma 0.999, lambda 0.95, out_var 0.13, the upper layers' rates 1e-4 and 5e-6 of the first's; on the other tasks as it is"
   entry: *hopper_t25
-  runs: {Hopper-v4: 3, Swimmer-v4: 1, HalfCheetah-v4: 1, Walker2d-v4: 1}
+  runs: {Hopper-v4: 3, Swimmer-v4: 1, HalfCheetah-v4: 3, Walker2d-v4: 1}
 # Pendulum-v1: gamma 0.9 (the best lead at 100k) with the per-layer rates annealed linearly to a tenth over
 # the first 500k steps (the 1M run of gamma 0.9 alone fell back from its 100k figure)
 mapprop_norm_gamma09_anneal:
@@ -358,4 +358,4 @@ mapprop_hopper_t25_nsf4:
   algo: mapprop
   about: "Hopper-v4's trial 25 with the actor's noise held over 4 steps (noise_sample_freq 4)"
   entry: {<<: *hopper_t25, noise_sample_freq: 4}
-  runs: {Hopper-v4: 2}
+  runs: {Hopper-v4: 2}  # seed 1 run (where trial 25 stalled); seed 0 not run
