@@ -523,11 +523,13 @@ def mujoco_table(table: Table, names: list[str], caption: bool = True) -> list[s
     MAPProp's best variant and the peers at the step budget, the caption first; empty when no run has finished."""
     rows = []
     for task in STEPS:
-        # MAPProp's best variant at the task's whole budget (shorter runs are attempts: mujoco_attempts_table)
-        scored = [(np.mean([r["final_eval"] for r in runs]), algo) for algo in names if algo.startswith("mapprop")
+        # MAPProp's best variant at the task's whole budget (shorter runs are attempts: mujoco_attempts_table),
+        # one with 3 runs or more before any with fewer (one lucky seed does not stand for the algorithm)
+        scored = [(min(len(runs), 3), np.mean([r["final_eval"] for r in runs]), algo) for algo in names
+                  if algo.startswith("mapprop")
                   for runs in [[r for r in complete_runs(table, task, algo) if r["budget_steps"] >= STEPS[task]]]
                   if runs]  # fmt: skip
-        cols = {"MAPProp": max(scored)[1] if scored else None, **PEERS}
+        cols = {"MAPProp": max(scored)[2] if scored else None, **PEERS}
         done = {col: complete_runs(table, task, algo) if algo else [] for col, algo in cols.items()}
         if not any(done.values()):
             continue

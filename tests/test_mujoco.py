@@ -195,6 +195,11 @@ def test_mujoco_table_and_curves(tmp_path):
     about = reproduce.VARIANTS["mapprop_norm_out100_100k"]["about"]
     assert f"| Swimmer-v4 | `mapprop_norm_out100_100k` | 100,000 | 9.0 ± 0.0 (1) | 0 | 100,000 | {about} |" in attempts
     assert len(attempts) == 2 + 3 and not any("`ars`" in line or "`ppo`" in line for line in attempts)
+    # a variant run on 3 seeds stands for MAPProp before a better one on fewer
+    for seed in (0, 1, 2):
+        write("mapprop_hopper_t25", seed, 6.0, 2.0)
+    rows = reproduce.mujoco_table(reproduce.load_results(tmp_path), list(reproduce.ALGOS), caption=False)
+    assert rows[2].startswith("| Swimmer-v4 | 6.0 ± 0.0 (3) mapprop_hopper_t25 |")
 
 
 def test_variants_file_refuses_a_key_it_does_not_know(tmp_path):
