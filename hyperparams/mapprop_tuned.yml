@@ -83,11 +83,12 @@ LunarLander-v3:
   critic_lr_scales: [1.0, 1.0e-3, 1.0e-5]
 
 Hopper-v4:
-  # Tuned: trial 25 of MAPProp's sampler on Hopper-v4 (benchmarks/results/tuning/zoo/Hopper-v4/optuna.db,
+  # Tuned: trial 19 of MAPProp's sampler on Hopper-v4 (benchmarks/results/tuning/zoo/Hopper-v4/optuna.db,
   # mapprop-hopper-100k: 100k env steps a trial, scored by 5 deterministic episodes; 30 trials), from the library's
-  # defaults with the zoo's normalisation. The upper layers' rates are 1e-4 and 5e-6 of the first layer's, the
-  # Gaussian head's variance 0.13. At 1M env steps, seeds 0-2 (none used by the study), the final model over 10
-  # deterministic episodes: docs/reproduction.md, "Beyond the paper: continuous control" (mapprop_hopper_t25).
+  # defaults with the zoo's normalisation: 2 envs, N 10, gamma 0.999, the Gaussian head's variance 0.52. At 1M env
+  # steps, seeds 0-2 (none used by the study), the final model over 10 deterministic episodes: 994.4, 316.5, 896.6
+  # (mean 735.9), against the study's best trial 25 at 1016.1, 170.2, 255.8 (docs/reproduction.md, "Beyond the
+  # paper: continuous control": mapprop_hopper_t19, mapprop_hopper_t25), ARS 2919.6 and PPO 985.3 (seed 0).
   n_timesteps: !!float 1e6
   policy: MlpPolicy
   normalize: true
@@ -95,15 +96,15 @@ Hopper-v4:
   n_settle_steps: 10
   gamma: 0.999
   gae_lambda: 0.95
-  learning_rate: 0.00113274
-  actor_variances: [0.00470144, 0.00869859, 0.127855]
-  critic_variances: [0.00977378, 0.0933193, 0.0933193]
-  actor_lr_scales: [1.0, 0.000131587, 5.52517e-06]
-  critic_lr_scales: [0.785438, 0.000103354, 4.33968e-06]
+  learning_rate: 0.00382093
+  actor_variances: [0.0031253, 0.0086883, 0.522339]
+  critic_variances: [0.0351622, 0.306265, 0.306265]
+  actor_lr_scales: [1.0, 0.0310072, 0.00339534]
+  critic_lr_scales: [0.920291, 0.0285357, 0.0031247]
   policy_kwargs: {net_arch: [64, 32]}
 
 Pendulum-v1:
-  # Tuned: trial 19 of the Hopper-v4 study (above) with the zoo's Pendulum gamma 0.9; not tuned on Pendulum-v1.
+  # Tuned: the Hopper-v4 entry (above) with the zoo's Pendulum gamma 0.9; not tuned on Pendulum-v1.
   # At 1M env steps, seeds 0-2: -126.1, -694.3, -1034.3 (the final model over 10 deterministic episodes;
   # docs/reproduction.md, mapprop_hopper_t19_gamma09), against hyperparams/mapprop.yml's defaults with gamma 0.9
   # at -820.8 (seed 0). One seed in three reaches the -200 of a solved swing-up.

@@ -305,9 +305,9 @@ _hopper_t19: &hopper_t19
   policy_kwargs: {net_arch: [64, 32]}
 mapprop_hopper_t19:
   algo: mapprop
-  about: "trial 19 of the Hopper-v4 study (100k steps: 485.6): 2 envs, N 10, gamma 0.999, lambda 0.95, out_var 0.52; on the other tasks as it is"
+  about: "trial 19 of the Hopper-v4 study (100k steps: 485.6): 2 envs, N 10, gamma 0.999, lambda 0.95, out_var 0.52"
   entry: *hopper_t19
-  runs: {Hopper-v4: 1}
+  runs: {Hopper-v4: 3}
 _hopper_t25: &hopper_t25
   policy: MlpPolicy
   normalize: true
