@@ -88,7 +88,7 @@ Hopper-v4:
   # defaults with the zoo's normalisation: 2 envs, N 10, gamma 0.999, the Gaussian head's variance 0.52. At 1M env
   # steps, seeds 0-2 (none used by the study), the final model over 10 deterministic episodes: 994.4, 316.5, 896.6
   # (mean 735.9), against the study's best trial 25 at 1016.1, 170.2, 255.8 (docs/reproduction.md, "Beyond the
-  # paper: continuous control": mapprop_hopper_t19, mapprop_hopper_t25), ARS 2919.6 and PPO 985.3 (seed 0).
+  # paper: continuous control": mapprop_hopper_t19, mapprop_hopper_t25), ARS 2919.6, PPO 985.3 and A2C 1236.0 (seed 0).
   n_timesteps: !!float 1e6
   policy: MlpPolicy
   normalize: true
