@@ -527,8 +527,7 @@ def mujoco_table(table: Table, names: list[str], caption: bool = True) -> list[s
         # one with 3 runs or more before any with fewer (one lucky seed does not stand for the algorithm)
         scored = [(min(len(runs), 3), np.mean([r["final_eval"] for r in runs]), algo) for algo in names
                   if algo.startswith("mapprop")
-                  for runs in [[r for r in complete_runs(table, task, algo) if r["budget_steps"] >= STEPS[task]]]
-                  if runs]  # fmt: skip
+                  for runs in [whole_budget_runs(table, task, algo)] if runs]  # fmt: skip
         cols = {"MAPProp": max(scored)[2] if scored else None, **PEERS}
         done = {col: complete_runs(table, task, algo) if algo else [] for col, algo in cols.items()}
         if not any(done.values()):
@@ -589,7 +588,7 @@ def mujoco_curves(table: Table, names: list[str], figures: Path, points: int = 2
         fig, ax = plt.subplots(figsize=(6, 4))
         plotted = False
         for algo in names:
-            runs = [r for r in complete_runs(table, task, algo) if r["returns"] and r["budget_steps"] >= STEPS[task]]
+            runs = [r for r in whole_budget_runs(table, task, algo) if r["returns"]]
             if not runs:
                 continue
             end = min(int(np.sum(r["lengths"])) for r in runs)
@@ -655,6 +654,11 @@ def time_limit_table(
 def complete_runs(table: Table, task: str, algo: str) -> list[dict[str, Any]]:
     """The finished runs of one task and algorithm, in seed order."""
     return sorted((r for r in table.get((task, algo), []) if r["complete"]), key=lambda r: r["seed"])
+
+
+def whole_budget_runs(table: Table, task: str, algo: str) -> list[dict[str, Any]]:
+    """The finished runs of a continuous-control task at its whole step budget (not the shorter attempts)."""
+    return [r for r in complete_runs(table, task, algo) if r["budget_steps"] >= STEPS[task]]
 
 
 def running_mean(values: list[float], window: int) -> np.ndarray:

@@ -62,6 +62,32 @@ def steps_per_second(model, steps: int) -> float:
     return steps / (time.perf_counter() - start)
 
 
+def alternating_rates(
+    models: dict, units: dict[str, int], warm_ups: dict[str, int], probes: dict[str, int], seconds: float, repeats: int
+) -> dict[str, list[float]]:
+    """Steps/s of each model, timed in turn ``repeats`` times after a warm-up (and the kernels' compilation) of
+    ``warm_ups`` steps: each measurement is ``probes`` steps to size it, then about ``seconds`` of whole ``units``
+    (learn() runs whole rollouts)."""
+    rates: dict[str, list[float]] = {name: [] for name in models}
+    for name, model in models.items():
+        model.learn(warm_ups[name])
+    for _ in range(repeats):
+        for name, model in models.items():
+            probe = steps_per_second(model, probes[name])
+            unit = units[name]
+            rates[name].append(steps_per_second(model, max(unit, int(probe * seconds) // unit * unit)))
+    return rates
+
+
+def summary(rates: dict[str, list[float]], first: str, others: list[str]) -> dict:
+    """Each model's median steps/s, and per other model the median and range of ``first``'s per-repeat ratio to it."""
+    row: dict = {f"{k}_steps_per_s": float(np.median(v)) for k, v in rates.items()}
+    for name in others:
+        ratio = np.array(rates[first]) / np.array(rates[name])
+        row[f"ratio_{name}"], row[f"ratio_{name}_range"] = float(np.median(ratio)), [float(ratio.min()), float(ratio.max())]
+    return row
+
+
 def versus_baselines(env_id: str, seconds: float, repeats: int, n_steps_online: list[int]) -> list[dict]:
     rows = []
     print("| case | MAPProp steps/s | A2C steps/s | PPO steps/s | MAPProp / A2C | MAPProp / PPO |")
@@ -75,17 +101,9 @@ def versus_baselines(env_id: str, seconds: float, repeats: int, n_steps_online: 
                                device="cpu", policy_kwargs={"net_arch": [64, 32]}, **extra)  # fmt: skip
         unit = n_envs * math.lcm(n_steps, peer_steps)  # learn() runs whole rollouts of each
         chunk = unit * max(1, 20 * n_envs * peer_steps // unit)
-        rates: dict[str, list[float]] = {name: [] for name in models}
-        for model in models.values():  # warm-up (and kernel compilation)
-            model.learn(chunk)
-        for _ in range(repeats):
-            for name, model in models.items():
-                probe = steps_per_second(model, chunk)
-                rates[name].append(steps_per_second(model, max(unit, int(probe * seconds) // unit * unit)))
-        row = {"case": label, **{f"{k}_steps_per_s": float(np.median(v)) for k, v in rates.items()}}
-        ratios = {k: np.array(rates["mapprop"]) / np.array(rates[k]) for k in BASELINES}
-        row.update({f"ratio_{k}": float(np.median(r)) for k, r in ratios.items()})
-        row.update({f"ratio_{k}_range": [float(r.min()), float(r.max())] for k, r in ratios.items()})
+        rates = alternating_rates(models, {name: unit for name in models}, {name: chunk for name in models},
+                                  {name: chunk for name in models}, seconds, repeats)  # fmt: skip
+        row = {"case": label, **summary(rates, "mapprop", list(BASELINES))}
         rows.append(row)
         print(f"| {label} | " + " | ".join(f"{row[f'{k}_steps_per_s']:.0f}" for k in models)
               + " | " + " | ".join(f"{row[f'ratio_{k}']:.2f}" for k in BASELINES) + " |", flush=True)  # fmt: skip
@@ -95,8 +113,8 @@ def versus_baselines(env_id: str, seconds: float, repeats: int, n_steps_online: 
 def zoo_settings(env_id: str, variants: list[str], seconds: float, repeats: int) -> list[dict]:
     """Steps/s of each variant of benchmarks/variants/reproduce.yml with its RL Zoo settings on ``env_id``
     (the zoo's envs, normalisation, network sizes and rollouts, as ``benchmarks.reproduce`` runs them), timed
-    alternating in this process on one torch thread; each repeat's ratio to the last variant (the first one:
-    MAPProp's) is recorded."""
+    alternating in this process on one torch thread; the first variant's (MAPProp's) per-repeat ratio to each
+    of the others is recorded."""
     import contextlib
 
     from benchmarks.reproduce import STEPS, zoo_model
@@ -104,20 +122,9 @@ def zoo_settings(env_id: str, variants: list[str], seconds: float, repeats: int)
     with contextlib.ExitStack() as stack:
         models = {name: stack.enter_context(zoo_model(env_id, name, 0, STEPS.get(env_id, 1_000_000)))[1] for name in variants}
         units = {name: model.n_envs * getattr(model, "n_steps", 1) for name, model in models.items()}
-        rates: dict[str, list[float]] = {name: [] for name in models}
-        for name, model in models.items():  # warm-up (and kernel compilation)
-            model.learn(units[name] * max(1, 2000 // units[name]))
-        for _ in range(repeats):
-            for name, model in models.items():
-                probe = steps_per_second(model, units[name] * max(1, 1000 // units[name]))
-                rates[name].append(
-                    steps_per_second(model, max(units[name], int(probe * seconds) // units[name] * units[name]))
-                )
-    first = variants[0]
-    row: dict = {"env": env_id, **{f"{k}_steps_per_s": float(np.median(v)) for k, v in rates.items()}}
-    for name in variants[1:]:
-        ratio = np.array(rates[first]) / np.array(rates[name])
-        row[f"ratio_{name}"], row[f"ratio_{name}_range"] = float(np.median(ratio)), [float(ratio.min()), float(ratio.max())]
+        rates = alternating_rates(models, units, {k: u * max(1, 2000 // u) for k, u in units.items()},
+                                  {k: u * max(1, 1000 // u) for k, u in units.items()}, seconds, repeats)  # fmt: skip
+    row = {"env": env_id, **summary(rates, variants[0], variants[1:])}
     print(f"| {env_id} | " + " | ".join(f"{row[f'{k}_steps_per_s']:.0f}" for k in variants)
           + " | " + " | ".join(f"{row[f'ratio_{k}']:.2f}" for k in variants[1:]) + " |", flush=True)  # fmt: skip
     return [row]

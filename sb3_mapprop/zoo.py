@@ -185,7 +185,8 @@ def sample_mapprop_params(trial: optuna.Trial, n_actions: int, n_envs: int, addi
     # the output layer's rate relative to the second layer's (the YAML's [1, 1e-3, 1e-4] has 0.1 there)
     lr_decay_out = trial.suggest_float("lr_decay_out", 1e-4, 1.0, log=True)
     critic_lr_mult = trial.suggest_float("critic_lr_mult", 0.5, 4.0, log=True)
-    if n_actions > 0:
+    box = n_actions > 0
+    if box:
         head = {
             "out_var": trial.suggest_float("out_var", 1e-2, 1.0, log=True),
             "net_arch": trial.suggest_categorical("net_arch", list(NET_ARCH_CHOICES)),
@@ -205,7 +206,7 @@ def sample_mapprop_params(trial: optuna.Trial, n_actions: int, n_envs: int, addi
             "critic_lr_mult": critic_lr_mult,
             "n_settle_steps": trial.suggest_categorical("n_settle_steps", [5, 10, 20, 40]),
             "gae_lambda": trial.suggest_categorical("gae_lambda", [0.8, 0.9, 0.95, 0.97, 0.99]),
-            "gamma": trial.suggest_categorical("gamma", BOX_GAMMA_CHOICES if n_actions > 0 else GAMMA_CHOICES),
+            "gamma": trial.suggest_categorical("gamma", BOX_GAMMA_CHOICES if box else GAMMA_CHOICES),
             "n_envs": trial.suggest_categorical("n_envs", N_ENVS_CHOICES),
         }
     )
