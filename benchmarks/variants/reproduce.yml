@@ -359,3 +359,16 @@ mapprop_hopper_t25_nsf4:
   about: "Hopper-v4's trial 25 with the actor's noise held over 4 steps (noise_sample_freq 4)"
   entry: {<<: *hopper_t25, noise_sample_freq: 4}
   runs: {Hopper-v4: 2}  # seed 1 run (where trial 25 stalled); seed 0 not run
+# Hopper-v4: trial 19 with the Gaussian head's variance learned (REINFORCE with traces on its log, Adam at the
+# base rate), from trial 19's 0.52
+mapprop_hopper_t19_learnvar:
+  algo: mapprop
+  about: "Hopper-v4's trial 19 with the output variance learned (output_variance_lr_scale 1)"
+  entry: {<<: *hopper_t19, output_variance_lr_scale: 1.0}
+  runs: {Hopper-v4: 3, HalfCheetah-v4: 3, Walker2d-v4: 3, Swimmer-v4: 3}
+# Pendulum-v1: the same with the zoo's Pendulum gamma 0.9
+mapprop_hopper_t19_gamma09_learnvar:
+  algo: mapprop
+  about: "Hopper-v4's trial 19 with gamma 0.9 and the output variance learned"
+  entry: {<<: *hopper_t19, gamma: 0.9, output_variance_lr_scale: 1.0}
+  runs: {Pendulum-v1: 3}

@@ -10,7 +10,8 @@ Every rule the algorithm needs is written here with the number of the paper's eq
 * the local REINFORCE gradient ``grad_W log pi_l(H^{l-1}, H^l; W^l)`` in closed form (eq. 3 and 5),
   built from :meth:`CoagentNetwork.unit_signals` (``d log pi_l / d potential``) and the layer's input;
 * the settling step, MAP gradient ascent on the hidden values with the output clamped (eq. 7, 8, 9);
-* the critic's signal, eq. 16/17 ``(A* - A_bar)(A - A_bar)``, and the reference code's variant.
+* the critic's signal, eq. 16/17 ``(A* - A_bar)(A - A_bar)``, and the reference code's variant;
+* eq. 3's factor for a Gaussian head's log variance, when it is learned (:func:`log_variance_score`).
 
 Convention: ``potential`` is ``H^{l-1} W^l + b^l``; a layer's *unit signal* is the derivative of
 ``log pi_l`` with respect to its potential, so that ``grad_W log pi_l = (H^{l-1})^T signal`` and
@@ -223,6 +224,20 @@ class GaussianHead(OutputHead):
 def gaussian_log_prob(value: torch.Tensor, mean: torch.Tensor, variance: float) -> torch.Tensor:
     """``log N(value; mean, variance)`` summed over the last dimension (torch tensors or numpy arrays)."""
     return (-0.5 * (value - mean) ** 2 / variance - 0.5 * math.log(2 * math.pi * variance)).sum(-1)
+
+
+def log_variance_score(log_probs: np.ndarray, variance: float | np.ndarray, dim: int) -> np.ndarray:
+    """
+    ``d log N(A; mean, sigma^2) / d log sigma^2`` of a ``dim``-unit Gaussian head with one shared variance,
+    from the stored ``log pi_L`` alone: eq. 3's REINFORCE factor for the head's (learned) variance,
+    ``0.5 * (sum_j (A_j - mean_j)^2 / sigma^2 - dim)``.
+
+    :param log_probs: ``log pi_L(A | H^{L-1})`` of each sample, drawn with ``variance``
+    :param variance: sigma^2 the samples were drawn with (broadcast against ``log_probs``)
+    :param dim: number of output units
+    """
+    squared = -2.0 * np.asarray(log_probs, dtype=np.float64) - dim * np.log(2 * np.pi * np.asarray(variance))
+    return 0.5 * (squared - dim)
 
 
 @dataclass

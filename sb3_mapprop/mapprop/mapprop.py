@@ -20,6 +20,7 @@ from sb3_mapprop.common.backends import OnlineSettings, PolicySample, RatePlan
 from sb3_mapprop.common.base_class import UNSUPPORTED, BaseMAPProp, check_env_output, explain_refusal
 from sb3_mapprop.common.errors import NonFiniteUpdateError
 from sb3_mapprop.common.buffers import MAPPropRolloutBuffer
+from sb3_mapprop.common.coagent import log_variance_score
 from sb3_mapprop.common.policies import MAPPropPolicy
 from sb3_mapprop.common.utils import check_integer, check_real, refuse_unsupported
 
@@ -29,6 +30,9 @@ CRITIC_RULES = ("paper", "reference")
 # a mean settle residual above this, over RESIDUAL_WINDOW updates, warns once per run
 RESIDUAL_WARNING = 0.25
 RESIDUAL_WINDOW = 1000
+# where a learned output variance is kept: a floor against collapse (a small output variance makes the top
+# hidden layer's settling stiff: its feedback term is divided by it), a ceiling against runaway noise
+OUTPUT_VARIANCE_RANGE = (1e-2, 10.0)
 # what each update's statistics are, in the order the learners sum them
 STATS = (
     "actor_update_norm", "critic_update_norm", "settle_residual_actor", "settle_residual_critic", "advantage", "n_updates"
@@ -97,6 +101,11 @@ class MAPProp(BaseMAPProp):
     :param critic_lr_scales_end: the same for the critic
     :param lr_anneal_steps: steps per env of the linear annealing (the reference's ``end_t``, which counts
         its updates at batch 1): with n envs it ends after ``n * lr_anneal_steps`` env steps
+    :param output_variance_lr_scale: learn the Gaussian head's variance (Box actions): its log is updated once
+        per rollout by the same local REINFORCE rule with traces as every weight (eq. 3,
+        :func:`~sb3_mapprop.common.coagent.log_variance_score`), with Adam at ``learning_rate`` times this scale,
+        starting from the last entry of ``actor_variances`` and kept in ``OUTPUT_VARIANCE_RANGE``; 0 (the paper's)
+        keeps it fixed
     :param critic_rule: ``"paper"`` (eq. 17, the gradient times ``A - A_bar``; the default) or
         ``"reference"`` (the authors' code: semi-gradient TD on the output mean)
     :param stats_window_size: window of the rollout statistics
@@ -111,7 +120,7 @@ class MAPProp(BaseMAPProp):
     # the forward sample of the next observation: Algorithm 2 takes the next step with it
     _pending: tuple[VecEnvObs, PolicySample] | None
     _run_attributes: ClassVar[tuple[str, ...]] = (
-        *BaseMAPProp._run_attributes, "_online_sums", "_residual_sums", "_online_settings"
+        *BaseMAPProp._run_attributes, "_online_sums", "_residual_sums", "_online_settings", "_rollout_first_variance"
     )  # fmt: skip
 
     def __init__(
@@ -135,6 +144,7 @@ class MAPProp(BaseMAPProp):
         actor_lr_scales_end: Sequence[float] | None = None,
         critic_lr_scales_end: Sequence[float] | None = None,
         lr_anneal_steps: int = 0,
+        output_variance_lr_scale: float = 0.0,
         critic_rule: str = "paper",
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -156,6 +166,7 @@ class MAPProp(BaseMAPProp):
         self.settle_noise = settle_noise
         self.noise_sample_freq = noise_sample_freq
         self.critic_rule = critic_rule
+        self.output_variance_lr_scale = output_variance_lr_scale
         if _init_setup_model:
             self._setup_model()
 
@@ -167,6 +178,28 @@ class MAPProp(BaseMAPProp):
         super()._setup_model()
         self._online_sums = dict.fromkeys(STATS, 0.0)
         self._online_settings = self._settings()
+        self._setup_output_variance()
+
+    def _setup_output_variance(self) -> None:
+        """The learned output variance's parameter (its log, as SAC's ``log_ent_coef``), its Adam and its
+        per-env trace (kept with a saved model, fresh where the number of envs changed)."""
+        if not self.output_variance_lr_scale > 0:
+            return
+        variance = self.policy.actor.head.variance  # type: ignore[attr-defined]
+        self.log_output_variance = th.tensor([np.log(variance)], dtype=th.float32, requires_grad=True)
+        self.output_variance_optimizer = th.optim.Adam([self.log_output_variance], lr=self.lr_schedule(1.0))
+        trace = getattr(self, "output_variance_trace", None)
+        if not (isinstance(trace, np.ndarray) and trace.shape == (self.n_envs,)):
+            self.output_variance_trace = np.zeros(self.n_envs)
+        if self._pending is None or not hasattr(self, "_pending_variance"):
+            self._pending_variance = variance
+
+    def _first_sample_variance(self, obs: VecEnvObs) -> float:
+        """The variance the rollout's first sample is drawn with: the pending sample's, drawn before the last
+        variance step, where it is reused."""
+        if self._pending is not None and self._pending[0] is obs:
+            return self._pending_variance
+        return self.policy.actor.head.variance  # type: ignore[attr-defined]
 
     def _validate_hyperparameters(self) -> None:
         super()._validate_hyperparameters()
@@ -174,6 +207,12 @@ class MAPProp(BaseMAPProp):
             raise ValueError(f"critic_rule must be one of {CRITIC_RULES}, got {self.critic_rule!r}")
         self.settle_noise = check_real("settle_noise", self.settle_noise, low=0.0)
         self.noise_sample_freq = check_integer("noise_sample_freq", self.noise_sample_freq, 1)
+        self.output_variance_lr_scale = check_real("output_variance_lr_scale", self.output_variance_lr_scale, low=0.0)
+        if self.output_variance_lr_scale > 0 and not isinstance(self.action_space, spaces.Box):
+            raise ValueError(
+                "output_variance_lr_scale > 0 learns a Gaussian head's variance: it needs a Box action space, "
+                f"got {self.action_space} (leave it at 0)"
+            )
 
     def _policy_kwargs(self) -> dict[str, Any]:
         if "noise_sample_freq" in self.policy_kwargs:
@@ -236,6 +275,8 @@ class MAPProp(BaseMAPProp):
         space = self.action_space
         bounds = (space.low, space.high) if isinstance(space, spaces.Box) else None
         learner = self.policy.backend.online_learner(self._online_settings, self.traces, self._rate_plan())
+        if self.output_variance_lr_scale > 0:
+            self._rollout_first_variance = self._first_sample_variance(obs)
         try:
             for _ in range(n_rollout_steps):
                 sample = self._sample_for(obs)
@@ -278,8 +319,37 @@ class MAPProp(BaseMAPProp):
         buf = self.rollout_buffer
         self._n_updates += buf.buffer_size
         self._explained_variance.update(buf.values, buf.returns)
+        if self.output_variance_lr_scale > 0:
+            self._learn_output_variance()
         if self._online_sums["n_updates"] >= RESIDUAL_WINDOW:
             self._fold_sums()
+
+    def _learn_output_variance(self) -> None:
+        """One Adam step on the head's log variance from the rollout: ``delta_t * z_t`` averaged over steps and
+        envs, ``z_t = gamma * lambda * z_{t-1} + score_t`` (cleared at episode starts), as Algorithm 2's traces."""
+        buf = self.rollout_buffer
+        variance = self.policy.actor.head.variance  # type: ignore[attr-defined]
+        drawn_with = np.full((buf.buffer_size, 1), variance)
+        drawn_with[0] = self._rollout_first_variance
+        dim = int(np.prod(self.action_space.shape))  # type: ignore[arg-type]
+        scores = log_variance_score(buf.log_probs, drawn_with, dim)
+        trace, decay, ascent = self.output_variance_trace, self.gamma * self.gae_lambda, 0.0
+        for step in range(buf.buffer_size):
+            trace = decay * trace * (1.0 - buf.episode_starts[step]) + scores[step]
+            ascent += float(np.mean(buf.advantages[step] * trace))
+        self.output_variance_trace = trace
+        optimizer = self.output_variance_optimizer
+        for group in optimizer.param_groups:
+            group["lr"] = self.lr_schedule(self._current_progress_remaining) * self.output_variance_lr_scale
+        self.log_output_variance.grad = th.tensor([-ascent / buf.buffer_size], dtype=th.float32)
+        optimizer.step()
+        low, high = np.log(OUTPUT_VARIANCE_RANGE)
+        with th.no_grad():
+            self.log_output_variance.clamp_(float(low), float(high))
+        new = float(th.exp(self.log_output_variance).item())
+        self._pending_variance = variance  # the next rollout's first sample is drawn already
+        self.actor_variances[-1] = new  # type: ignore[index]  # the policy's list too: saved with the model
+        self.policy.backend.set_output_variance(new)
 
     def _fold_sums(self) -> None:
         """Means of the updates summed since the last fold, as the train log."""
@@ -291,6 +361,8 @@ class MAPProp(BaseMAPProp):
         self._train_log = {f"train/{key}": value / n_updates for key, value in sums.items()}
         self._train_log["train/explained_variance"] = self._explained_variance.value
         self._train_log["train/mean_advantage"] = advantages / n_updates
+        if self.output_variance_lr_scale > 0:
+            self._train_log["train/output_variance"] = self.policy.actor.head.variance  # type: ignore[attr-defined]
         self._watch_residual(sums["settle_residual_actor"], sums["settle_residual_critic"], n_updates)
 
     def _watch_residual(self, actor_sum: float, critic_sum: float, n_updates: int) -> None:
@@ -313,6 +385,12 @@ class MAPProp(BaseMAPProp):
                 "critic_settle_lr, default 0.5 * variance)",
                 stacklevel=2,
             )
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        state_dicts, variables = super()._get_torch_save_params()
+        if self.output_variance_lr_scale > 0:
+            return [*state_dicts, "output_variance_optimizer"], [*variables, "log_output_variance"]
+        return state_dicts, variables
 
     def _record_train_log(self) -> None:
         self._fold_sums()

@@ -382,6 +382,15 @@ class Backend(ABC):
         learner.begin(rates)
         return learner
 
+    def set_output_variance(self, variance: float) -> None:
+        """Give the actor's Gaussian head a new variance (a learned one), seen by every later sample and update.
+
+        :param variance: sigma_L^2 > 0
+        """
+        head = self.policy.actor.head
+        assert isinstance(head, GaussianHead), "only a Gaussian head has a variance"
+        head.variance = float(variance)
+
     @abstractmethod
     def zero_gradients(self) -> None:
         """Zero every parameter's gradient (the asynchronous algorithm adds its TD-error updates into them)."""

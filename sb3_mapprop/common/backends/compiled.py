@@ -277,6 +277,16 @@ class KernelBackend(Backend):
             return super().online_update(x, batch, n_steps, step_sizes, critic_rule, traces, noise_std)
         return OnlineResult(*kernel.online_update(*self._online_args(x, batch, n_steps, step_sizes, critic_rule, traces)))
 
+    def set_output_variance(self, variance: float) -> None:
+        super().set_output_variance(variance)
+        actor = self.kernels["actor"]
+        actor.out_var = float(variance)
+        actor._out_std = float(np.sqrt(actor.out_var))
+        # the compiled calls' argument bundles hold the old variance: gathered again on their next use
+        self._sample_bundle = None
+        self._learner = None
+        self._async_consts.clear()
+
     def online_learner(self, settings: OnlineSettings, traces: EligibilityTraces, rates: RatePlan) -> OnlineLearner:
         """:meth:`Backend.online_learner`: the update and its checked Adam step as one compiled call
         (:class:`CompiledOnlineLearner`) where the optimizer is :class:`KernelAdam` without step hooks and the

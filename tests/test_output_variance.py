@@ -1,0 +1,128 @@
+"""A learned output variance (``output_variance_lr_scale > 0``): its rule, both backends, save and load, refusals."""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Callable
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium import spaces
+import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.logger import configure
+
+from sb3_mapprop import MAPProp
+from sb3_mapprop.common.coagent import gaussian_log_prob, log_variance_score
+from sb3_mapprop.mapprop.mapprop import OUTPUT_VARIANCE_RANGE
+
+LEARNED = dict(n_steps=8, seed=0, actor_variances=[0.05, 0.1, 0.5], output_variance_lr_scale=1.0)
+
+
+def pendulum_model(**kwargs) -> MAPProp:
+    return MAPProp("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=2, seed=0), **{**LEARNED, **kwargs})
+
+
+def test_the_score_is_the_derivative_of_the_log_density_by_the_log_variance():
+    gen = th.Generator().manual_seed(0)
+    mean, action = th.randn(5, 3, generator=gen, dtype=th.float64), th.randn(5, 3, generator=gen, dtype=th.float64)
+    log_var = th.tensor(np.log(0.3), dtype=th.float64, requires_grad=True)
+    log_prob = th.distributions.Normal(mean, th.exp(0.5 * log_var)).log_prob(action).sum(-1)
+    (grad,) = th.autograd.grad(log_prob.sum(), log_var)
+    score = log_variance_score(log_prob.detach().numpy(), 0.3, dim=3)
+    assert np.isclose(score.sum(), grad.item(), rtol=1e-9)
+    # what the kernels store is the head's own log-probability
+    np.testing.assert_allclose(gaussian_log_prob(action, mean, 0.3).numpy(), log_prob.detach().numpy(), rtol=1e-12)
+    assert not np.allclose(score, 0.0)
+
+
+class QuadraticCost(gym.Env):
+    """One-step episodes, a fixed observation, reward ``-|A|^2``: any exploration noise costs reward."""
+
+    observation_space = spaces.Box(-1.0, 1.0, (3,), dtype=np.float32)
+    action_space = spaces.Box(-10.0, 10.0, (2,), dtype=np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        return np.full(3, 0.5, dtype=np.float32), {}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        return np.full(3, 0.5, dtype=np.float32), -float(np.sum(np.square(action))), True, False, {}
+
+
+def test_the_variance_shrinks_where_any_noise_costs_reward():
+    """Noise only lowers the reward, so REINFORCE on the log variance must lower the variance."""
+    model = MAPProp("MlpPolicy", QuadraticCost(), **{**LEARNED, "actor_variances": [0.05, 0.1, 1.0]})
+    model.learn(2000)
+    variance = model.policy.actor.head.variance
+    assert variance < 0.5
+    assert model.policy.backend.kernels["actor"].out_var == pytest.approx(variance)  # type: ignore[attr-defined]
+    assert model.actor_variances[-1] == variance == model.policy.actor_variances[-1]
+
+
+def test_the_compiled_and_torch_backends_learn_the_same_variance():
+    fast, reference = pendulum_model(), pendulum_model(policy_kwargs={"use_fast_kernel": False})
+    fast.learn(128)
+    reference.learn(128)
+    assert fast.policy.actor.head.variance != 0.5
+    # float32 rounding of two implementations, amplified by Adam
+    assert fast.policy.actor.head.variance == pytest.approx(reference.policy.actor.head.variance, rel=1e-2)
+
+
+def test_the_learned_variance_and_its_adam_survive_save_and_load_and_resume_exactly(tmp_path):
+    model = pendulum_model()
+    model.learn(160)
+    model.save(tmp_path / "m.zip")
+    resumed = MAPProp.load(tmp_path / "m.zip", env=copy.deepcopy(model.get_env()), force_reset=False)
+    assert resumed.policy.actor.head.variance == model.policy.actor.head.variance
+    assert th.equal(resumed.log_output_variance, model.log_output_variance)
+    np.testing.assert_array_equal(resumed.output_variance_trace, model.output_variance_trace)
+    model.learn(160, reset_num_timesteps=False)
+    resumed.learn(160, reset_num_timesteps=False)
+    assert resumed.policy.actor.head.variance == model.policy.actor.head.variance
+    for a, b in zip(model.policy.parameters(), resumed.policy.parameters(), strict=True):
+        assert th.equal(a, b)
+
+
+class EveryRollout(BaseCallback):
+    """Calls ``fn`` at every rollout's start."""
+
+    def __init__(self, fn: Callable[[], object]) -> None:
+        super().__init__()
+        self.fn = fn
+
+    def _on_rollout_start(self) -> None:
+        self.fn()
+
+    def _on_step(self) -> bool:
+        return True
+
+
+def test_the_variance_is_logged_and_kept_in_its_range(tmp_path):
+    # Adam steps of about 0.5 down to the floor; small hidden variances keep the settling stable there
+    kwargs = {**LEARNED, "output_variance_lr_scale": 50.0, "actor_variances": [0.01, 0.01, 1.0]}
+    model = MAPProp("MlpPolicy", QuadraticCost(), **kwargs)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    seen: list[float] = []
+    model.learn(400, callback=EveryRollout(lambda: seen.append(model.policy.actor.head.variance)), log_interval=10)
+    assert min(seen) == pytest.approx(OUTPUT_VARIANCE_RANGE[0])  # reached, not passed
+    header = (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")
+    assert "train/output_variance" in header
+
+
+def test_a_fixed_variance_stays_fixed_and_saves_nothing_more():
+    model = pendulum_model(output_variance_lr_scale=0.0)
+    model.learn(64)
+    assert model.policy.actor.head.variance == 0.5
+    assert model._get_torch_save_params() == (["policy", "policy.optimizer"], [])
+
+
+@pytest.mark.parametrize(
+    ("env_id", "scale", "message"),
+    [("CartPole-v1", 1.0, "needs a Box action space"), ("Pendulum-v1", -1.0, "output_variance_lr_scale must be")],
+)
+def test_a_learned_variance_is_refused_where_it_has_no_meaning(env_id, scale, message):
+    with pytest.raises(ValueError, match=message):
+        MAPProp("MlpPolicy", env_id, output_variance_lr_scale=scale)
