@@ -77,7 +77,7 @@ def test_the_learned_variance_and_its_adam_survive_save_and_load_and_resume_exac
     model.save(tmp_path / "m.zip")
     resumed = MAPProp.load(tmp_path / "m.zip", env=copy.deepcopy(model.get_env()), force_reset=False)
     assert resumed.policy.actor.head.variance == model.policy.actor.head.variance
-    assert th.equal(resumed.log_output_variance, model.log_output_variance)
+    assert resumed.output_variance_optimizer.state_dict() == model.output_variance_optimizer.state_dict()
     np.testing.assert_array_equal(resumed.output_variance_trace, model.output_variance_trace)
     model.learn(160, reset_num_timesteps=False)
     resumed.learn(160, reset_num_timesteps=False)
@@ -116,7 +116,16 @@ def test_a_fixed_variance_stays_fixed_and_saves_nothing_more():
     model = pendulum_model(output_variance_lr_scale=0.0)
     model.learn(64)
     assert model.policy.actor.head.variance == 0.5
-    assert model._get_torch_save_params() == (["policy", "policy.optimizer"], [])
+    assert set(model.get_parameters()) == {"policy", "policy.optimizer"}
+
+
+def test_the_parameters_carry_the_variance_to_another_model():
+    """What the benchmarks' checkpoints use: ``get_parameters`` into ``set_parameters`` of a fresh model."""
+    model, other = pendulum_model(), pendulum_model(seed=1)
+    model.learn(128)
+    other.set_parameters(model.get_parameters())
+    assert other.policy.actor.head.variance == model.policy.actor.head.variance != 0.5
+    assert other.policy.backend.kernels["actor"].out_var == model.policy.actor.head.variance  # type: ignore[attr-defined]
 
 
 @pytest.mark.parametrize(

@@ -176,9 +176,31 @@ def test_sampler_in_a_real_study_draws_the_declared_space_and_converts_like_tria
 
 def test_train_with_zoo_flags_then_tensorboard_enjoy_and_plot(tmp_path):
     out = run(
-        ["--env", "CartPole-v1", "-n", "600", "--seed", "3", "-f", "logs", "--tensorboard-log", "tb",
-         "--eval-freq", "300", "--eval-episodes", "2", "--save-freq", "300", "-P", "--log-interval", "2",
-         "-params", "n_settle_steps:5", "--env-kwargs", "sutton_barto_reward:False"],
+        [
+            "--env",
+            "CartPole-v1",
+            "-n",
+            "600",
+            "--seed",
+            "3",
+            "-f",
+            "logs",
+            "--tensorboard-log",
+            "tb",
+            "--eval-freq",
+            "300",
+            "--eval-episodes",
+            "2",
+            "--save-freq",
+            "300",
+            "-P",
+            "--log-interval",
+            "2",
+            "-params",
+            "n_settle_steps:5",
+            "--env-kwargs",
+            "sutton_barto_reward:False",
+        ],
         tmp_path,
     )  # fmt: skip  (--log-interval 2: every 2 rollouts of the YAML's 64 steps; the default would log nothing in 600 steps)
     assert "n_settle_steps" in out
@@ -395,6 +417,7 @@ def test_two_postgres_workers_share_a_study_and_survive_a_killed_worker(tmp_path
 
     # a worker killed in the middle of a long trial
     victim = _worker(postgres_url, name, 1, 10**7, tmp_path, env)
+
     def running(study):
         return [t.number for t in study.trials if t.state == optuna.trial.TrialState.RUNNING]
 

@@ -54,6 +54,17 @@ def check_mode(owner: str, mode: object, allowed: str) -> None:
     raise ValueError(reason)
 
 
+class LearnedVariance(th.nn.Module):
+    """The log of a learned output variance, a module so that SB3's parameters (save, load, checkpoints) hold it.
+
+    :param variance: the starting variance
+    """
+
+    def __init__(self, variance: float) -> None:
+        super().__init__()
+        self.log_variance = th.nn.Parameter(th.tensor([np.log(variance)], dtype=th.float32))
+
+
 class MAPProp(BaseMAPProp):
     """
     MAP propagation (Chung, "An Alternative to Backpropagation in Reinforcement Learning").
@@ -181,13 +192,13 @@ class MAPProp(BaseMAPProp):
         self._setup_output_variance()
 
     def _setup_output_variance(self) -> None:
-        """The learned output variance's parameter (its log, as SAC's ``log_ent_coef``), its Adam and its
-        per-env trace (kept with a saved model, fresh where the number of envs changed)."""
+        """The learned output variance's parameter, its Adam and its per-env trace (kept with a saved model,
+        fresh where the number of envs changed)."""
         if not self.output_variance_lr_scale > 0:
             return
         variance = self.policy.actor.head.variance  # type: ignore[attr-defined]
-        self.log_output_variance = th.tensor([np.log(variance)], dtype=th.float32, requires_grad=True)
-        self.output_variance_optimizer = th.optim.Adam([self.log_output_variance], lr=self.lr_schedule(1.0))
+        self.output_variance = LearnedVariance(variance)
+        self.output_variance_optimizer = th.optim.Adam(self.output_variance.parameters(), lr=self.lr_schedule(1.0))
         trace = getattr(self, "output_variance_trace", None)
         if not (isinstance(trace, np.ndarray) and trace.shape == (self.n_envs,)):
             self.output_variance_trace = np.zeros(self.n_envs)
@@ -341,15 +352,27 @@ class MAPProp(BaseMAPProp):
         optimizer = self.output_variance_optimizer
         for group in optimizer.param_groups:
             group["lr"] = self.lr_schedule(self._current_progress_remaining) * self.output_variance_lr_scale
-        self.log_output_variance.grad = th.tensor([-ascent / buf.buffer_size], dtype=th.float32)
+        self.output_variance.log_variance.grad = th.tensor([-ascent / buf.buffer_size], dtype=th.float32)
         optimizer.step()
-        low, high = np.log(OUTPUT_VARIANCE_RANGE)
-        with th.no_grad():
-            self.log_output_variance.clamp_(float(low), float(high))
-        new = float(th.exp(self.log_output_variance).item())
         self._pending_variance = variance  # the next rollout's first sample is drawn already
-        self.actor_variances[-1] = new  # type: ignore[index]  # the policy's list too: saved with the model
-        self.policy.backend.set_output_variance(new)
+        self._use_output_variance()
+
+    def _use_output_variance(self) -> None:
+        """The learned variance, kept in its range, in the head, the kernels and ``actor_variances``."""
+        low, high = np.log(OUTPUT_VARIANCE_RANGE)
+        log_variance = self.output_variance.log_variance
+        with th.no_grad():
+            log_variance.clamp_(float(low), float(high))
+        variance = float(th.exp(log_variance).item())
+        self.actor_variances[-1] = variance  # type: ignore[index]  # the policy's list too
+        self.policy.backend.set_output_variance(variance)
+
+    def set_parameters(
+        self, load_path_or_dict: str | dict[str, Any], exact_match: bool = True, device: th.device | str = "auto"
+    ) -> None:
+        super().set_parameters(load_path_or_dict, exact_match, device)  # type: ignore[arg-type]
+        if self.output_variance_lr_scale > 0:
+            self._use_output_variance()
 
     def _fold_sums(self) -> None:
         """Means of the updates summed since the last fold, as the train log."""
@@ -389,7 +412,7 @@ class MAPProp(BaseMAPProp):
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts, variables = super()._get_torch_save_params()
         if self.output_variance_lr_scale > 0:
-            return [*state_dicts, "output_variance_optimizer"], [*variables, "log_output_variance"]
+            return [*state_dicts, "output_variance", "output_variance_optimizer"], variables
         return state_dicts, variables
 
     def _record_train_log(self) -> None:
