@@ -372,3 +372,15 @@ mapprop_hopper_t19_gamma09_learnvar:
   about: "Hopper-v4's trial 19 with gamma 0.9 and the output variance learned"
   entry: {<<: *hopper_t19, gamma: 0.9, output_variance_lr_scale: 1.0}
   runs: {Pendulum-v1: 3}
+# Hopper-v4: the same with the rate decayed linearly to 0 over the budget (the zoo's lin_ schedule)
+mapprop_hopper_t19_learnvar_lin:
+  algo: mapprop
+  about: "Hopper-v4's trial 19 with the output variance learned and the rate decayed linearly to 0"
+  entry: {<<: *hopper_t19, output_variance_lr_scale: 1.0, learning_rate: lin_0.00382093}
+  runs: {Hopper-v4: 3}
+# Swimmer-v4: the same with the zoo's Swimmer gamma 0.9999 (its reward, the forward speed, pays off late)
+mapprop_hopper_t19_gamma09999_learnvar:
+  algo: mapprop
+  about: "Hopper-v4's trial 19 with gamma 0.9999 and the output variance learned"
+  entry: {<<: *hopper_t19, gamma: 0.9999, output_variance_lr_scale: 1.0}
+  runs: {Swimmer-v4: 3}
