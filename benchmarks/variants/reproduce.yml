@@ -384,3 +384,15 @@ mapprop_hopper_t19_gamma09999_learnvar:
   about: "Hopper-v4's trial 19 with gamma 0.9999 and the output variance learned"
   entry: {<<: *hopper_t19, gamma: 0.9999, output_variance_lr_scale: 1.0}
   runs: {Swimmer-v4: 3}
+# Hopper-v4: trial 19 with the output variance learned at 0.4 of its base rate (smaller steps for every layer)
+mapprop_hopper_t19_learnvar_lr15:
+  algo: mapprop
+  about: "Hopper-v4's trial 19 with the output variance learned and the base rate 1.5e-3 (trial 19: 3.8e-3)"
+  entry: {<<: *hopper_t19, output_variance_lr_scale: 1.0, learning_rate: 0.0015}
+  runs: {Hopper-v4: 3}
+# HalfCheetah-v4: trial 25 (its best there) with the output variance learned, from trial 25's 0.13
+mapprop_hopper_t25_learnvar:
+  algo: mapprop
+  about: "Hopper-v4's trial 25 with the output variance learned (output_variance_lr_scale 1)"
+  entry: {<<: *hopper_t25, output_variance_lr_scale: 1.0}
+  runs: {HalfCheetah-v4: 3}
