@@ -70,6 +70,8 @@ N_ENVS_CHOICES = [1, 2, 4]
 NET_ARCH_CHOICES = {"64-32": [64, 32], "64-64": [64, 64], "128-128": [128, 128]}
 GAMMA_CHOICES = [0.95, 0.98, 0.99, 0.995]
 # Box actions: also the short horizon the zoo gives Pendulum-v1 (0.9) and the long one of its MuJoCo PPO (0.999)
+# learn the Gaussian head's variance (MAPProp's output_variance_lr_scale; 0 keeps it fixed at out_var)
+LEARNED_VARIANCE_CHOICES = [0.0, 0.3, 1.0, 3.0]
 BOX_GAMMA_CHOICES = [0.9, 0.95, 0.98, 0.99, 0.995, 0.999]
 # about how many env steps between two of SB3's log tables in `train.py` (mapprop's default --log-interval)
 LOG_EVERY_STEPS = 2000
@@ -166,7 +168,8 @@ def sample_mapprop_params(trial: optuna.Trial, n_actions: int, n_envs: int, addi
     default (64 steps online) applies.
 
     With Box actions (``n_actions > 0``, the zoo's convention) the Gaussian head's variance, the exploration
-    noise, is drawn on its own (``out_var``) and so are the hidden sizes (``net_arch``, one of
+    noise, is drawn on its own (``out_var``, its start where it is learned: ``output_variance_lr_scale``, one of
+    :data:`LEARNED_VARIANCE_CHOICES`) and so are the hidden sizes (``net_arch``, one of
     :data:`NET_ARCH_CHOICES`); gamma has a wider choice (:data:`BOX_GAMMA_CHOICES`); the softmax
     temperature, which a Gaussian head ignores, is not drawn.
 
@@ -190,6 +193,7 @@ def sample_mapprop_params(trial: optuna.Trial, n_actions: int, n_envs: int, addi
         head = {
             "out_var": trial.suggest_float("out_var", 1e-2, 1.0, log=True),
             "net_arch": trial.suggest_categorical("net_arch", list(NET_ARCH_CHOICES)),
+            "output_variance_lr_scale": trial.suggest_categorical("output_variance_lr_scale", LEARNED_VARIANCE_CHOICES),
         }
     else:
         head = {"temperature": trial.suggest_float("temperature", 0.5, 8.0, log=True)}
