@@ -85,10 +85,11 @@ LunarLander-v3:
 Hopper-v4:
   # Tuned: trial 19 of MAPProp's sampler on Hopper-v4 (benchmarks/results/tuning/zoo/Hopper-v4/optuna.db,
   # mapprop-hopper-100k: 100k env steps a trial, scored by 5 deterministic episodes; 30 trials), from the library's
-  # defaults with the zoo's normalisation: 2 envs, N 10, gamma 0.999, the Gaussian head's variance 0.52. At 1M env
-  # steps, seeds 0-2 (none used by the study), the final model over 10 deterministic episodes: 994.4, 316.5, 896.6
-  # (mean 735.9), against the study's best trial 25 at 1016.1, 170.2, 255.8 (docs/reproduction.md, "Beyond the
-  # paper: continuous control": mapprop_hopper_t19, mapprop_hopper_t25), ARS 2919.6, PPO 985.3 and A2C 1236.0 (seed 0).
+  # defaults with the zoo's normalisation: 2 envs, N 10, gamma 0.999, the Gaussian head's variance 0.52, here learned
+  # from there (output_variance_lr_scale 1, not in the study). At 1M env steps, seeds 0-2 (none used by the study),
+  # the final model over 10 deterministic episodes: 2003.2, 121.1, 1012.3 (mean 1045.5), against 994.4, 316.5, 896.6
+  # (mean 735.9) with the variance fixed (docs/reproduction.md, "Beyond the paper: continuous control":
+  # mapprop_hopper_t19_learnvar, mapprop_hopper_t19).
   n_timesteps: !!float 1e6
   policy: MlpPolicy
   normalize: true
@@ -102,6 +103,7 @@ Hopper-v4:
   actor_lr_scales: [1.0, 0.0310072, 0.00339534]
   critic_lr_scales: [0.920291, 0.0285357, 0.0031247]
   policy_kwargs: {net_arch: [64, 32]}
+  output_variance_lr_scale: 1.0
 
 Pendulum-v1:
   # Tuned: the Hopper-v4 entry (above) with the zoo's Pendulum gamma 0.9; not tuned on Pendulum-v1.
