@@ -348,6 +348,8 @@ class MAPProp(BaseMAPProp):
         for step in range(buf.buffer_size):
             trace = decay * trace * (1.0 - buf.episode_starts[step]) + scores[step]
             ascent += float(np.mean(buf.advantages[step] * trace))
+        if not np.isfinite(ascent):  # the weights' own step guard refuses such an update too: keep the variance
+            return
         self.output_variance_trace = trace
         optimizer = self.output_variance_optimizer
         for group in optimizer.param_groups:
