@@ -135,3 +135,13 @@ def test_the_parameters_carry_the_variance_to_another_model():
 def test_a_learned_variance_is_refused_where_it_has_no_meaning(env_id, scale, message):
     with pytest.raises(ValueError, match=message):
         MAPProp("MlpPolicy", env_id, output_variance_lr_scale=scale)
+
+
+def test_a_non_finite_variance_step_is_skipped():
+    model = pendulum_model()
+    model.learn(64)
+    variance, trace = model.policy.actor.head.variance, model.output_variance_trace.copy()
+    model.rollout_buffer.advantages[3] = np.nan
+    model._learn_output_variance()
+    assert model.policy.actor.head.variance == variance
+    np.testing.assert_array_equal(model.output_variance_trace, trace)
