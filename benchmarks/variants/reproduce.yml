@@ -397,9 +397,9 @@ mapprop_hopper_t25_learnvar:
   entry: {<<: *hopper_t25, output_variance_lr_scale: 1.0}
   runs: {HalfCheetah-v4: 3}
 # Pendulum-v1: trial 19 with gamma 0.9 and the actor's noise held over 8 steps (the zoo's PPO and A2C explore
-# there with gSDE, noise correlated in time), on seed 1 (where trial 19 with gamma 0.9 ended at -694.3)
+# there with gSDE, noise correlated in time)
 mapprop_hopper_t19_gamma09_nsf8:
   algo: mapprop
   about: "Hopper-v4's trial 19 with gamma 0.9 and the actor's noise held over 8 steps (noise_sample_freq 8)"
   entry: {<<: *hopper_t19, gamma: 0.9, noise_sample_freq: 8}
-  runs: {Pendulum-v1: 2}
+  runs: {Pendulum-v1: 3}
