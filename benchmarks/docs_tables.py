@@ -197,7 +197,7 @@ def zoo_speed_table() -> list[str]:
         first, peers = data["variants"][0], data["variants"][1:]
         if not lines:
             lines = [
-                f"| task | {' | '.join(f'{v} steps/s' for v in data['variants'])} | "
+                f"| task (MAPProp's variant) | MAPProp steps/s | {' | '.join(f'{v} steps/s' for v in peers)} | "
                 f"{' | '.join(f'MAPProp / {v}' for v in peers)} |",
                 "|---" * (1 + len(data["variants"]) + len(peers)) + "|",
             ]
