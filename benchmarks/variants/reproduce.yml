@@ -395,7 +395,7 @@ mapprop_hopper_t25_learnvar:
   algo: mapprop
   about: "Hopper-v4's trial 25 with the output variance learned (output_variance_lr_scale 1)"
   entry: {<<: *hopper_t25, output_variance_lr_scale: 1.0}
-  runs: {HalfCheetah-v4: 3}
+  runs: {HalfCheetah-v4: 3, Walker2d-v4: 1}
 # Pendulum-v1: trial 19 with gamma 0.9 and the actor's noise held over 8 steps (the zoo's PPO and A2C explore
 # there with gSDE, noise correlated in time)
 mapprop_hopper_t19_gamma09_nsf8:
@@ -403,3 +403,10 @@ mapprop_hopper_t19_gamma09_nsf8:
   about: "Hopper-v4's trial 19 with gamma 0.9 and the actor's noise held over 8 steps (noise_sample_freq 8)"
   entry: {<<: *hopper_t19, gamma: 0.9, noise_sample_freq: 8}
   runs: {Pendulum-v1: 3}
+# Hopper-v4: trial 19 with the output variance learned and the actor's noise held over 8 steps (what lifted
+# Pendulum-v1), on the seed where the learned variance stayed low
+mapprop_hopper_t19_learnvar_nsf8:
+  algo: mapprop
+  about: "Hopper-v4's trial 19 with the output variance learned and the actor's noise held over 8 steps"
+  entry: {<<: *hopper_t19, output_variance_lr_scale: 1.0, noise_sample_freq: 8}
+  runs: {Hopper-v4: 2}  # seed 1 run; seed 0 not run
