@@ -106,10 +106,11 @@ Hopper-v4:
   output_variance_lr_scale: 1.0
 
 Pendulum-v1:
-  # Tuned: the Hopper-v4 entry (above) with the zoo's Pendulum gamma 0.9; not tuned on Pendulum-v1.
-  # At 1M env steps, seeds 0-2: -126.1, -694.3, -1034.3 (the final model over 10 deterministic episodes;
-  # docs/reproduction.md, mapprop_hopper_t19_gamma09), against hyperparams/mapprop.yml's defaults with gamma 0.9
-  # at -820.8 (seed 0). One seed in three reaches the -200 of a solved swing-up.
+  # Tuned: Hopper-v4's trial 19 (above, its variance fixed) with the zoo's Pendulum gamma 0.9 and the actor's
+  # noise held over 8 steps (noise_sample_freq, exploration correlated in time, as the zoo's gSDE for PPO and A2C
+  # here); not tuned on Pendulum-v1. At 1M env steps, seeds 0-2: -138.3, -249.8, -144.3 (mean -177.5; the final
+  # model over 10 deterministic episodes; docs/reproduction.md, mapprop_hopper_t19_gamma09_nsf8), against -126.1,
+  # -694.3, -1034.3 with fresh noise every step (mapprop_hopper_t19_gamma09).
   n_timesteps: !!float 1e6
   policy: MlpPolicy
   normalize: true
@@ -123,3 +124,4 @@ Pendulum-v1:
   actor_lr_scales: [1.0, 0.0310072, 0.00339534]
   critic_lr_scales: [0.920291, 0.0285357, 0.0031247]
   policy_kwargs: {net_arch: [64, 32]}
+  noise_sample_freq: 8
