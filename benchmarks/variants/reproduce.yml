@@ -395,7 +395,7 @@ mapprop_hopper_t25_learnvar:
   algo: mapprop
   about: "Hopper-v4's trial 25 with the output variance learned (output_variance_lr_scale 1)"
   entry: {<<: *hopper_t25, output_variance_lr_scale: 1.0}
-  runs: {HalfCheetah-v4: 3, Walker2d-v4: 1}
+  runs: {HalfCheetah-v4: 3, Walker2d-v4: 3}
 # Pendulum-v1: trial 19 with gamma 0.9 and the actor's noise held over 8 steps (the zoo's PPO and A2C explore
 # there with gSDE, noise correlated in time)
 mapprop_hopper_t19_gamma09_nsf8:
@@ -410,3 +410,15 @@ mapprop_hopper_t19_learnvar_nsf8:
   about: "Hopper-v4's trial 19 with the output variance learned and the actor's noise held over 8 steps"
   entry: {<<: *hopper_t19, output_variance_lr_scale: 1.0, noise_sample_freq: 8}
   runs: {Hopper-v4: 2}  # seed 1 run; seed 0 not run
+# Swimmer-v4: the library's defaults with the zoo's normalisation (34.6 at 100k steps) at the whole budget,
+# and the same with the zoo's Swimmer gamma 0.9999
+mapprop_norm:
+  algo: mapprop
+  about: the library's defaults, the zoo's normalisation of observations and rewards
+  entry: {policy: MlpPolicy, normalize: true}
+  runs: {Swimmer-v4: 1}
+mapprop_norm_gamma09999:
+  algo: mapprop
+  about: "the library's defaults with the zoo's normalisation and gamma 0.9999"
+  entry: {policy: MlpPolicy, normalize: true, gamma: 0.9999}
+  runs: {Swimmer-v4: 1}
