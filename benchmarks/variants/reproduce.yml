@@ -395,7 +395,7 @@ mapprop_hopper_t25_learnvar:
   algo: mapprop
   about: "Hopper-v4's trial 25 with the output variance learned (output_variance_lr_scale 1)"
   entry: {<<: *hopper_t25, output_variance_lr_scale: 1.0}
-  runs: {HalfCheetah-v4: 3, Walker2d-v4: 3}
+  runs: {HalfCheetah-v4: 3, Walker2d-v4: 3, Hopper-v4: 3}
 # Pendulum-v1: trial 19 with gamma 0.9 and the actor's noise held over 8 steps (the zoo's PPO and A2C explore
 # there with gSDE, noise correlated in time)
 mapprop_hopper_t19_gamma09_nsf8:
