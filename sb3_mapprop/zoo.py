@@ -69,9 +69,9 @@ N_ENVS_CHOICES = [1, 2, 4]
 # Box action spaces (the zoo passes their dimension as n_actions, 0 for the others) also draw the hidden sizes
 NET_ARCH_CHOICES = {"64-32": [64, 32], "64-64": [64, 64], "128-128": [128, 128]}
 GAMMA_CHOICES = [0.95, 0.98, 0.99, 0.995]
-# Box actions: also the short horizon the zoo gives Pendulum-v1 (0.9) and the long one of its MuJoCo PPO (0.999)
 # learn the Gaussian head's variance (MAPProp's output_variance_lr_scale; 0 keeps it fixed at out_var)
 LEARNED_VARIANCE_CHOICES = [0.0, 0.3, 1.0, 3.0]
+# Box actions: also the short horizon the zoo gives Pendulum-v1 (0.9) and the long one of its MuJoCo PPO (0.999)
 BOX_GAMMA_CHOICES = [0.9, 0.95, 0.98, 0.99, 0.995, 0.999]
 # about how many env steps between two of SB3's log tables in `train.py` (mapprop's default --log-interval)
 LOG_EVERY_STEPS = 2000
