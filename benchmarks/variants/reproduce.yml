@@ -416,9 +416,21 @@ mapprop_norm:
   algo: mapprop
   about: the library's defaults, the zoo's normalisation of observations and rewards
   entry: {policy: MlpPolicy, normalize: true}
-  runs: {Swimmer-v4: 1}
+  runs: {Swimmer-v4: 3}
 mapprop_norm_gamma09999:
   algo: mapprop
   about: "the library's defaults with the zoo's normalisation and gamma 0.9999"
   entry: {policy: MlpPolicy, normalize: true, gamma: 0.9999}
   runs: {Swimmer-v4: 1}
+# Swimmer-v4: the same with 4 envs, as the zoo's PPO there (each update averages 4 envs' steps)
+mapprop_norm_4envs:
+  algo: mapprop
+  about: "the library's defaults with the zoo's normalisation and 4 envs"
+  entry: {policy: MlpPolicy, normalize: true, n_envs: 4}
+  runs: {Swimmer-v4: 3}
+# Hopper-v4: trial 19 with the variance learned and twice the widths, on the seed that stayed low
+mapprop_hopper_t19_learnvar_wide:
+  algo: mapprop
+  about: "Hopper-v4's trial 19 with the output variance learned and hidden sizes [128, 64]"
+  entry: {<<: *hopper_t19, output_variance_lr_scale: 1.0, policy_kwargs: {net_arch: [128, 64]}}
+  runs: {Hopper-v4: 2}  # seed 1 run; seed 0 not run
