@@ -434,3 +434,26 @@ mapprop_hopper_t19_learnvar_wide:
   about: "Hopper-v4's trial 19 with the output variance learned and hidden sizes [128, 64]"
   entry: {<<: *hopper_t19, output_variance_lr_scale: 1.0, policy_kwargs: {net_arch: [128, 64]}}
   runs: {Hopper-v4: 2}  # seed 1 run; seed 0 not run
+# Swimmer-v4: 8 envs, and 4 envs with the zoo's Swimmer gamma 0.9999
+mapprop_norm_8envs:
+  algo: mapprop
+  about: "the library's defaults with the zoo's normalisation and 8 envs"
+  entry: {policy: MlpPolicy, normalize: true, n_envs: 8}
+  runs: {Swimmer-v4: 1}
+mapprop_norm_4envs_gamma09999:
+  algo: mapprop
+  about: "the library's defaults with the zoo's normalisation, 4 envs and gamma 0.9999"
+  entry: {policy: MlpPolicy, normalize: true, n_envs: 4, gamma: 0.9999}
+  runs: {Swimmer-v4: 1}
+# HalfCheetah-v4 (no early termination, as Swimmer-v4): trial 25 with 4 envs
+mapprop_hopper_t25_4envs:
+  algo: mapprop
+  about: "Hopper-v4's trial 25 with 4 envs"
+  entry: {<<: *hopper_t25, n_envs: 4}
+  runs: {HalfCheetah-v4: 1}
+# Hopper-v4: trial 19 with the variance learned and 4 envs (what lifted Swimmer-v4), on the seed that stayed low
+mapprop_hopper_t19_learnvar_4envs:
+  algo: mapprop
+  about: "Hopper-v4's trial 19 with the output variance learned and 4 envs"
+  entry: {<<: *hopper_t19, output_variance_lr_scale: 1.0, n_envs: 4}
+  runs: {Hopper-v4: 2}  # seed 1 run; seed 0 not run
