@@ -1,6 +1,6 @@
 # MAPProp with settings beyond the paper's that measured better (hyperparams/mapprop.yml keeps the paper's),
 # RL-Zoo format: `python train.py --algo mapprop_tuned --env MountainCarContinuous-v0` (or CartPole-v1,
-# LunarLander-v3, Hopper-v4, Pendulum-v1). Each entry says what it changes against hyperparams/mapprop.yml and
+# LunarLander-v3, Pendulum-v1, Swimmer-v4, Hopper-v4, HalfCheetah-v4, Walker2d-v4). Each entry says what it changes against hyperparams/mapprop.yml and
 # what that measured (docs/reproduction.md, "Tuning on the paper's metric" and "Beyond the paper: continuous
 # control").
 
@@ -125,3 +125,52 @@ Pendulum-v1:
   critic_lr_scales: [0.920291, 0.0285357, 0.0031247]
   policy_kwargs: {net_arch: [64, 32]}
   noise_sample_freq: 8
+
+Swimmer-v4:
+  # Measured, not tuned: the library's defaults with the zoo's normalisation and 4 envs (the zoo's PPO runs 4
+  # here). At 1M env steps, seeds 0-2: 100.7, 28.5, -6.0 (mean 41.1; the final model over 10 deterministic
+  # episodes; docs/reproduction.md, mapprop_norm_4envs), against 20.2, 34.1, 21.7 (mean 25.3) with one env
+  # (mapprop_norm) and -19.5 with 8 (seed 0).
+  n_timesteps: !!float 1e6
+  policy: MlpPolicy
+  normalize: true
+  n_envs: 4
+
+HalfCheetah-v4:
+  # Tuned on Hopper-v4, not here: Hopper-v4's trial 25 (mapprop-hopper-100k, as Hopper-v4's entry above): 2 envs,
+  # N 10, gamma 0.999, the Gaussian head's variance 0.13, the upper layers' rates 1e-4 and 5e-6 of the first's. At
+  # 1M env steps, seeds 0-2: 844.4, 1137.9, 706.4 (mean 896.2; docs/reproduction.md, mapprop_hopper_t25), against
+  # 1287.4, 634.3, 46.3 (mean 656.0) with the variance learned (mapprop_hopper_t25_learnvar).
+  n_timesteps: !!float 1e6
+  policy: MlpPolicy
+  normalize: true
+  n_envs: 2
+  n_settle_steps: 10
+  gamma: 0.999
+  gae_lambda: 0.95
+  learning_rate: 0.00113274
+  actor_variances: [0.00470144, 0.00869859, 0.127855]
+  critic_variances: [0.00977378, 0.0933193, 0.0933193]
+  actor_lr_scales: [1.0, 0.000131587, 5.52517e-06]
+  critic_lr_scales: [0.785438, 0.000103354, 4.33968e-06]
+  policy_kwargs: {net_arch: [64, 32]}
+
+Walker2d-v4:
+  # Tuned on Hopper-v4, not here: Hopper-v4's trial 25 (as HalfCheetah-v4's entry) with the Gaussian head's
+  # variance learned (output_variance_lr_scale 1). At 1M env steps, seeds 0-2: 454.7, 102.7, 250.0 (mean 269.1;
+  # docs/reproduction.md, mapprop_hopper_t25_learnvar), against 219.6, 149.0, 319.2 (mean 229.2) for trial 19 with
+  # the variance learned (mapprop_hopper_t19_learnvar).
+  n_timesteps: !!float 1e6
+  policy: MlpPolicy
+  normalize: true
+  n_envs: 2
+  n_settle_steps: 10
+  gamma: 0.999
+  gae_lambda: 0.95
+  learning_rate: 0.00113274
+  actor_variances: [0.00470144, 0.00869859, 0.127855]
+  critic_variances: [0.00977378, 0.0933193, 0.0933193]
+  actor_lr_scales: [1.0, 0.000131587, 5.52517e-06]
+  critic_lr_scales: [0.785438, 0.000103354, 4.33968e-06]
+  policy_kwargs: {net_arch: [64, 32]}
+  output_variance_lr_scale: 1.0

@@ -219,7 +219,14 @@ def test_every_stored_result_has_its_variant():
 
 
 @pytest.mark.parametrize(
-    ("task", "variant"), [("Hopper-v4", "mapprop_hopper_t19_learnvar"), ("Pendulum-v1", "mapprop_hopper_t19_gamma09_nsf8")]
+    ("task", "variant"),
+    [
+        ("Hopper-v4", "mapprop_hopper_t19_learnvar"),
+        ("Pendulum-v1", "mapprop_hopper_t19_gamma09_nsf8"),
+        ("Swimmer-v4", "mapprop_norm_4envs"),
+        ("HalfCheetah-v4", "mapprop_hopper_t25"),
+        ("Walker2d-v4", "mapprop_hopper_t25_learnvar"),
+    ],
 )
 def test_the_tuned_continuous_control_entries_are_the_measured_variants(task, variant):
     """hyperparams/mapprop_tuned.yml's entry is the variant whose runs the docs report for it."""
