@@ -444,7 +444,7 @@ mapprop_norm_4envs_gamma09999:
   algo: mapprop
   about: "the library's defaults with the zoo's normalisation, 4 envs and gamma 0.9999"
   entry: {policy: MlpPolicy, normalize: true, n_envs: 4, gamma: 0.9999}
-  runs: {Swimmer-v4: 1}
+  runs: {Swimmer-v4: 3}
 # HalfCheetah-v4 (no early termination, as Swimmer-v4): trial 25 with 4 envs
 mapprop_hopper_t25_4envs:
   algo: mapprop
