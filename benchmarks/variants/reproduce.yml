@@ -428,12 +428,12 @@ mapprop_norm_4envs:
   about: "the library's defaults with the zoo's normalisation and 4 envs"
   entry: {policy: MlpPolicy, normalize: true, n_envs: 4}
   runs: {Swimmer-v4: 3}
-# Hopper-v4: trial 19 with the variance learned and twice the widths, on the seed that stayed low
+# Hopper-v4: trial 19 with the variance learned and twice the widths (first on the seed that stayed low)
 mapprop_hopper_t19_learnvar_wide:
   algo: mapprop
   about: "Hopper-v4's trial 19 with the output variance learned and hidden sizes [128, 64]"
   entry: {<<: *hopper_t19, output_variance_lr_scale: 1.0, policy_kwargs: {net_arch: [128, 64]}}
-  runs: {Hopper-v4: 2}  # seed 1 run; seed 0 not run
+  runs: {Hopper-v4: 3, Walker2d-v4: 3}
 # Swimmer-v4: 8 envs, and 4 envs with the zoo's Swimmer gamma 0.9999
 mapprop_norm_8envs:
   algo: mapprop
@@ -450,7 +450,7 @@ mapprop_hopper_t25_4envs:
   algo: mapprop
   about: "Hopper-v4's trial 25 with 4 envs"
   entry: {<<: *hopper_t25, n_envs: 4}
-  runs: {HalfCheetah-v4: 1}
+  runs: {HalfCheetah-v4: 3}
 # Hopper-v4: trial 19 with the variance learned and 4 envs (what lifted Swimmer-v4), on the seed that stayed low
 mapprop_hopper_t19_learnvar_4envs:
   algo: mapprop
