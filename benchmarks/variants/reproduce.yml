@@ -451,9 +451,15 @@ mapprop_hopper_t25_4envs:
   about: "Hopper-v4's trial 25 with 4 envs"
   entry: {<<: *hopper_t25, n_envs: 4}
   runs: {HalfCheetah-v4: 3}
-# Hopper-v4: trial 19 with the variance learned and 4 envs (what lifted Swimmer-v4), on the seed that stayed low
+# Hopper-v4: trial 19 with the variance learned and 4 envs (what lifted Swimmer-v4 and HalfCheetah-v4)
 mapprop_hopper_t19_learnvar_4envs:
   algo: mapprop
   about: "Hopper-v4's trial 19 with the output variance learned and 4 envs"
   entry: {<<: *hopper_t19, output_variance_lr_scale: 1.0, n_envs: 4}
-  runs: {Hopper-v4: 2}  # seed 1 run; seed 0 not run
+  runs: {Hopper-v4: 3}
+# Walker2d-v4: trial 25 with the variance learned and 4 envs
+mapprop_hopper_t25_learnvar_4envs:
+  algo: mapprop
+  about: "Hopper-v4's trial 25 with the output variance learned and 4 envs"
+  entry: {<<: *hopper_t25, output_variance_lr_scale: 1.0, n_envs: 4}
+  runs: {Walker2d-v4: 3}
