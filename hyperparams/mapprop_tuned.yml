@@ -137,14 +137,15 @@ Swimmer-v4:
   n_envs: 4
 
 HalfCheetah-v4:
-  # Tuned on Hopper-v4, not here: Hopper-v4's trial 25 (mapprop-hopper-100k, as Hopper-v4's entry above): 2 envs,
-  # N 10, gamma 0.999, the Gaussian head's variance 0.13, the upper layers' rates 1e-4 and 5e-6 of the first's. At
-  # 1M env steps, seeds 0-2: 844.4, 1137.9, 706.4 (mean 896.2; docs/reproduction.md, mapprop_hopper_t25), against
-  # 1287.4, 634.3, 46.3 (mean 656.0) with the variance learned (mapprop_hopper_t25_learnvar).
+  # Tuned on Hopper-v4, not here: Hopper-v4's trial 25 (mapprop-hopper-100k, as Hopper-v4's entry above): N 10,
+  # gamma 0.999, the Gaussian head's variance 0.13, the upper layers' rates 1e-4 and 5e-6 of the first's; with 4
+  # envs instead of the trial's 2. At 1M env steps, seeds 0-2: 908.1, 2937.3, 1470.7 (mean 1772.0; the final model
+  # over 10 deterministic episodes; docs/reproduction.md, mapprop_hopper_t25_4envs), against 844.4, 1137.9, 706.4
+  # (mean 896.2) with 2 envs (mapprop_hopper_t25).
   n_timesteps: !!float 1e6
   policy: MlpPolicy
   normalize: true
-  n_envs: 2
+  n_envs: 4
   n_settle_steps: 10
   gamma: 0.999
   gae_lambda: 0.95

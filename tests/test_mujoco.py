@@ -224,7 +224,7 @@ def test_every_stored_result_has_its_variant():
         ("Hopper-v4", "mapprop_hopper_t19_learnvar"),
         ("Pendulum-v1", "mapprop_hopper_t19_gamma09_nsf8"),
         ("Swimmer-v4", "mapprop_norm_4envs"),
-        ("HalfCheetah-v4", "mapprop_hopper_t25"),
+        ("HalfCheetah-v4", "mapprop_hopper_t25_4envs"),
         ("Walker2d-v4", "mapprop_hopper_t25_learnvar"),
     ],
 )
