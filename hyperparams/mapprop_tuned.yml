@@ -85,15 +85,16 @@ LunarLander-v3:
 Hopper-v4:
   # Tuned: trial 19 of MAPProp's sampler on Hopper-v4 (benchmarks/results/tuning/zoo/Hopper-v4/optuna.db,
   # mapprop-hopper-100k: 100k env steps a trial, scored by 5 deterministic episodes; 30 trials), from the library's
-  # defaults with the zoo's normalisation: 2 envs, N 10, gamma 0.999, the Gaussian head's variance 0.52, here learned
-  # from there (output_variance_lr_scale 1, not in the study). At 1M env steps, seeds 0-2 (none used by the study),
-  # the final model over 10 deterministic episodes: 2003.2, 121.1, 1012.3 (mean 1045.5), against 994.4, 316.5, 896.6
-  # (mean 735.9) with the variance fixed (docs/reproduction.md, "Beyond the paper: continuous control":
-  # mapprop_hopper_t19_learnvar, mapprop_hopper_t19).
+  # defaults with the zoo's normalisation: N 10, gamma 0.999, the Gaussian head's variance 0.52, here learned from
+  # there (output_variance_lr_scale 1, not in the study), and 4 envs instead of the trial's 2. At 1M env steps,
+  # seeds 0-2 (none used by the study), the final model over 10 deterministic episodes: 1002.7, 1327.4, 1015.3
+  # (mean 1115.1), against 2003.2, 121.1, 1012.3 (mean 1045.5) with 2 envs and 994.4, 316.5, 896.6 (mean 735.9)
+  # with 2 envs and the variance fixed (docs/reproduction.md, "Beyond the paper: continuous control":
+  # mapprop_hopper_t19_learnvar_4envs, mapprop_hopper_t19_learnvar, mapprop_hopper_t19).
   n_timesteps: !!float 1e6
   policy: MlpPolicy
   normalize: true
-  n_envs: 2
+  n_envs: 4
   n_settle_steps: 10
   gamma: 0.999
   gae_lambda: 0.95
@@ -106,7 +107,7 @@ Hopper-v4:
   output_variance_lr_scale: 1.0
 
 Pendulum-v1:
-  # Tuned: Hopper-v4's trial 19 (above, its variance fixed) with the zoo's Pendulum gamma 0.9 and the actor's
+  # Tuned: Hopper-v4's trial 19 (above, its variance fixed, its 2 envs) with the zoo's Pendulum gamma 0.9 and the actor's
   # noise held over 8 steps (noise_sample_freq, exploration correlated in time, as the zoo's gSDE for PPO and A2C
   # here); not tuned on Pendulum-v1. At 1M env steps, seeds 0-2: -138.3, -249.8, -144.3 (mean -177.5; the final
   # model over 10 deterministic episodes; docs/reproduction.md, mapprop_hopper_t19_gamma09_nsf8), against -126.1,

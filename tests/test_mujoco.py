@@ -221,7 +221,7 @@ def test_every_stored_result_has_its_variant():
 @pytest.mark.parametrize(
     ("task", "variant"),
     [
-        ("Hopper-v4", "mapprop_hopper_t19_learnvar"),
+        ("Hopper-v4", "mapprop_hopper_t19_learnvar_4envs"),
         ("Pendulum-v1", "mapprop_hopper_t19_gamma09_nsf8"),
         ("Swimmer-v4", "mapprop_norm_4envs"),
         ("HalfCheetah-v4", "mapprop_hopper_t25_4envs"),
