@@ -159,13 +159,14 @@ HalfCheetah-v4:
 
 Walker2d-v4:
   # Tuned on Hopper-v4, not here: Hopper-v4's trial 25 (as HalfCheetah-v4's entry) with the Gaussian head's
-  # variance learned (output_variance_lr_scale 1). At 1M env steps, seeds 0-2: 454.7, 102.7, 250.0 (mean 269.1;
-  # docs/reproduction.md, mapprop_hopper_t25_learnvar), against 219.6, 149.0, 319.2 (mean 229.2) for trial 19 with
-  # the variance learned (mapprop_hopper_t19_learnvar).
+  # variance learned (output_variance_lr_scale 1) and 4 envs instead of the trial's 2. At 1M env steps, seeds 0-2:
+  # 480.8, 1040.5, 660.3 (mean 727.2; the final model over 10 deterministic episodes; docs/reproduction.md,
+  # mapprop_hopper_t25_learnvar_4envs), against 454.7, 102.7, 250.0 (mean 269.1) with 2 envs
+  # (mapprop_hopper_t25_learnvar).
   n_timesteps: !!float 1e6
   policy: MlpPolicy
   normalize: true
-  n_envs: 2
+  n_envs: 4
   n_settle_steps: 10
   gamma: 0.999
   gae_lambda: 0.95

@@ -225,7 +225,7 @@ def test_every_stored_result_has_its_variant():
         ("Pendulum-v1", "mapprop_hopper_t19_gamma09_nsf8"),
         ("Swimmer-v4", "mapprop_norm_4envs"),
         ("HalfCheetah-v4", "mapprop_hopper_t25_4envs"),
-        ("Walker2d-v4", "mapprop_hopper_t25_learnvar"),
+        ("Walker2d-v4", "mapprop_hopper_t25_learnvar_4envs"),
     ],
 )
 def test_the_tuned_continuous_control_entries_are_the_measured_variants(task, variant):
