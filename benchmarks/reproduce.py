@@ -518,17 +518,21 @@ def _final_eval_cell(runs: list[dict[str, Any]]) -> str:
     return f"{np.mean(evals):.1f} ± {np.std(evals):.1f} ({len(runs)})"
 
 
+def standing_variant(table: Table, task: str, names: list[str]) -> str | None:
+    """MAPProp's best variant at the task's whole budget (shorter runs are attempts: mujoco_attempts_table),
+    one with 3 runs or more before any with fewer (one lucky seed does not stand for the algorithm)."""
+    scored = [(min(len(runs), 3), np.mean([r["final_eval"] for r in runs]), algo) for algo in names
+              if algo.startswith("mapprop")
+              for runs in [whole_budget_runs(table, task, algo)] if runs]  # fmt: skip
+    return max(scored)[2] if scored else None
+
+
 def mujoco_table(table: Table, names: list[str], caption: bool = True) -> list[str]:
     """Continuous control: the final model's deterministic return (mean ± std over seeds, number of runs) of
     MAPProp's best variant and the peers at the step budget, the caption first; empty when no run has finished."""
     rows = []
     for task in STEPS:
-        # MAPProp's best variant at the task's whole budget (shorter runs are attempts: mujoco_attempts_table),
-        # one with 3 runs or more before any with fewer (one lucky seed does not stand for the algorithm)
-        scored = [(min(len(runs), 3), np.mean([r["final_eval"] for r in runs]), algo) for algo in names
-                  if algo.startswith("mapprop")
-                  for runs in [whole_budget_runs(table, task, algo)] if runs]  # fmt: skip
-        cols = {"MAPProp": max(scored)[2] if scored else None, **PEERS}
+        cols = {"MAPProp": standing_variant(table, task, names), **PEERS}
         done = {col: complete_runs(table, task, algo) if algo else [] for col, algo in cols.items()}
         if not any(done.values()):
             continue

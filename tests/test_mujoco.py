@@ -218,20 +218,13 @@ def test_every_stored_result_has_its_variant():
             assert int(seed) < reproduce.VARIANTS[algo]["runs"][task], path
 
 
-@pytest.mark.parametrize(
-    ("task", "variant"),
-    [
-        ("Hopper-v4", "mapprop_hopper_t19_learnvar_4envs"),
-        ("Pendulum-v1", "mapprop_hopper_t19_gamma09_nsf8"),
-        ("Swimmer-v4", "mapprop_norm_4envs"),
-        ("HalfCheetah-v4", "mapprop_hopper_t25_4envs"),
-        ("Walker2d-v4", "mapprop_hopper_t25_learnvar_4envs"),
-    ],
-)
-def test_the_tuned_continuous_control_entries_are_the_measured_variants(task, variant):
-    """hyperparams/mapprop_tuned.yml's entry is the variant whose runs the docs report for it."""
+@pytest.mark.parametrize("task", list(reproduce.STEPS))
+def test_the_tuned_continuous_control_entries_are_the_measured_variants(task):
+    """hyperparams/mapprop_tuned.yml's entry is the variant whose runs the docs' table reports for it."""
     import yaml
 
+    table = reproduce.load_results(reproduce.DEFAULT_RESULTS, [task])
+    variant = reproduce.standing_variant(table, task, reproduce.variant_names(table))
     entry = yaml.safe_load((reproduce.ROOT / "hyperparams" / "mapprop_tuned.yml").read_text())[task]
     assert entry.pop("n_timesteps") == reproduce.STEPS[task]
     assert entry == reproduce.VARIANTS[variant]["entry"]
