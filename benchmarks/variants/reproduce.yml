@@ -487,10 +487,4 @@ mapprop_hopper_t25_learnvar_4envs_gamma099:
   algo: mapprop
   about: "Hopper-v4's trial 25 with the output variance learned, 4 envs and gamma 0.99"
   entry: {<<: *hopper_t25, output_variance_lr_scale: 1.0, n_envs: 4, gamma: 0.99}
-  runs: {Walker2d-v4: 3}
-# Hopper-v4: its standing variant with gamma 0.99 (what lifted HalfCheetah-v4's low seed)
-mapprop_hopper_t19_learnvar_4envs_gamma099:
-  algo: mapprop
-  about: "Hopper-v4's trial 19 with the output variance learned, 4 envs and gamma 0.99"
-  entry: {<<: *hopper_t19, output_variance_lr_scale: 1.0, n_envs: 4, gamma: 0.99}
-  runs: {Hopper-v4: 3}
+  runs: {Walker2d-v4: 1}
