@@ -139,16 +139,17 @@ Swimmer-v4:
 
 HalfCheetah-v4:
   # Tuned on Hopper-v4, not here: Hopper-v4's trial 25 (mapprop-hopper-100k, as Hopper-v4's entry above): N 10,
-  # gamma 0.999, the Gaussian head's variance 0.13, the upper layers' rates 1e-4 and 5e-6 of the first's; with 4
-  # envs instead of the trial's 2. At 1M env steps, seeds 0-2: 908.1, 2937.3, 1470.7 (mean 1772.0; the final model
-  # over 10 deterministic episodes; docs/reproduction.md, mapprop_hopper_t25_4envs), against 844.4, 1137.9, 706.4
-  # (mean 896.2) with 2 envs (mapprop_hopper_t25).
+  # the Gaussian head's variance 0.13, the upper layers' rates 1e-4 and 5e-6 of the first's; with 4 envs instead
+  # of the trial's 2 and gamma 0.99 (the zoo's HalfCheetah horizon) instead of its 0.999. At 1M env steps, seeds
+  # 0-2: 1761.9, 2260.4, 2139.7 (mean 2054.0; the final model over 10 deterministic episodes; docs/reproduction.md,
+  # mapprop_hopper_t25_4envs_gamma099), against 908.1, 2937.3, 1470.7 (mean 1772.0) with gamma 0.999
+  # (mapprop_hopper_t25_4envs).
   n_timesteps: !!float 1e6
   policy: MlpPolicy
   normalize: true
   n_envs: 4
   n_settle_steps: 10
-  gamma: 0.999
+  gamma: 0.99
   gae_lambda: 0.95
   learning_rate: 0.00113274
   actor_variances: [0.00470144, 0.00869859, 0.127855]
@@ -158,11 +159,11 @@ HalfCheetah-v4:
   policy_kwargs: {net_arch: [64, 32]}
 
 Walker2d-v4:
-  # Tuned on Hopper-v4, not here: Hopper-v4's trial 25 (as HalfCheetah-v4's entry) with the Gaussian head's
-  # variance learned (output_variance_lr_scale 1) and 4 envs instead of the trial's 2. At 1M env steps, seeds 0-2:
-  # 480.8, 1040.5, 660.3 (mean 727.2; the final model over 10 deterministic episodes; docs/reproduction.md,
-  # mapprop_hopper_t25_learnvar_4envs), against 454.7, 102.7, 250.0 (mean 269.1) with 2 envs
-  # (mapprop_hopper_t25_learnvar).
+  # Tuned on Hopper-v4, not here: Hopper-v4's trial 25 (as HalfCheetah-v4's entry, but gamma 0.999) with the
+  # Gaussian head's variance learned (output_variance_lr_scale 1) and 4 envs instead of the trial's 2. At 1M env
+  # steps, seeds 0-2: 480.8, 1040.5, 660.3 (mean 727.2; the final model over 10 deterministic episodes;
+  # docs/reproduction.md, mapprop_hopper_t25_learnvar_4envs), against 454.7, 102.7, 250.0 (mean 269.1) with 2 envs
+  # (mapprop_hopper_t25_learnvar); gamma 0.99 gave 463.7 on seed 0 (480.8).
   n_timesteps: !!float 1e6
   policy: MlpPolicy
   normalize: true
