@@ -138,17 +138,18 @@ Swimmer-v4:
   n_envs: 4
 
 HalfCheetah-v4:
-  # Tuned on Hopper-v4, not here: Hopper-v4's trial 25 (mapprop-hopper-100k, as Hopper-v4's entry above): N 10,
-  # the Gaussian head's variance 0.13, the upper layers' rates 1e-4 and 5e-6 of the first's; with 4 envs instead
-  # of the trial's 2 and gamma 0.99 (the zoo's HalfCheetah horizon) instead of its 0.999. At 1M env steps, seeds
-  # 0-2: 1761.9, 2260.4, 2139.7 (mean 2054.0; the final model over 10 deterministic episodes; docs/reproduction.md,
-  # mapprop_hopper_t25_4envs_gamma099), against 908.1, 2937.3, 1470.7 (mean 1772.0) with gamma 0.999
-  # (mapprop_hopper_t25_4envs).
+  # Tuned on Hopper-v4, not here: Hopper-v4's trial 25 (mapprop-hopper-100k, as Hopper-v4's entry above): the
+  # Gaussian head's variance 0.13, the upper layers' rates 1e-4 and 5e-6 of the first's; with 4 envs instead of
+  # the trial's 2, gamma 0.99 (the zoo's HalfCheetah horizon) instead of its 0.999 and N 20 instead of its 10
+  # (with 10 the actor's settle residual stays near 1.4, with 20 near 0.07). At 1M env steps, seeds 0-2: 2117.3,
+  # 3116.1, 3611.6 (mean 2948.3; the final model over 10 deterministic episodes; docs/reproduction.md,
+  # mapprop_hopper_t25_4envs_gamma099_n20), against 1761.9, 2260.4, 2139.7 (mean 2054.0) with N 10
+  # (mapprop_hopper_t25_4envs_gamma099).
   n_timesteps: !!float 1e6
   policy: MlpPolicy
   normalize: true
   n_envs: 4
-  n_settle_steps: 10
+  n_settle_steps: 20
   gamma: 0.99
   gae_lambda: 0.95
   learning_rate: 0.00113274

@@ -482,9 +482,65 @@ mapprop_hopper_t25_4envs_gamma099:
   about: "Hopper-v4's trial 25 with 4 envs and gamma 0.99"
   entry: {<<: *hopper_t25, n_envs: 4, gamma: 0.99}
   runs: {HalfCheetah-v4: 3}
-# Walker2d-v4: its standing variant with gamma 0.99 (the zoo's Walker2d horizon)
+# Walker2d-v4: its standing variant with gamma 0.99 (the zoo's Walker2d horizon); HalfCheetah-v4: its standing
+# variant with the variance learned
 mapprop_hopper_t25_learnvar_4envs_gamma099:
   algo: mapprop
   about: "Hopper-v4's trial 25 with the output variance learned, 4 envs and gamma 0.99"
   entry: {<<: *hopper_t25, output_variance_lr_scale: 1.0, n_envs: 4, gamma: 0.99}
-  runs: {Walker2d-v4: 1}
+  runs: {Walker2d-v4: 1, HalfCheetah-v4: 3}
+# HalfCheetah-v4: its standing variant with the zoo's PPO HalfCheetah gamma 0.98
+mapprop_hopper_t25_4envs_gamma098:
+  algo: mapprop
+  about: "Hopper-v4's trial 25 with 4 envs and gamma 0.98"
+  entry: {<<: *hopper_t25, n_envs: 4, gamma: 0.98}
+  runs: {HalfCheetah-v4: 3}
+# HalfCheetah-v4: its standing variant with N 20, where the settling converges (trial 25's N 10 leaves the
+# actor's settle residual near 1.4; N 20 takes it to 0.07)
+mapprop_hopper_t25_4envs_gamma099_n20:
+  algo: mapprop
+  about: "Hopper-v4's trial 25 with 4 envs, gamma 0.99 and N 20"
+  entry: {<<: *hopper_t25, n_envs: 4, gamma: 0.99, n_settle_steps: 20}
+  runs: {HalfCheetah-v4: 3}
+# Hopper-v4 and Walker2d-v4: their standing variants with N 20 (N 10 leaves the actor's settle residual near
+# 1.3 and 1.4; N 20 takes it to 0.05 and 0.10)
+mapprop_hopper_t19_learnvar_4envs_n20:
+  algo: mapprop
+  about: "Hopper-v4's trial 19 with the output variance learned, 4 envs and N 20"
+  entry: {<<: *hopper_t19, output_variance_lr_scale: 1.0, n_envs: 4, n_settle_steps: 20}
+  runs: {Hopper-v4: 2}  # seed 2 not run
+mapprop_hopper_t25_learnvar_4envs_n20:
+  algo: mapprop
+  about: "Hopper-v4's trial 25 with the output variance learned, 4 envs and N 20"
+  entry: {<<: *hopper_t25, output_variance_lr_scale: 1.0, n_envs: 4, n_settle_steps: 20}
+  runs: {Walker2d-v4: 2}  # seed 2 not run
+# HalfCheetah-v4: trial 25 with 4 envs, the zoo's PPO gamma 0.98 and N 20
+mapprop_hopper_t25_4envs_gamma098_n20:
+  algo: mapprop
+  about: "Hopper-v4's trial 25 with 4 envs, gamma 0.98 and N 20"
+  entry: {<<: *hopper_t25, n_envs: 4, gamma: 0.98, n_settle_steps: 20}
+  runs: {HalfCheetah-v4: 3}
+# HalfCheetah-v4: trial 25 with the variance learned, 4 envs and the zoo's PPO gamma 0.98
+mapprop_hopper_t25_learnvar_4envs_gamma098:
+  algo: mapprop
+  about: "Hopper-v4's trial 25 with the output variance learned, 4 envs and gamma 0.98"
+  entry: {<<: *hopper_t25, output_variance_lr_scale: 1.0, n_envs: 4, gamma: 0.98}
+  runs: {HalfCheetah-v4: 1}  # seeds 1-2 not run
+# Hopper-v4: its standing variant with gamma 0.99 (the zoo's A2C horizon there)
+mapprop_hopper_t19_learnvar_4envs_gamma099:
+  algo: mapprop
+  about: "Hopper-v4's trial 19 with the output variance learned, 4 envs and gamma 0.99"
+  entry: {<<: *hopper_t19, output_variance_lr_scale: 1.0, n_envs: 4, gamma: 0.99}
+  runs: {Hopper-v4: 1}  # seeds 1-2 not run
+# HalfCheetah-v4: trial 25 with the variance learned, 4 envs, gamma 0.99 and N 20
+mapprop_hopper_t25_learnvar_4envs_gamma099_n20:
+  algo: mapprop
+  about: "Hopper-v4's trial 25 with the output variance learned, 4 envs, gamma 0.99 and N 20"
+  entry: {<<: *hopper_t25, output_variance_lr_scale: 1.0, n_envs: 4, gamma: 0.99, n_settle_steps: 20}
+  runs: {HalfCheetah-v4: 1}  # seeds 1-2 not run
+# HalfCheetah-v4: trial 25 with 4 envs, gamma 0.99 and N 40 (the actor's settle residual at 0.00)
+mapprop_hopper_t25_4envs_gamma099_n40:
+  algo: mapprop
+  about: "Hopper-v4's trial 25 with 4 envs, gamma 0.99 and N 40"
+  entry: {<<: *hopper_t25, n_envs: 4, gamma: 0.99, n_settle_steps: 40}
+  runs: {HalfCheetah-v4: 3}
