@@ -110,3 +110,8 @@ Hopper-v4:
   n_timesteps: !!float 1e6
   policy: 'MlpPolicy'
   normalize: true
+
+HalfCheetah-v4:
+  n_timesteps: !!float 1e6
+  policy: 'MlpPolicy'
+  normalize: true

@@ -544,3 +544,56 @@ mapprop_hopper_t25_4envs_gamma099_n40:
   about: "Hopper-v4's trial 25 with 4 envs, gamma 0.99 and N 40"
   entry: {<<: *hopper_t25, n_envs: 4, gamma: 0.99, n_settle_steps: 40}
   runs: {HalfCheetah-v4: 3}
+# HalfCheetah-v4: its standing variant with the Gaussian head's variance 0.03 (std 0.17; the zoo's PPO there
+# starts its log std at -2, std 0.14) instead of trial 25's 0.13
+mapprop_hopper_t25_4envs_gamma099_n20_outvar003:
+  algo: mapprop
+  about: "Hopper-v4's trial 25 with 4 envs, gamma 0.99, N 20 and the head's variance 0.03"
+  entry: {<<: *hopper_t25, n_envs: 4, gamma: 0.99, n_settle_steps: 20, actor_variances: [0.00470144, 0.00869859, 0.03]}
+  runs: {HalfCheetah-v4: 3}
+# HalfCheetah-v4: its standing variant with the traces' lambda 0.9 (the zoo's PPO there: 0.92) instead of 0.95
+mapprop_hopper_t25_4envs_gamma099_n20_lambda09:
+  algo: mapprop
+  about: "Hopper-v4's trial 25 with 4 envs, gamma 0.99, N 20 and lambda 0.9"
+  entry: {<<: *hopper_t25, n_envs: 4, gamma: 0.99, n_settle_steps: 20, gae_lambda: 0.9}
+  runs: {HalfCheetah-v4: 1}
+# HalfCheetah-v4: the same with the head's variance 0.01 (std 0.1)
+mapprop_hopper_t25_4envs_gamma099_n20_outvar001:
+  algo: mapprop
+  about: "Hopper-v4's trial 25 with 4 envs, gamma 0.99, N 20 and the head's variance 0.01"
+  entry: {<<: *hopper_t25, n_envs: 4, gamma: 0.99, n_settle_steps: 20, actor_variances: [0.00470144, 0.00869859, 0.01]}
+  runs: {HalfCheetah-v4: 1}
+# Walker2d-v4: its standing variant with the learned head's variance started at 0.03 instead of trial 25's 0.13
+mapprop_hopper_t25_learnvar_4envs_outvar003:
+  algo: mapprop
+  about: "Hopper-v4's trial 25 with the output variance learned from 0.03 and 4 envs"
+  entry: {<<: *hopper_t25, output_variance_lr_scale: 1.0, n_envs: 4, actor_variances: [0.00470144, 0.00869859, 0.03]}
+  runs: {Walker2d-v4: 1}
+# Swimmer-v4: HalfCheetah-v4's settings (trial 25, 4 envs, N 20, the head's variance 0.03) with the zoo's Swimmer
+# gamma 0.9999
+mapprop_hopper_t25_4envs_gamma09999_n20_outvar003:
+  algo: mapprop
+  about: "Hopper-v4's trial 25 with 4 envs, gamma 0.9999, N 20 and the head's variance 0.03"
+  entry: {<<: *hopper_t25, n_envs: 4, gamma: 0.9999, n_settle_steps: 20, actor_variances: [0.00470144, 0.00869859, 0.03]}
+  runs: {Swimmer-v4: 1}
+# the HalfCheetah-v4 study (benchmarks/results/tuning/zoo/HalfCheetah-v4/optuna.db, mapprop-halfcheetah-100k):
+# its best trial at 100k env steps, 6 figures kept
+_cheetah_t25: &cheetah_t25
+  policy: MlpPolicy
+  normalize: true
+  n_envs: 4
+  n_settle_steps: 10
+  gamma: 0.995
+  gae_lambda: 0.95
+  learning_rate: 0.00338419
+  actor_variances: [0.0515934, 0.181937, 0.138914]
+  critic_variances: [0.118867, 0.193167, 0.193167]
+  actor_lr_scales: [1.0, 0.0350686, 0.00435551]
+  critic_lr_scales: [1.90435, 0.066783, 0.00829444]
+  output_variance_lr_scale: 3.0
+  policy_kwargs: {net_arch: [128, 128]}
+mapprop_cheetah_t25:
+  algo: mapprop
+  about: "trial 25 of the HalfCheetah-v4 study (100k steps: 1436.1): 4 envs, [128, 128], N 10, gamma 0.995, lambda 0.95, the variance learned from 0.14"
+  entry: *cheetah_t25
+  runs: {HalfCheetah-v4: 1}
