@@ -597,3 +597,28 @@ mapprop_cheetah_t25:
   about: "trial 25 of the HalfCheetah-v4 study (100k steps: 1436.1): 4 envs, [128, 128], N 10, gamma 0.995, lambda 0.95, the variance learned from 0.14"
   entry: *cheetah_t25
   runs: {HalfCheetah-v4: 1}
+# HalfCheetah-v4: the study's trial 25 with its head's variance held at 0.14 (learned, its training returns
+# fell from about -300 to -1,500 between 100k and 250k steps)
+mapprop_cheetah_t25_fixedvar:
+  algo: mapprop
+  about: "trial 25 of the HalfCheetah-v4 study with the head's variance held at its 0.14"
+  entry: {<<: *cheetah_t25, output_variance_lr_scale: 0.0}
+  runs: {HalfCheetah-v4: 1}
+# HalfCheetah-v4: its standing variant with 8 envs (with N 10, 8 envs gave 806.9 against 4 envs' 1772.0)
+mapprop_hopper_t25_8envs_gamma099_n20:
+  algo: mapprop
+  about: "Hopper-v4's trial 25 with 8 envs, gamma 0.99 and N 20"
+  entry: {<<: *hopper_t25, n_envs: 8, gamma: 0.99, n_settle_steps: 20}
+  runs: {HalfCheetah-v4: 1}
+# HalfCheetah-v4: its standing variant with the authors' critic rule (semi-gradient TD on the output mean)
+mapprop_hopper_t25_4envs_gamma099_n20_refcritic:
+  algo: mapprop
+  about: "Hopper-v4's trial 25 with 4 envs, gamma 0.99, N 20 and critic_rule reference"
+  entry: {<<: *hopper_t25, n_envs: 4, gamma: 0.99, n_settle_steps: 20, critic_rule: reference}
+  runs: {HalfCheetah-v4: 1}
+# HalfCheetah-v4: its standing variant with gamma 0.995
+mapprop_hopper_t25_4envs_gamma0995_n20:
+  algo: mapprop
+  about: "Hopper-v4's trial 25 with 4 envs, gamma 0.995 and N 20"
+  entry: {<<: *hopper_t25, n_envs: 4, gamma: 0.995, n_settle_steps: 20}
+  runs: {HalfCheetah-v4: 1}
