@@ -500,7 +500,7 @@ mapprop_hopper_t25_4envs_gamma098:
 mapprop_hopper_t25_4envs_gamma099_n20:
   algo: mapprop
   about: "Hopper-v4's trial 25 with 4 envs, gamma 0.99 and N 20"
-  entry: {<<: *hopper_t25, n_envs: 4, gamma: 0.99, n_settle_steps: 20}
+  entry: &cheetah_n20 {<<: *hopper_t25, n_envs: 4, gamma: 0.99, n_settle_steps: 20}
   runs: {HalfCheetah-v4: 3}
 # Hopper-v4 and Walker2d-v4: their standing variants with N 20 (N 10 leaves the actor's settle residual near
 # 1.3 and 1.4; N 20 takes it to 0.05 and 0.10)
@@ -549,19 +549,19 @@ mapprop_hopper_t25_4envs_gamma099_n40:
 mapprop_hopper_t25_4envs_gamma099_n20_outvar003:
   algo: mapprop
   about: "Hopper-v4's trial 25 with 4 envs, gamma 0.99, N 20 and the head's variance 0.03"
-  entry: {<<: *hopper_t25, n_envs: 4, gamma: 0.99, n_settle_steps: 20, actor_variances: [0.00470144, 0.00869859, 0.03]}
+  entry: {<<: *cheetah_n20, actor_variances: [0.00470144, 0.00869859, 0.03]}
   runs: {HalfCheetah-v4: 3}
 # HalfCheetah-v4: its standing variant with the traces' lambda 0.9 (the zoo's PPO there: 0.92) instead of 0.95
 mapprop_hopper_t25_4envs_gamma099_n20_lambda09:
   algo: mapprop
   about: "Hopper-v4's trial 25 with 4 envs, gamma 0.99, N 20 and lambda 0.9"
-  entry: {<<: *hopper_t25, n_envs: 4, gamma: 0.99, n_settle_steps: 20, gae_lambda: 0.9}
+  entry: {<<: *cheetah_n20, gae_lambda: 0.9}
   runs: {HalfCheetah-v4: 1}
 # HalfCheetah-v4: the same with the head's variance 0.01 (std 0.1)
 mapprop_hopper_t25_4envs_gamma099_n20_outvar001:
   algo: mapprop
   about: "Hopper-v4's trial 25 with 4 envs, gamma 0.99, N 20 and the head's variance 0.01"
-  entry: {<<: *hopper_t25, n_envs: 4, gamma: 0.99, n_settle_steps: 20, actor_variances: [0.00470144, 0.00869859, 0.01]}
+  entry: {<<: *cheetah_n20, actor_variances: [0.00470144, 0.00869859, 0.01]}
   runs: {HalfCheetah-v4: 1}
 # Walker2d-v4: its standing variant with the learned head's variance started at 0.03 instead of trial 25's 0.13
 mapprop_hopper_t25_learnvar_4envs_outvar003:
@@ -614,7 +614,7 @@ mapprop_hopper_t25_8envs_gamma099_n20:
 mapprop_hopper_t25_4envs_gamma099_n20_refcritic:
   algo: mapprop
   about: "Hopper-v4's trial 25 with 4 envs, gamma 0.99, N 20 and critic_rule reference"
-  entry: {<<: *hopper_t25, n_envs: 4, gamma: 0.99, n_settle_steps: 20, critic_rule: reference}
+  entry: {<<: *cheetah_n20, critic_rule: reference}
   runs: {HalfCheetah-v4: 1}
 # HalfCheetah-v4: its standing variant with gamma 0.995
 mapprop_hopper_t25_4envs_gamma0995_n20:
