@@ -622,3 +622,41 @@ mapprop_hopper_t25_4envs_gamma0995_n20:
   about: "Hopper-v4's trial 25 with 4 envs, gamma 0.995 and N 20"
   entry: {<<: *hopper_t25, n_envs: 4, gamma: 0.995, n_settle_steps: 20}
   runs: {HalfCheetah-v4: 1}
+# Swimmer-v4: its standing variant with the actor's noise held over 64 steps (a gait's cycle; fresh noise every
+# step is filtered out by the body). At 300k steps on seed 0: 30.3 with 64, 12.0 with 16 (a screen)
+mapprop_norm_4envs_nsf64:
+  algo: mapprop
+  about: "the library's defaults with the zoo's normalisation, 4 envs and the actor's noise held over 64 steps"
+  entry: {policy: MlpPolicy, normalize: true, n_envs: 4, noise_sample_freq: 64}
+  runs: {Swimmer-v4: 2}  # seed 2 not run
+# HalfCheetah-v4: its standing variant with the actor's noise held over 8 steps (what lifted Pendulum-v1)
+mapprop_hopper_t25_4envs_gamma099_n20_nsf8:
+  algo: mapprop
+  about: "Hopper-v4's trial 25 with 4 envs, gamma 0.99, N 20 and the actor's noise held over 8 steps"
+  entry: {<<: *cheetah_n20, noise_sample_freq: 8}
+  runs: {HalfCheetah-v4: 1}
+# Pendulum-v1: its standing variant with N 20
+mapprop_hopper_t19_gamma09_nsf8_n20:
+  algo: mapprop
+  about: "Hopper-v4's trial 19 with gamma 0.9, the actor's noise held over 8 steps and N 20"
+  entry: {<<: *hopper_t19, gamma: 0.9, noise_sample_freq: 8, n_settle_steps: 20}
+  runs: {Pendulum-v1: 3}
+# HalfCheetah-v4: the best trial so far of the study whose trials run 300k steps (mapprop-halfcheetah-300k)
+_cheetah300k_t8: &cheetah300k_t8
+  policy: MlpPolicy
+  normalize: true
+  n_envs: 4
+  n_settle_steps: 10
+  gamma: 0.995
+  gae_lambda: 0.95
+  learning_rate: 0.00210326
+  actor_variances: [0.0358802, 0.0984573, 0.256354]
+  critic_variances: [0.114353, 0.198629, 0.198629]
+  actor_lr_scales: [1.0, 0.0136678, 0.00370577]
+  critic_lr_scales: [1.599, 0.0218548, 0.00592552]
+  policy_kwargs: {net_arch: [128, 128]}
+mapprop_cheetah300k_t8:
+  algo: mapprop
+  about: "trial 8 of the HalfCheetah-v4 study at 300k steps (1512.5 there): 4 envs, [128, 128], N 10, gamma 0.995, lambda 0.95, the head's variance 0.26"
+  entry: *cheetah300k_t8
+  runs: {HalfCheetah-v4: 1}
