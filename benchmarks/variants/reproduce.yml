@@ -660,3 +660,27 @@ mapprop_cheetah300k_t8:
   about: "trial 8 of the HalfCheetah-v4 study at 300k steps (1512.5 there): 4 envs, [128, 128], N 10, gamma 0.995, lambda 0.95, the head's variance 0.26"
   entry: *cheetah300k_t8
   runs: {HalfCheetah-v4: 1}
+# HalfCheetah-v4: the study's trial 15 (at 100k, 200k and 300k steps: 856.0, 996.3, 950.0), and with N 20
+_cheetah300k_t15: &cheetah300k_t15
+  policy: MlpPolicy
+  normalize: true
+  n_envs: 4
+  n_settle_steps: 5
+  gamma: 0.995
+  gae_lambda: 0.95
+  learning_rate: 0.00173694
+  actor_variances: [0.0553421, 0.0645265, 0.0606165]
+  critic_variances: [0.155208, 0.185234, 0.185234]
+  actor_lr_scales: [1.0, 0.000911955, 0.000601059]
+  critic_lr_scales: [2.68746, 0.00245084, 0.00161532]
+  policy_kwargs: {net_arch: [128, 128]}
+mapprop_cheetah300k_t15:
+  algo: mapprop
+  about: "trial 15 of the HalfCheetah-v4 study at 300k steps (950.0 there): 4 envs, [128, 128], N 5, gamma 0.995, lambda 0.95, the head's variance 0.06"
+  entry: *cheetah300k_t15
+  runs: {HalfCheetah-v4: 1}
+mapprop_cheetah300k_t15_n20:
+  algo: mapprop
+  about: "trial 15 of the HalfCheetah-v4 study at 300k steps with N 20"
+  entry: {<<: *cheetah300k_t15, n_settle_steps: 20}
+  runs: {HalfCheetah-v4: 3}
