@@ -401,7 +401,7 @@ mapprop_hopper_t25_learnvar:
 mapprop_hopper_t19_gamma09_nsf8:
   algo: mapprop
   about: "Hopper-v4's trial 19 with gamma 0.9 and the actor's noise held over 8 steps (noise_sample_freq 8)"
-  entry: {<<: *hopper_t19, gamma: 0.9, noise_sample_freq: 8}
+  entry: &pendulum_nsf8 {<<: *hopper_t19, gamma: 0.9, noise_sample_freq: 8}
   runs: {Pendulum-v1: 3}
 # Hopper-v4: trial 19 with the output variance learned and the actor's noise held over 8 steps (what lifted
 # Pendulum-v1), on the seed where the learned variance stayed low
@@ -608,7 +608,7 @@ mapprop_cheetah_t25_fixedvar:
 mapprop_hopper_t25_8envs_gamma099_n20:
   algo: mapprop
   about: "Hopper-v4's trial 25 with 8 envs, gamma 0.99 and N 20"
-  entry: {<<: *hopper_t25, n_envs: 8, gamma: 0.99, n_settle_steps: 20}
+  entry: {<<: *cheetah_n20, n_envs: 8}
   runs: {HalfCheetah-v4: 1}
 # HalfCheetah-v4: its standing variant with the authors' critic rule (semi-gradient TD on the output mean)
 mapprop_hopper_t25_4envs_gamma099_n20_refcritic:
@@ -620,7 +620,7 @@ mapprop_hopper_t25_4envs_gamma099_n20_refcritic:
 mapprop_hopper_t25_4envs_gamma0995_n20:
   algo: mapprop
   about: "Hopper-v4's trial 25 with 4 envs, gamma 0.995 and N 20"
-  entry: {<<: *hopper_t25, n_envs: 4, gamma: 0.995, n_settle_steps: 20}
+  entry: {<<: *cheetah_n20, gamma: 0.995}
   runs: {HalfCheetah-v4: 1}
 # Swimmer-v4: its standing variant with the actor's noise held over 64 steps (a gait's cycle; fresh noise every
 # step is filtered out by the body). At 300k steps on seed 0: 30.3 with 64, 12.0 with 16 (a screen)
@@ -639,7 +639,7 @@ mapprop_hopper_t25_4envs_gamma099_n20_nsf8:
 mapprop_hopper_t19_gamma09_nsf8_n20:
   algo: mapprop
   about: "Hopper-v4's trial 19 with gamma 0.9, the actor's noise held over 8 steps and N 20"
-  entry: {<<: *hopper_t19, gamma: 0.9, noise_sample_freq: 8, n_settle_steps: 20}
+  entry: {<<: *pendulum_nsf8, n_settle_steps: 20}
   runs: {Pendulum-v1: 3}
 # HalfCheetah-v4: the best trial so far of the study whose trials run 300k steps (mapprop-halfcheetah-300k)
 _cheetah300k_t8: &cheetah300k_t8
