@@ -581,31 +581,39 @@ def mujoco_attempts_table(table: Table, names: list[str]) -> list[str]:
             "|---|---|---|---|---|---|---|", *rows]  # fmt: skip
 
 
+def curve_algos(table: Table, task: str, names: list[str]) -> dict[str, str]:
+    """The lines of a task's learning-curve figure, label to algo: MAPProp's standing variant and the peers
+    with runs at the whole budget (every other variant is in the attempts table, not on the figure)."""
+    cols = {"MAPProp": standing_variant(table, task, names), **PEERS}
+    return {(f"MAPProp {algo}" if col == "MAPProp" else col): algo
+            for col, algo in cols.items() if algo and whole_budget_runs(table, task, algo)}  # fmt: skip
+
+
 def mujoco_curves(table: Table, names: list[str], figures: Path, points: int = 200) -> list[Path]:
     """One PNG per continuous-control task: the running mean of the last 100 training episode returns against
-    env steps, mean and std over runs (ARS's episodes are those of its perturbed policies), of every variant
-    run at the task's whole budget."""
+    env steps, mean and std over runs (ARS's episodes are those of its perturbed policies), of MAPProp's
+    standing variant and the peers (:func:`curve_algos`)."""
     plt = _pyplot()
     figures.mkdir(parents=True, exist_ok=True)
     written = []
     for task in STEPS:
         fig, ax = plt.subplots(figsize=(6, 4))
         plotted = False
-        for algo in names:
+        for label, algo in curve_algos(table, task, names).items():
             runs = [r for r in whole_budget_runs(table, task, algo) if r["returns"]]
             if not runs:
                 continue
             end = min(int(np.sum(r["lengths"])) for r in runs)
             x = np.linspace(0, end, points)
             curves = np.array([np.interp(x, np.cumsum(r["lengths"]), running_mean(r["returns"], 100)) for r in runs])
-            ax.plot(x, curves.mean(0), label=f"{algo} ({len(runs)} runs)")
+            ax.plot(x, curves.mean(0), label=f"{label} ({len(runs)} runs)")
             ax.fill_between(x, curves.mean(0) - curves.std(0), curves.mean(0) + curves.std(0), alpha=0.2)
             plotted = True
         if plotted:
             ax.set_xlabel("env steps")
             ax.set_ylabel("return, running mean of last 100 episodes")
             ax.set_title(task)
-            ax.legend()
+            ax.legend(fontsize="small")
             fig.tight_layout()
             fig.savefig(figures / f"rl_{task}.png", dpi=100)
             written.append(figures / f"rl_{task}.png")

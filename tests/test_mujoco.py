@@ -187,6 +187,9 @@ def test_mujoco_table_and_curves(tmp_path):
     row = "| Swimmer-v4 | 7.0 ± 0.0 (1) mapprop | 15.0 ± 5.0 (2) | - | 30.0 ± 10.0 (2) | 1,000,000 | 0, 1 | 2 / 4 / - / 8 |"
     assert row in table
     assert (tmp_path / "figures" / "rl_Swimmer-v4.png").stat().st_size > 0
+    # the figure shows the standing variant and the peers, not every attempt
+    lines = reproduce.curve_algos(reproduce.load_results(tmp_path), "Swimmer-v4", list(reproduce.ALGOS))
+    assert lines == {"MAPProp mapprop": "mapprop", "ARS": "ars", "PPO": "ppo"}
     bare = reproduce.mujoco_table(reproduce.load_results(tmp_path), list(reproduce.ALGOS), caption=False)
     assert bare[0].startswith("| task | MAPProp | ARS | A2C | PPO |") and len(bare) == 3
     assert reproduce.mujoco_table({}, list(reproduce.ALGOS)) == []
