@@ -556,7 +556,7 @@ mapprop_hopper_t25_4envs_gamma099_n20_lambda09:
   algo: mapprop
   about: "Hopper-v4's trial 25 with 4 envs, gamma 0.99, N 20 and lambda 0.9"
   entry: {<<: *cheetah_n20, gae_lambda: 0.9}
-  runs: {HalfCheetah-v4: 1}
+  runs: {HalfCheetah-v4: 2}  # seed 2 not run
 # HalfCheetah-v4: the same with the head's variance 0.01 (std 0.1)
 mapprop_hopper_t25_4envs_gamma099_n20_outvar001:
   algo: mapprop
@@ -615,7 +615,7 @@ mapprop_hopper_t25_4envs_gamma099_n20_refcritic:
   algo: mapprop
   about: "Hopper-v4's trial 25 with 4 envs, gamma 0.99, N 20 and critic_rule reference"
   entry: {<<: *cheetah_n20, critic_rule: reference}
-  runs: {HalfCheetah-v4: 1}
+  runs: {HalfCheetah-v4: 2}
 # HalfCheetah-v4: its standing variant with gamma 0.995
 mapprop_hopper_t25_4envs_gamma0995_n20:
   algo: mapprop
