@@ -14,6 +14,8 @@ import yaml
 from stable_baselines3.common.callbacks import BaseCallback
 
 HYPERPARAMS = Path(__file__).resolve().parent.parent / "hyperparams" / "mapprop.yml"
+# the algorithms of the paper's comparison: its table and its learning curves
+PAPER_ALGOS = ("mapprop", "mapprop_n0", "a2c", "ppo")
 
 
 def mapprop_kwargs(env_id: str) -> dict[str, Any]:

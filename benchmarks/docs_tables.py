@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.common import paper_metric
+from benchmarks.common import PAPER_ALGOS, paper_metric
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results"
@@ -222,7 +222,7 @@ def continuous_control_attempts() -> list[str]:
     return reproduce.mujoco_attempts_table(reproduce.load_results(RESULTS), list(reproduce.ALGOS))
 
 
-PAPER = ["mapprop", "mapprop_n0", "a2c", "ppo"]
+PAPER = list(PAPER_ALGOS)
 TUNED = [
     ("CartPole-v1", "mapprop_local_cartpole_t11"),
     ("LunarLander-v3", "mapprop_gamma995_t4"),

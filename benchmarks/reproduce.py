@@ -31,7 +31,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from benchmarks.common import EpisodeBudget, EpisodeLog, host, paper_metric, write_json_atomic
+from benchmarks.common import PAPER_ALGOS, EpisodeBudget, EpisodeLog, host, paper_metric, write_json_atomic
 
 ROOT = Path(__file__).resolve().parent.parent
 EPISODES = {"CartPole-v1": 1000, "Acrobot-v1": 500, "LunarLander-v3": 2500, "MountainCarContinuous-v0": 500}
@@ -481,7 +481,8 @@ def _pyplot() -> Any:
 
 
 def paper_curves(table: Table, names: list[str], figures: Path) -> list[Path]:
-    """One PNG per paper task: the running mean of the last 100 episode returns, mean and std over runs."""
+    """One PNG per paper task: the running mean of the last 100 episode returns, mean and std over runs, of
+    the paper's comparison (``PAPER_ALGOS``; the other variants are in the tables)."""
     plt = _pyplot()
     figures.mkdir(parents=True, exist_ok=True)
     written = []
@@ -489,7 +490,7 @@ def paper_curves(table: Table, names: list[str], figures: Path) -> list[Path]:
         fig, ax = plt.subplots(figsize=(6, 4))
         plotted = False
         for algo in names:
-            runs = complete_runs(table, task, algo)
+            runs = complete_runs(table, task, algo) if algo in PAPER_ALGOS else []
             if not runs:
                 continue
             n = min(len(r["returns"]) for r in runs)

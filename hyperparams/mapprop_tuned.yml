@@ -140,11 +140,12 @@ Swimmer-v4:
 HalfCheetah-v4:
   # Tuned on Hopper-v4, not here: Hopper-v4's trial 25 (mapprop-hopper-100k, as Hopper-v4's entry above): the
   # Gaussian head's variance 0.13, the upper layers' rates 1e-4 and 5e-6 of the first's; with 4 envs instead of
-  # the trial's 2, gamma 0.99 (the zoo's HalfCheetah horizon) instead of its 0.999 and N 20 instead of its 10
-  # (with 10 the actor's settle residual stays near 1.4, with 20 near 0.07). At 1M env steps, seeds 0-2: 2117.3,
-  # 3116.1, 3611.6 (mean 2948.3; the final model over 10 deterministic episodes; docs/reproduction.md,
-  # mapprop_hopper_t25_4envs_gamma099_n20), against 1761.9, 2260.4, 2139.7 (mean 2054.0) with N 10
-  # (mapprop_hopper_t25_4envs_gamma099).
+  # the trial's 2, gamma 0.99 (the zoo's HalfCheetah horizon) instead of its 0.999, N 20 instead of its 10
+  # (with 10 the actor's settle residual stays near 1.4, with 20 near 0.07), and the authors' critic rule
+  # (critic_rule reference: semi-gradient TD on the critic's output mean). At 1M env steps, seeds 0-2: 2203.3,
+  # 4062.2, 4575.3 (mean 3613.6; the final model over 10 deterministic episodes; docs/reproduction.md,
+  # mapprop_hopper_t25_4envs_gamma099_n20_refcritic), against 2117.3, 3116.1, 3611.6 (mean 2948.3) with the
+  # paper's rule (mapprop_hopper_t25_4envs_gamma099_n20).
   n_timesteps: !!float 1e6
   policy: MlpPolicy
   normalize: true
@@ -158,6 +159,7 @@ HalfCheetah-v4:
   actor_lr_scales: [1.0, 0.000131587, 5.52517e-06]
   critic_lr_scales: [0.785438, 0.000103354, 4.33968e-06]
   policy_kwargs: {net_arch: [64, 32]}
+  critic_rule: reference
 
 Walker2d-v4:
   # Tuned on Hopper-v4, not here: Hopper-v4's trial 25 (as HalfCheetah-v4's entry, but gamma 0.999) with the

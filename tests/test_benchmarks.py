@@ -83,6 +83,9 @@ def test_report_writes_table_and_figure(tmp_path):
     assert "| Acrobot-v1 | a2c | 2 | 4.00 (2.00) | 2.0, 6.0 | 4.00 | 20 | 1 |" in table
     assert (tmp_path / "figures" / "rl_Acrobot-v1.png").stat().st_size > 0
     assert "reached the goal" not in table  # no MountainCar runs, no goal table
+    # the curves are the paper's comparison only: another variant's runs draw no figure
+    other = {("Acrobot-v1", "mapprop_async"): reproduce.load_results(tmp_path)[("Acrobot-v1", "a2c")]}
+    assert reproduce.paper_curves(other, ["mapprop_async"], tmp_path / "other") == []
 
 
 def test_goal_table_counts_episodes_ending_before_the_time_limit(tmp_path):

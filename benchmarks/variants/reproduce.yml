@@ -556,7 +556,7 @@ mapprop_hopper_t25_4envs_gamma099_n20_lambda09:
   algo: mapprop
   about: "Hopper-v4's trial 25 with 4 envs, gamma 0.99, N 20 and lambda 0.9"
   entry: {<<: *cheetah_n20, gae_lambda: 0.9}
-  runs: {HalfCheetah-v4: 2}  # seed 2 not run
+  runs: {HalfCheetah-v4: 3}
 # HalfCheetah-v4: the same with the head's variance 0.01 (std 0.1)
 mapprop_hopper_t25_4envs_gamma099_n20_outvar001:
   algo: mapprop
@@ -615,7 +615,7 @@ mapprop_hopper_t25_4envs_gamma099_n20_refcritic:
   algo: mapprop
   about: "Hopper-v4's trial 25 with 4 envs, gamma 0.99, N 20 and critic_rule reference"
   entry: {<<: *cheetah_n20, critic_rule: reference}
-  runs: {HalfCheetah-v4: 2}
+  runs: {HalfCheetah-v4: 3}
 # HalfCheetah-v4: its standing variant with gamma 0.995
 mapprop_hopper_t25_4envs_gamma0995_n20:
   algo: mapprop
@@ -684,3 +684,15 @@ mapprop_cheetah300k_t15_n20:
   about: "trial 15 of the HalfCheetah-v4 study at 300k steps with N 20"
   entry: {<<: *cheetah300k_t15, n_settle_steps: 20}
   runs: {HalfCheetah-v4: 3}
+# Hopper-v4 and Walker2d-v4: their standing variants with the authors' critic rule (as HalfCheetah-v4's
+# mapprop_hopper_t25_4envs_gamma099_n20_refcritic)
+mapprop_hopper_t19_learnvar_4envs_refcritic:
+  algo: mapprop
+  about: "Hopper-v4's trial 19 with the output variance learned, 4 envs and critic_rule reference"
+  entry: {<<: *hopper_t19, output_variance_lr_scale: 1.0, n_envs: 4, critic_rule: reference}
+  runs: {Hopper-v4: 1}
+mapprop_hopper_t25_learnvar_4envs_refcritic:
+  algo: mapprop
+  about: "Hopper-v4's trial 25 with the output variance learned, 4 envs and critic_rule reference"
+  entry: {<<: *hopper_t25, output_variance_lr_scale: 1.0, n_envs: 4, critic_rule: reference}
+  runs: {Walker2d-v4: 1}
