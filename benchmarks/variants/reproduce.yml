@@ -696,3 +696,16 @@ mapprop_hopper_t25_learnvar_4envs_refcritic:
   about: "Hopper-v4's trial 25 with the output variance learned, 4 envs and critic_rule reference"
   entry: {<<: *hopper_t25, output_variance_lr_scale: 1.0, n_envs: 4, critic_rule: reference}
   runs: {Walker2d-v4: 1}
+# HalfCheetah-v4: the standing variant (the authors' critic rule) with the critic's output layer learning: its
+# rate 1e-3 or 1e-2 of the first layer's instead of 4e-6 (under that rule the output layer's update is the
+# semi-gradient TD step on its mean, not a REINFORCE estimate)
+mapprop_cheetah_refcritic_cout1e3:
+  algo: mapprop
+  about: "HalfCheetah-v4's standing variant (the authors' critic rule) with the critic's output rate 1e-3 of its first layer's"
+  entry: {<<: *cheetah_n20, critic_rule: reference, critic_lr_scales: [0.785438, 0.000103354, 0.001]}
+  runs: {HalfCheetah-v4: 1}
+mapprop_cheetah_refcritic_cout1e2:
+  algo: mapprop
+  about: "HalfCheetah-v4's standing variant (the authors' critic rule) with the critic's output rate 1e-2 of its first layer's"
+  entry: {<<: *cheetah_n20, critic_rule: reference, critic_lr_scales: [0.785438, 0.000103354, 0.01]}
+  runs: {HalfCheetah-v4: 1}
