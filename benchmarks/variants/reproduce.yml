@@ -709,3 +709,21 @@ mapprop_cheetah_refcritic_cout1e2:
   about: "HalfCheetah-v4's standing variant (the authors' critic rule) with the critic's output rate 1e-2 of its first layer's"
   entry: {<<: *cheetah_n20, critic_rule: reference, critic_lr_scales: [0.785438, 0.000103354, 0.01]}
   runs: {HalfCheetah-v4: 1}
+# Pendulum-v1 and Swimmer-v4: their standing variants with the authors' critic rule
+mapprop_pendulum_nsf8_refcritic:
+  algo: mapprop
+  about: "Pendulum-v1's standing variant (Hopper-v4's trial 19, gamma 0.9, the noise held over 8 steps) with critic_rule reference"
+  entry: {<<: *pendulum_nsf8, critic_rule: reference}
+  runs: {Pendulum-v1: 1}
+mapprop_norm_4envs_refcritic:
+  algo: mapprop
+  about: "the library's defaults with the zoo's normalisation, 4 envs and critic_rule reference"
+  entry: {policy: MlpPolicy, normalize: true, n_envs: 4, critic_rule: reference}
+  runs: {Swimmer-v4: 1}
+# HalfCheetah-v4: the standing variant (the authors' critic rule) with the zoo's PPO gamma 0.98 (with eq. 17's
+# rule 0.98 lifted seeds 0 and 1: 2984.1 and 3869.8 against 2117.3 and 3116.1)
+mapprop_cheetah_refcritic_gamma098:
+  algo: mapprop
+  about: "HalfCheetah-v4's standing variant (the authors' critic rule) with gamma 0.98"
+  entry: {<<: *cheetah_n20, critic_rule: reference, gamma: 0.98}
+  runs: {HalfCheetah-v4: 3}
