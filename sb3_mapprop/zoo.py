@@ -71,6 +71,8 @@ NET_ARCH_CHOICES = {"64-32": [64, 32], "64-64": [64, 64], "128-128": [128, 128]}
 GAMMA_CHOICES = [0.95, 0.98, 0.99, 0.995]
 # learn the Gaussian head's variance (MAPProp's output_variance_lr_scale; 0 keeps it fixed at out_var)
 LEARNED_VARIANCE_CHOICES = [0.0, 0.3, 1.0, 3.0]
+# Box actions: the critic's rule too (the authors' lifted HalfCheetah-v4 and did worse on Hopper-v4 and Walker2d-v4)
+CRITIC_RULE_CHOICES = ["paper", "reference"]
 # Box actions: also the short horizon the zoo gives Pendulum-v1 (0.9) and the long one of its MuJoCo PPO (0.999)
 BOX_GAMMA_CHOICES = [0.9, 0.95, 0.98, 0.99, 0.995, 0.999]
 # about how many env steps between two of SB3's log tables in `train.py` (mapprop's default --log-interval)
@@ -169,9 +171,10 @@ def sample_mapprop_params(trial: optuna.Trial, n_actions: int, n_envs: int, addi
 
     With Box actions (``n_actions > 0``, the zoo's convention) the Gaussian head's variance, the exploration
     noise, is drawn on its own (``out_var``, its start where it is learned: ``output_variance_lr_scale``, one of
-    :data:`LEARNED_VARIANCE_CHOICES`) and so are the hidden sizes (``net_arch``, one of
-    :data:`NET_ARCH_CHOICES`); gamma has a wider choice (:data:`BOX_GAMMA_CHOICES`); the softmax
-    temperature, which a Gaussian head ignores, is not drawn.
+    :data:`LEARNED_VARIANCE_CHOICES`), and so are the hidden sizes (``net_arch``, one of
+    :data:`NET_ARCH_CHOICES`) and the critic's rule (``critic_rule``, one of :data:`CRITIC_RULE_CHOICES`;
+    trials of studies made before it ran the default, ``"paper"``); gamma has a wider choice
+    (:data:`BOX_GAMMA_CHOICES`); the softmax temperature, which a Gaussian head ignores, is not drawn.
 
     :param trial: the Optuna trial
     :param n_actions: the action dimension of a Box action space, 0 for the others
@@ -194,6 +197,7 @@ def sample_mapprop_params(trial: optuna.Trial, n_actions: int, n_envs: int, addi
             "out_var": trial.suggest_float("out_var", 1e-2, 1.0, log=True),
             "net_arch": trial.suggest_categorical("net_arch", list(NET_ARCH_CHOICES)),
             "output_variance_lr_scale": trial.suggest_categorical("output_variance_lr_scale", LEARNED_VARIANCE_CHOICES),
+            "critic_rule": trial.suggest_categorical("critic_rule", CRITIC_RULE_CHOICES),
         }
     else:
         head = {"temperature": trial.suggest_float("temperature", 0.5, 8.0, log=True)}

@@ -111,8 +111,8 @@ def test_sampler_kwargs_follow_the_sampled_values():
 def test_sampler_with_box_actions_draws_the_gaussian_variance_and_the_widths_not_the_temperature():
     values = {"var1": 0.02, "var_ratio": 3.0, "critic_var1": 0.005, "critic_var_ratio": 7.0, "lr": 0.01,
               "lr_decay": 0.05, "lr_decay_out": 0.2, "critic_lr_mult": 2.5, "n_settle_steps": 10, "out_var": 0.25,
-              "net_arch": "64-64", "output_variance_lr_scale": 0.3, "gae_lambda": 0.9, "gamma": 0.9,
-              "n_envs": 1}  # fmt: skip
+              "net_arch": "64-64", "output_variance_lr_scale": 0.3, "critic_rule": "reference", "gae_lambda": 0.9,
+              "gamma": 0.9, "n_envs": 1}  # fmt: skip
     kwargs = sample_mapprop_params(FixedTrial(values), n_actions=1, n_envs=1, additional_args={})
     assert "temperature" not in kwargs
     assert kwargs["gamma"] == 0.9  # the wider choice of Box actions (FixedTrial warns, an error here, off its choices)
@@ -122,6 +122,7 @@ def test_sampler_with_box_actions_draws_the_gaussian_variance_and_the_widths_not
     model = MAPProp("MlpPolicy", "Pendulum-v1", **kwargs)
     assert model.policy.actor.head.variance == pytest.approx(0.25)
     assert model.output_variance_lr_scale == 0.3  # the head's variance learned from there
+    assert model.critic_rule == "reference"
     assert model.policy.actor.hidden_sizes == model.policy.critic.hidden_sizes == [64, 64]
     # the stored trial converts back to what it ran (``--trial-id``, the best-trial entry)
     study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=1))
@@ -132,6 +133,7 @@ def test_sampler_with_box_actions_draws_the_gaussian_variance_and_the_widths_not
         "out_var",
         "net_arch",
         "output_variance_lr_scale",
+        "critic_rule",
     }
     assert convert_mapprop_params(study.trials[0].params) == drawn
 
