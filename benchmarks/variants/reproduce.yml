@@ -727,3 +727,9 @@ mapprop_cheetah_refcritic_gamma098:
   about: "HalfCheetah-v4's standing variant (the authors' critic rule) with gamma 0.98"
   entry: {<<: *cheetah_n20, critic_rule: reference, gamma: 0.98}
   runs: {HalfCheetah-v4: 3}
+# HalfCheetah-v4: the same with gamma 0.97 (0.98 lifted seed 0 from 2203.3 to 3907.7)
+mapprop_cheetah_refcritic_gamma097:
+  algo: mapprop
+  about: "HalfCheetah-v4's standing variant (the authors' critic rule) with gamma 0.97"
+  entry: {<<: *cheetah_n20, critic_rule: reference, gamma: 0.97}
+  runs: {HalfCheetah-v4: 1}
