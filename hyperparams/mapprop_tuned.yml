@@ -140,18 +140,19 @@ Swimmer-v4:
 HalfCheetah-v4:
   # Tuned on Hopper-v4, not here: Hopper-v4's trial 25 (mapprop-hopper-100k, as Hopper-v4's entry above): the
   # Gaussian head's variance 0.13, the upper layers' rates 1e-4 and 5e-6 of the first's; with 4 envs instead of
-  # the trial's 2, gamma 0.99 (the zoo's HalfCheetah horizon) instead of its 0.999, N 20 instead of its 10
-  # (with 10 the actor's settle residual stays near 1.4, with 20 near 0.07), and the authors' critic rule
-  # (critic_rule reference: semi-gradient TD on the critic's output mean). At 1M env steps, seeds 0-2: 2203.3,
-  # 4062.2, 4575.3 (mean 3613.6; the final model over 10 deterministic episodes; docs/reproduction.md,
-  # mapprop_hopper_t25_4envs_gamma099_n20_refcritic), against 2117.3, 3116.1, 3611.6 (mean 2948.3) with the
-  # paper's rule (mapprop_hopper_t25_4envs_gamma099_n20).
+  # the trial's 2, N 20 instead of its 10 (with 10 the actor's settle residual stays near 1.4, with 20 near
+  # 0.07), the authors' critic rule (critic_rule reference: semi-gradient TD on the critic's output mean) and
+  # gamma 0.98 (the zoo's PPO HalfCheetah horizon) instead of its 0.999. At 1M env steps, seeds 0-2: 3907.7,
+  # 3940.4, 3128.8 (mean 3659.0; the final model over 10 deterministic episodes; docs/reproduction.md,
+  # mapprop_cheetah_refcritic_gamma098), against 2203.3, 4062.2, 4575.3 (mean 3613.6) with gamma 0.99
+  # (mapprop_hopper_t25_4envs_gamma099_n20_refcritic) and 2117.3, 3116.1, 3611.6 (mean 2948.3) with the
+  # paper's critic rule as well (mapprop_hopper_t25_4envs_gamma099_n20).
   n_timesteps: !!float 1e6
   policy: MlpPolicy
   normalize: true
   n_envs: 4
   n_settle_steps: 20
-  gamma: 0.99
+  gamma: 0.98
   gae_lambda: 0.95
   learning_rate: 0.00113274
   actor_variances: [0.00470144, 0.00869859, 0.127855]

@@ -733,3 +733,10 @@ mapprop_cheetah_refcritic_gamma097:
   about: "HalfCheetah-v4's standing variant (the authors' critic rule) with gamma 0.97"
   entry: {<<: *cheetah_n20, critic_rule: reference, gamma: 0.97}
   runs: {HalfCheetah-v4: 1}
+# HalfCheetah-v4: the standing variant (the authors' critic rule, gamma 0.98) with a wider critic, [128, 128]
+# (the actor's stays [64, 32]; the zoo's PPO there has [256, 256] for both)
+mapprop_cheetah_refcritic_gamma098_vf128:
+  algo: mapprop
+  about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with the critic's hidden layers [128, 128]"
+  entry: {<<: *cheetah_n20, critic_rule: reference, gamma: 0.98, policy_kwargs: {net_arch: {pi: [64, 32], vf: [128, 128]}}}
+  runs: {HalfCheetah-v4: 1}
