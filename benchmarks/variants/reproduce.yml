@@ -740,3 +740,10 @@ mapprop_cheetah_refcritic_gamma098_vf128:
   about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with the critic's hidden layers [128, 128]"
   entry: {<<: *cheetah_n20, critic_rule: reference, gamma: 0.98, policy_kwargs: {net_arch: {pi: [64, 32], vf: [128, 128]}}}
   runs: {HalfCheetah-v4: 1}
+# HalfCheetah-v4: the standing variant (the authors' critic rule, gamma 0.98) with the critic's output rate 1e-2
+# of its first layer's (at gamma 0.99: 2285.9 on seed 0 against 2203.3)
+mapprop_cheetah_refcritic_gamma098_cout1e2:
+  algo: mapprop
+  about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with the critic's output rate 1e-2 of its first layer's"
+  entry: {<<: *cheetah_n20, critic_rule: reference, gamma: 0.98, critic_lr_scales: [0.785438, 0.000103354, 0.01]}
+  runs: {HalfCheetah-v4: 1}
