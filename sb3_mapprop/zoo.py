@@ -71,7 +71,7 @@ NET_ARCH_CHOICES = {"64-32": [64, 32], "64-64": [64, 64], "128-128": [128, 128]}
 GAMMA_CHOICES = [0.95, 0.98, 0.99, 0.995]
 # learn the Gaussian head's variance (MAPProp's output_variance_lr_scale; 0 keeps it fixed at out_var)
 LEARNED_VARIANCE_CHOICES = [0.0, 0.3, 1.0, 3.0]
-# Box actions: the critic's rule too (the authors' lifted HalfCheetah-v4 and did worse on Hopper-v4 and Walker2d-v4)
+# Box actions: the critic's rule too (which one learns better differs between the MuJoCo tasks)
 CRITIC_RULE_CHOICES = ["paper", "reference"]
 # Box actions: also the short horizon the zoo gives Pendulum-v1 (0.9) and the long one of its MuJoCo PPO (0.999)
 BOX_GAMMA_CHOICES = [0.9, 0.95, 0.98, 0.99, 0.995, 0.999]

@@ -714,7 +714,7 @@ mapprop_pendulum_nsf8_refcritic:
   algo: mapprop
   about: "Pendulum-v1's standing variant (Hopper-v4's trial 19, gamma 0.9, the noise held over 8 steps) with critic_rule reference"
   entry: {<<: *pendulum_nsf8, critic_rule: reference}
-  runs: {Pendulum-v1: 1}
+  runs: {Pendulum-v1: 3}
 mapprop_norm_4envs_refcritic:
   algo: mapprop
   about: "the library's defaults with the zoo's normalisation, 4 envs and critic_rule reference"
@@ -747,3 +747,10 @@ mapprop_cheetah_refcritic_gamma098_cout1e2:
   about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with the critic's output rate 1e-2 of its first layer's"
   entry: {<<: *cheetah_n20, critic_rule: reference, gamma: 0.98, critic_lr_scales: [0.785438, 0.000103354, 0.01]}
   runs: {HalfCheetah-v4: 1}
+# HalfCheetah-v4: the standing variant (the authors' critic rule, gamma 0.98) with the base rate 1.5x, 1.7e-3
+# (its training returns still rise at 1M steps)
+mapprop_cheetah_refcritic_gamma098_lr17:
+  algo: mapprop
+  about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with the base rate 1.7e-3 instead of 1.13e-3"
+  entry: {<<: *cheetah_n20, critic_rule: reference, gamma: 0.98, learning_rate: 0.0017}
+  runs: {HalfCheetah-v4: 3}
