@@ -754,3 +754,15 @@ mapprop_cheetah_refcritic_gamma098_lr17:
   about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with the base rate 1.7e-3 instead of 1.13e-3"
   entry: {<<: *cheetah_n20, critic_rule: reference, gamma: 0.98, learning_rate: 0.0017}
   runs: {HalfCheetah-v4: 3}
+# HalfCheetah-v4: the standing variant (the authors' critic rule, gamma 0.98) with N 40, or with the Gaussian
+# head's variance learned
+mapprop_cheetah_refcritic_gamma098_n40:
+  algo: mapprop
+  about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with N 40"
+  entry: {<<: *cheetah_n20, critic_rule: reference, gamma: 0.98, n_settle_steps: 40}
+  runs: {HalfCheetah-v4: 1}
+mapprop_cheetah_refcritic_gamma098_learnvar:
+  algo: mapprop
+  about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with the output variance learned"
+  entry: {<<: *cheetah_n20, critic_rule: reference, gamma: 0.98, output_variance_lr_scale: 1.0}
+  runs: {HalfCheetah-v4: 1}
