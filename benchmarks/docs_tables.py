@@ -222,7 +222,6 @@ def continuous_control_attempts() -> list[str]:
     return reproduce.mujoco_attempts_table(reproduce.load_results(RESULTS), list(reproduce.ALGOS))
 
 
-PAPER = list(PAPER_ALGOS)
 TUNED = [
     ("CartPole-v1", "mapprop_local_cartpole_t11"),
     ("LunarLander-v3", "mapprop_gamma995_t4"),
@@ -249,8 +248,8 @@ SETTINGS = [
     ("MountainCarContinuous-v0", "mapprop_identity"),
 ]
 GENERATORS: dict[str, Callable[[], list[str]]] = {
-    "rl_results": lambda: rl_table([(t, a) for t in TASKS for a in PAPER]),
-    "rl_per_run": lambda: rl_table([(t, a) for t in TASKS for a in PAPER], per_run=True),
+    "rl_results": lambda: rl_table([(t, a) for t in TASKS for a in PAPER_ALGOS]),
+    "rl_per_run": lambda: rl_table([(t, a) for t in TASKS for a in PAPER_ALGOS], per_run=True),
     "rl_settings": lambda: rl_table(SETTINGS, per_run=True),
     "rl_tuned": lambda: rl_table(
         [*TUNED, *(("MountainCarContinuous-v0", f"mapprop_tuned_nsf{k}") for k in (1, 8, 16, 32))], per_run=True

@@ -528,12 +528,18 @@ def standing_variant(table: Table, task: str, names: list[str]) -> str | None:
     return max(scored)[2] if scored else None
 
 
+def columns(table: Table, task: str, names: list[str]) -> dict[str, str | None]:
+    """A continuous-control task's columns, name to algo: MAPProp's standing variant (None without one),
+    then the peers."""
+    return {"MAPProp": standing_variant(table, task, names), **PEERS}
+
+
 def mujoco_table(table: Table, names: list[str], caption: bool = True) -> list[str]:
     """Continuous control: the final model's deterministic return (mean ± std over seeds, number of runs) of
     MAPProp's best variant and the peers at the step budget, the caption first; empty when no run has finished."""
     rows = []
     for task in STEPS:
-        cols = {"MAPProp": standing_variant(table, task, names), **PEERS}
+        cols = columns(table, task, names)
         done = {col: complete_runs(table, task, algo) if algo else [] for col, algo in cols.items()}
         if not any(done.values()):
             continue
@@ -585,9 +591,8 @@ def mujoco_attempts_table(table: Table, names: list[str]) -> list[str]:
 def curve_algos(table: Table, task: str, names: list[str]) -> dict[str, str]:
     """The lines of a task's learning-curve figure, label to algo: MAPProp's standing variant and the peers
     with runs at the whole budget (every other variant is in the attempts table, not on the figure)."""
-    cols = {"MAPProp": standing_variant(table, task, names), **PEERS}
     return {(f"MAPProp {algo}" if col == "MAPProp" else col): algo
-            for col, algo in cols.items() if algo and whole_budget_runs(table, task, algo)}  # fmt: skip
+            for col, algo in columns(table, task, names).items() if algo and whole_budget_runs(table, task, algo)}  # fmt: skip
 
 
 def mujoco_curves(table: Table, names: list[str], figures: Path, points: int = 200) -> list[Path]:

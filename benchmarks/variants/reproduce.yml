@@ -426,7 +426,7 @@ mapprop_norm_gamma09999:
 mapprop_norm_4envs:
   algo: mapprop
   about: "the library's defaults with the zoo's normalisation and 4 envs"
-  entry: {policy: MlpPolicy, normalize: true, n_envs: 4}
+  entry: &swimmer_norm_4envs {policy: MlpPolicy, normalize: true, n_envs: 4}
   runs: {Swimmer-v4: 3}
 # Hopper-v4: trial 19 with the variance learned and twice the widths (first on the seed that stayed low)
 mapprop_hopper_t19_learnvar_wide:
@@ -614,7 +614,7 @@ mapprop_hopper_t25_8envs_gamma099_n20:
 mapprop_hopper_t25_4envs_gamma099_n20_refcritic:
   algo: mapprop
   about: "Hopper-v4's trial 25 with 4 envs, gamma 0.99, N 20 and critic_rule reference"
-  entry: {<<: *cheetah_n20, critic_rule: reference}
+  entry: &cheetah_ref {<<: *cheetah_n20, critic_rule: reference}
   runs: {HalfCheetah-v4: 3}
 # HalfCheetah-v4: its standing variant with gamma 0.995
 mapprop_hopper_t25_4envs_gamma0995_n20:
@@ -702,12 +702,12 @@ mapprop_hopper_t25_learnvar_4envs_refcritic:
 mapprop_cheetah_refcritic_cout1e3:
   algo: mapprop
   about: "HalfCheetah-v4's standing variant (the authors' critic rule) with the critic's output rate 1e-3 of its first layer's"
-  entry: {<<: *cheetah_n20, critic_rule: reference, critic_lr_scales: [0.785438, 0.000103354, 0.001]}
+  entry: {<<: *cheetah_ref, critic_lr_scales: [0.785438, 0.000103354, 0.001]}
   runs: {HalfCheetah-v4: 1}
 mapprop_cheetah_refcritic_cout1e2:
   algo: mapprop
   about: "HalfCheetah-v4's standing variant (the authors' critic rule) with the critic's output rate 1e-2 of its first layer's"
-  entry: {<<: *cheetah_n20, critic_rule: reference, critic_lr_scales: [0.785438, 0.000103354, 0.01]}
+  entry: {<<: *cheetah_ref, critic_lr_scales: [0.785438, 0.000103354, 0.01]}
   runs: {HalfCheetah-v4: 1}
 # Pendulum-v1 and Swimmer-v4: their standing variants with the authors' critic rule
 mapprop_pendulum_nsf8_refcritic:
@@ -718,51 +718,51 @@ mapprop_pendulum_nsf8_refcritic:
 mapprop_norm_4envs_refcritic:
   algo: mapprop
   about: "the library's defaults with the zoo's normalisation, 4 envs and critic_rule reference"
-  entry: {policy: MlpPolicy, normalize: true, n_envs: 4, critic_rule: reference}
+  entry: {<<: *swimmer_norm_4envs, critic_rule: reference}
   runs: {Swimmer-v4: 1}
 # HalfCheetah-v4: the standing variant (the authors' critic rule) with the zoo's PPO gamma 0.98 (with eq. 17's
 # rule 0.98 lifted seeds 0 and 1: 2984.1 and 3869.8 against 2117.3 and 3116.1)
 mapprop_cheetah_refcritic_gamma098:
   algo: mapprop
   about: "HalfCheetah-v4's standing variant (the authors' critic rule) with gamma 0.98"
-  entry: {<<: *cheetah_n20, critic_rule: reference, gamma: 0.98}
+  entry: &cheetah_ref098 {<<: *cheetah_ref, gamma: 0.98}
   runs: {HalfCheetah-v4: 3}
 # HalfCheetah-v4: the same with gamma 0.97 (0.98 lifted seed 0 from 2203.3 to 3907.7)
 mapprop_cheetah_refcritic_gamma097:
   algo: mapprop
   about: "HalfCheetah-v4's standing variant (the authors' critic rule) with gamma 0.97"
-  entry: {<<: *cheetah_n20, critic_rule: reference, gamma: 0.97}
+  entry: {<<: *cheetah_ref, gamma: 0.97}
   runs: {HalfCheetah-v4: 1}
 # HalfCheetah-v4: the standing variant (the authors' critic rule, gamma 0.98) with a wider critic, [128, 128]
 # (the actor's stays [64, 32]; the zoo's PPO there has [256, 256] for both)
 mapprop_cheetah_refcritic_gamma098_vf128:
   algo: mapprop
   about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with the critic's hidden layers [128, 128]"
-  entry: {<<: *cheetah_n20, critic_rule: reference, gamma: 0.98, policy_kwargs: {net_arch: {pi: [64, 32], vf: [128, 128]}}}
+  entry: {<<: *cheetah_ref098, policy_kwargs: {net_arch: {pi: [64, 32], vf: [128, 128]}}}
   runs: {HalfCheetah-v4: 1}
 # HalfCheetah-v4: the standing variant (the authors' critic rule, gamma 0.98) with the critic's output rate 1e-2
 # of its first layer's (at gamma 0.99: 2285.9 on seed 0 against 2203.3)
 mapprop_cheetah_refcritic_gamma098_cout1e2:
   algo: mapprop
   about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with the critic's output rate 1e-2 of its first layer's"
-  entry: {<<: *cheetah_n20, critic_rule: reference, gamma: 0.98, critic_lr_scales: [0.785438, 0.000103354, 0.01]}
+  entry: {<<: *cheetah_ref098, critic_lr_scales: [0.785438, 0.000103354, 0.01]}
   runs: {HalfCheetah-v4: 1}
 # HalfCheetah-v4: the standing variant (the authors' critic rule, gamma 0.98) with the base rate 1.5x, 1.7e-3
 # (its training returns still rise at 1M steps)
 mapprop_cheetah_refcritic_gamma098_lr17:
   algo: mapprop
   about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with the base rate 1.7e-3 instead of 1.13e-3"
-  entry: {<<: *cheetah_n20, critic_rule: reference, gamma: 0.98, learning_rate: 0.0017}
+  entry: {<<: *cheetah_ref098, learning_rate: 0.0017}
   runs: {HalfCheetah-v4: 3}
 # HalfCheetah-v4: the standing variant (the authors' critic rule, gamma 0.98) with N 40, or with the Gaussian
 # head's variance learned
 mapprop_cheetah_refcritic_gamma098_n40:
   algo: mapprop
   about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with N 40"
-  entry: {<<: *cheetah_n20, critic_rule: reference, gamma: 0.98, n_settle_steps: 40}
+  entry: {<<: *cheetah_ref098, n_settle_steps: 40}
   runs: {HalfCheetah-v4: 1}
 mapprop_cheetah_refcritic_gamma098_learnvar:
   algo: mapprop
   about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with the output variance learned"
-  entry: {<<: *cheetah_n20, critic_rule: reference, gamma: 0.98, output_variance_lr_scale: 1.0}
+  entry: {<<: *cheetah_ref098, output_variance_lr_scale: 1.0}
   runs: {HalfCheetah-v4: 1}
