@@ -455,13 +455,13 @@ mapprop_hopper_t25_4envs:
 mapprop_hopper_t19_learnvar_4envs:
   algo: mapprop
   about: "Hopper-v4's trial 19 with the output variance learned and 4 envs"
-  entry: {<<: *hopper_t19, output_variance_lr_scale: 1.0, n_envs: 4}
+  entry: &hopper_t19_learnvar_4envs {<<: *hopper_t19, output_variance_lr_scale: 1.0, n_envs: 4}
   runs: {Hopper-v4: 3}
 # Walker2d-v4: trial 25 with the variance learned and 4 envs
 mapprop_hopper_t25_learnvar_4envs:
   algo: mapprop
   about: "Hopper-v4's trial 25 with the output variance learned and 4 envs"
-  entry: {<<: *hopper_t25, output_variance_lr_scale: 1.0, n_envs: 4}
+  entry: &walker_t25_learnvar_4envs {<<: *hopper_t25, output_variance_lr_scale: 1.0, n_envs: 4}
   runs: {Walker2d-v4: 3}
 # HalfCheetah-v4: trial 25 with 8 envs (4 envs doubled the 2 envs' figure)
 mapprop_hopper_t25_8envs:
@@ -766,3 +766,81 @@ mapprop_cheetah_refcritic_gamma098_learnvar:
   about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with the output variance learned"
   entry: {<<: *cheetah_ref098, output_variance_lr_scale: 1.0}
   runs: {HalfCheetah-v4: 1}
+# HalfCheetah-v4: the standing variant (the authors' critic rule, gamma 0.98) with its base rate annealed linearly
+# to 0 over the budget (the zoo's lin_ schedule), from 1.5x / 2x the standing rate
+mapprop_cheetah_refcritic_gamma098_lin17:
+  algo: mapprop
+  about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with its base rate annealed linearly from 1.7e-3 to 0"
+  entry: {<<: *cheetah_ref098, learning_rate: lin_0.0017}
+  runs: {HalfCheetah-v4: 2}  # seed 1 only (a screen against the standing variant's 3940.4)
+mapprop_cheetah_refcritic_gamma098_lin23:
+  algo: mapprop
+  about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with its base rate annealed linearly from 2.27e-3 to 0"
+  entry: {<<: *cheetah_ref098, learning_rate: lin_0.00226548}
+  runs: {HalfCheetah-v4: 2}  # seed 1 only (a screen against the standing variant's 3940.4)
+# HalfCheetah-v4: the standing variant (the authors' critic rule, gamma 0.98) with relu hidden units (the zoo's
+# PPO there has relu), or with the actor's hidden layers [128, 64]
+mapprop_cheetah_refcritic_gamma098_relu:
+  algo: mapprop
+  about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with relu hidden units"
+  entry: {<<: *cheetah_ref098, policy_kwargs: {net_arch: [64, 32], activation_fn: relu}}
+  runs: {HalfCheetah-v4: 3}
+mapprop_cheetah_refcritic_gamma098_pi128:
+  algo: mapprop
+  about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with the actor's hidden layers [128, 64]"
+  entry: {<<: *cheetah_ref098, policy_kwargs: {net_arch: {pi: [128, 64], vf: [64, 32]}}}
+  runs: {HalfCheetah-v4: 1}
+# HalfCheetah-v4: the standing variant (the authors' critic rule, gamma 0.98) with the actor's output layer at
+# 1e-4 of its first layer's rate (5.5e-6 in the standing variant), or its second hidden layer at 1.3e-3 (1.3e-4)
+mapprop_cheetah_refcritic_gamma098_aout1e4:
+  algo: mapprop
+  about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with the actor's output rate 1e-4 of its first layer's"
+  entry: {<<: *cheetah_ref098, actor_lr_scales: [1.0, 0.000131587, 0.0001]}
+  runs: {HalfCheetah-v4: 1}
+mapprop_cheetah_refcritic_gamma098_ah1e3:
+  algo: mapprop
+  about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with the actor's second hidden layer's rate 1.3e-3 of its first layer's"
+  entry: {<<: *cheetah_ref098, actor_lr_scales: [1.0, 0.00131587, 5.52517e-06]}
+  runs: {HalfCheetah-v4: 1}
+# Hopper-v4, Walker2d-v4 and Swimmer-v4: their standing variants with relu hidden units (on HalfCheetah-v4:
+# 4238.1, 3886.2 and 384.5 on seeds 0-2, against softplus's 3907.7, 3940.4 and 3128.8)
+mapprop_hopper_t19_learnvar_4envs_relu:
+  algo: mapprop
+  about: "Hopper-v4's trial 19 with the output variance learned, 4 envs and relu hidden units"
+  entry: {<<: *hopper_t19_learnvar_4envs, policy_kwargs: {net_arch: [64, 32], activation_fn: relu}}
+  runs: {Hopper-v4: 3}
+mapprop_walker_t25_learnvar_4envs_relu:
+  algo: mapprop
+  about: "Hopper-v4's trial 25 with the output variance learned, 4 envs and relu hidden units"
+  entry: {<<: *walker_t25_learnvar_4envs, policy_kwargs: {net_arch: [64, 32], activation_fn: relu}}
+  runs: {Walker2d-v4: 3}
+mapprop_norm_4envs_relu:
+  algo: mapprop
+  about: "the library's defaults with the zoo's normalisation, 4 envs and relu hidden units"
+  entry: {<<: *swimmer_norm_4envs, policy_kwargs: {activation_fn: relu}}
+  runs: {Swimmer-v4: 3}
+# HalfCheetah-v4: the standing variant (the authors' critic rule, gamma 0.98) with the actor's hidden variances
+# a third or three times the Hopper-v4 trial's (0.0047, 0.0087)
+mapprop_cheetah_refcritic_gamma098_hvar03:
+  algo: mapprop
+  about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with the actor's hidden variances a third"
+  entry: {<<: *cheetah_ref098, actor_variances: [0.00156715, 0.00289953, 0.127855]}
+  runs: {HalfCheetah-v4: 3}
+mapprop_cheetah_refcritic_gamma098_hvar3:
+  algo: mapprop
+  about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with the actor's hidden variances three times"
+  entry: {<<: *cheetah_ref098, actor_variances: [0.0141043, 0.0260958, 0.127855]}
+  runs: {HalfCheetah-v4: 3}
+# HalfCheetah-v4: the standing variant (the authors' critic rule, gamma 0.98) with the critic's first layer at
+# twice its rate, or the actor's second hidden layer at a tenth (1.3e-5 of the first layer's: raising it to
+# 1.3e-3 gave 1836.9 on seed 0, the output layer's to 1e-4 460.9)
+mapprop_cheetah_refcritic_gamma098_c1x2:
+  algo: mapprop
+  about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with the critic's first layer at twice its rate"
+  entry: {<<: *cheetah_ref098, critic_lr_scales: [1.570876, 0.000103354, 4.33968e-06]}
+  runs: {HalfCheetah-v4: 3}
+mapprop_cheetah_refcritic_gamma098_ah1e5:
+  algo: mapprop
+  about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with the actor's second hidden layer's rate 1.3e-5 of its first layer's"
+  entry: {<<: *cheetah_ref098, actor_lr_scales: [1.0, 0.0000131587, 5.52517e-06]}
+  runs: {HalfCheetah-v4: 3}
