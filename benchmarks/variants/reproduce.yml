@@ -825,12 +825,12 @@ mapprop_cheetah_refcritic_gamma098_hvar03:
   algo: mapprop
   about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with the actor's hidden variances a third"
   entry: {<<: *cheetah_ref098, actor_variances: [0.00156715, 0.00289953, 0.127855]}
-  runs: {HalfCheetah-v4: 3}
+  runs: {HalfCheetah-v4: 1}
 mapprop_cheetah_refcritic_gamma098_hvar3:
   algo: mapprop
   about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with the actor's hidden variances three times"
   entry: {<<: *cheetah_ref098, actor_variances: [0.0141043, 0.0260958, 0.127855]}
-  runs: {HalfCheetah-v4: 3}
+  runs: {HalfCheetah-v4: 1}
 # HalfCheetah-v4: the standing variant (the authors' critic rule, gamma 0.98) with the critic's first layer at
 # twice its rate, or the actor's second hidden layer at a tenth (1.3e-5 of the first layer's: raising it to
 # 1.3e-3 gave 1836.9 on seed 0, the output layer's to 1e-4 460.9)
@@ -844,3 +844,23 @@ mapprop_cheetah_refcritic_gamma098_ah1e5:
   about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with the actor's second hidden layer's rate 1.3e-5 of its first layer's"
   entry: {<<: *cheetah_ref098, actor_lr_scales: [1.0, 0.0000131587, 5.52517e-06]}
   runs: {HalfCheetah-v4: 3}
+# HalfCheetah-v4: the standing variant (the authors' critic rule, gamma 0.98) with the actor's first layer alone
+# at 1.5 times its rate (the base rate 1.5x, every layer's, gave 3437.5 over seeds 0-2)
+mapprop_cheetah_refcritic_gamma098_a1x15:
+  algo: mapprop
+  about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with the actor's first layer at 1.5 times its rate"
+  entry: {<<: *cheetah_ref098, actor_lr_scales: [1.5, 0.000131587, 5.52517e-06]}
+  runs: {HalfCheetah-v4: 3}
+# Hopper-v4 and Walker2d-v4: their standing variants trained without the alive bonus (the reward offset by -1,
+# as the zoo's ARS trains there: alive_bonus_offset -1); their returns, and the final evaluation, are the
+# task's own. Hopper-v4's standing variant ends at about 1000, standing still through the episode
+mapprop_hopper_t19_learnvar_4envs_offset:
+  algo: mapprop
+  about: "Hopper-v4's trial 19 with the output variance learned and 4 envs, trained with the reward offset by -1"
+  entry: {<<: *hopper_t19_learnvar_4envs, env_wrapper: [{sb3_mapprop.common.wrappers.RewardOffset: {offset: -1.0}}]}
+  runs: {Hopper-v4: 3}
+mapprop_walker_t25_learnvar_4envs_offset:
+  algo: mapprop
+  about: "Hopper-v4's trial 25 with the output variance learned and 4 envs, trained with the reward offset by -1"
+  entry: {<<: *walker_t25_learnvar_4envs, env_wrapper: [{sb3_mapprop.common.wrappers.RewardOffset: {offset: -1.0}}]}
+  runs: {Walker2d-v4: 3}
