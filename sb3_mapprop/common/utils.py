@@ -75,12 +75,12 @@ def check_integer(name: str, value: object, minimum: int) -> int:
 
 def check_real(name: str, value: object, low: float = -np.inf, high: float = np.inf) -> float:
     """A finite real hyperparameter in ``[low, high]``; a numeric string is taken."""
-    bounds = f"in [{low}, {high}]" if np.isfinite(high) else f">= {low}"
-    value = _number(name, value, f"a finite number {bounds}")
+    bounds = f" in [{low}, {high}]" if np.isfinite(high) else f" >= {low}" if np.isfinite(low) else ""
+    value = _number(name, value, f"a finite number{bounds}")
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise ValueError(f"{name} must be a finite number {bounds}, got {value!r}")
+        raise ValueError(f"{name} must be a finite number{bounds}, got {value!r}")
     if not (np.isfinite(value) and low <= value <= high):
-        raise ValueError(f"{name} must be a finite number {bounds}, got {value!r}")
+        raise ValueError(f"{name} must be a finite number{bounds}, got {value!r}")
     return float(value)
 
 
