@@ -838,12 +838,12 @@ mapprop_cheetah_refcritic_gamma098_c1x2:
   algo: mapprop
   about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with the critic's first layer at twice its rate"
   entry: {<<: *cheetah_ref098, critic_lr_scales: [1.570876, 0.000103354, 4.33968e-06]}
-  runs: {HalfCheetah-v4: 3}
+  runs: {HalfCheetah-v4: 1}
 mapprop_cheetah_refcritic_gamma098_ah1e5:
   algo: mapprop
   about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with the actor's second hidden layer's rate 1.3e-5 of its first layer's"
   entry: {<<: *cheetah_ref098, actor_lr_scales: [1.0, 0.0000131587, 5.52517e-06]}
-  runs: {HalfCheetah-v4: 3}
+  runs: {HalfCheetah-v4: 1}
 # HalfCheetah-v4: the standing variant (the authors' critic rule, gamma 0.98) with the actor's first layer alone
 # at 1.5 times its rate (the base rate 1.5x, every layer's, gave 3437.5 over seeds 0-2)
 mapprop_cheetah_refcritic_gamma098_a1x15:
@@ -863,4 +863,4 @@ mapprop_walker_t25_learnvar_4envs_offset:
   algo: mapprop
   about: "Hopper-v4's trial 25 with the output variance learned and 4 envs, trained with the reward offset by -1"
   entry: {<<: *walker_t25_learnvar_4envs, env_wrapper: [{sb3_mapprop.common.wrappers.RewardOffset: {offset: -1.0}}]}
-  runs: {Walker2d-v4: 3}
+  runs: {Walker2d-v4: 1}
