@@ -802,13 +802,8 @@ mapprop_cheetah_refcritic_gamma098_ah1e3:
   about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with the actor's second hidden layer's rate 1.3e-3 of its first layer's"
   entry: {<<: *cheetah_ref098, actor_lr_scales: [1.0, 0.00131587, 5.52517e-06]}
   runs: {HalfCheetah-v4: 1}
-# Hopper-v4, Walker2d-v4 and Swimmer-v4: their standing variants with relu hidden units (on HalfCheetah-v4:
+# Walker2d-v4 and Swimmer-v4: their standing variants with relu hidden units (on HalfCheetah-v4:
 # 4238.1, 3886.2 and 384.5 on seeds 0-2, against softplus's 3907.7, 3940.4 and 3128.8)
-mapprop_hopper_t19_learnvar_4envs_relu:
-  algo: mapprop
-  about: "Hopper-v4's trial 19 with the output variance learned, 4 envs and relu hidden units"
-  entry: {<<: *hopper_t19_learnvar_4envs, policy_kwargs: {net_arch: [64, 32], activation_fn: relu}}
-  runs: {Hopper-v4: 3}
 mapprop_walker_t25_learnvar_4envs_relu:
   algo: mapprop
   about: "Hopper-v4's trial 25 with the output variance learned, 4 envs and relu hidden units"
@@ -857,10 +852,35 @@ mapprop_cheetah_refcritic_gamma098_a1x15:
 mapprop_hopper_t19_learnvar_4envs_offset:
   algo: mapprop
   about: "Hopper-v4's trial 19 with the output variance learned and 4 envs, trained with the reward offset by -1"
-  entry: {<<: *hopper_t19_learnvar_4envs, env_wrapper: [{sb3_mapprop.common.wrappers.RewardOffset: {offset: -1.0}}]}
+  entry: &hopper_offset {<<: *hopper_t19_learnvar_4envs, env_wrapper: [{sb3_mapprop.common.wrappers.RewardOffset: {offset: -1.0}}]}
   runs: {Hopper-v4: 3}
 mapprop_walker_t25_learnvar_4envs_offset:
   algo: mapprop
   about: "Hopper-v4's trial 25 with the output variance learned and 4 envs, trained with the reward offset by -1"
   entry: {<<: *walker_t25_learnvar_4envs, env_wrapper: [{sb3_mapprop.common.wrappers.RewardOffset: {offset: -1.0}}]}
   runs: {Walker2d-v4: 1}
+# Hopper-v4: trained without the alive bonus (as above) and relu hidden units
+mapprop_hopper_offset_relu:
+  algo: mapprop
+  about: "Hopper-v4's trial 19 with the output variance learned and 4 envs, trained with the reward offset by -1, and relu hidden units"
+  entry: {<<: *hopper_offset, policy_kwargs: {net_arch: [64, 32], activation_fn: relu}}
+  runs: {Hopper-v4: 3}
+# Hopper-v4: trained without the alive bonus, with trial 19's own 2 envs (seed 0 gave 2003.2 there with the
+# alive bonus), or with gamma 0.99
+mapprop_hopper_offset_2envs:
+  algo: mapprop
+  about: "Hopper-v4's trial 19 with the output variance learned, trained with the reward offset by -1 (2 envs)"
+  entry: {<<: *hopper_offset, n_envs: 2}
+  runs: {Hopper-v4: 3}
+mapprop_hopper_offset_gamma099:
+  algo: mapprop
+  about: "Hopper-v4's trial 19 with the output variance learned and 4 envs, trained with the reward offset by -1, gamma 0.99"
+  entry: {<<: *hopper_offset, gamma: 0.99}
+  runs: {Hopper-v4: 3}
+# Swimmer-v4: its standing variant with gamma 0.999, between the defaults' 0.98 and the zoo's 0.9999 (whose
+# critic's value runs away)
+mapprop_norm_4envs_gamma0999:
+  algo: mapprop
+  about: "the library's defaults with the zoo's normalisation, 4 envs and gamma 0.999"
+  entry: {<<: *swimmer_norm_4envs, gamma: 0.999}
+  runs: {Swimmer-v4: 3}
