@@ -86,11 +86,13 @@ Hopper-v4:
   # Tuned: trial 19 of MAPProp's sampler on Hopper-v4 (benchmarks/results/tuning/zoo/Hopper-v4/optuna.db,
   # mapprop-hopper-100k: 100k env steps a trial, scored by 5 deterministic episodes; 30 trials), from the library's
   # defaults with the zoo's normalisation: N 10, gamma 0.999, the Gaussian head's variance 0.52, here learned from
-  # there (output_variance_lr_scale 1, not in the study), and 4 envs instead of the trial's 2. At 1M env steps,
-  # seeds 0-2 (none used by the study), the final model over 10 deterministic episodes: 1002.7, 1327.4, 1015.3
-  # (mean 1115.1), against 2003.2, 121.1, 1012.3 (mean 1045.5) with 2 envs and 994.4, 316.5, 896.6 (mean 735.9)
-  # with 2 envs and the variance fixed (docs/reproduction.md, "Beyond the paper: continuous control":
-  # mapprop_hopper_t19_learnvar_4envs, mapprop_hopper_t19_learnvar, mapprop_hopper_t19).
+  # there (output_variance_lr_scale 1, not in the study), 4 envs instead of the trial's 2, and trained without the
+  # alive bonus (RewardOffset -1, as the zoo's ARS trains here; logged and evaluated returns keep it). At 1M env
+  # steps, seeds 0-2 (none used by the study), the final model over 10 deterministic episodes: 1501.1, 2491.6,
+  # 1840.2 (mean 1944.3), against 1002.7, 1327.4, 1015.3 (mean 1115.1: standing still, about 1 a step) with the
+  # bonus, and 2003.2, 121.1, 1012.3 (mean 1045.5) with the bonus and 2 envs (docs/reproduction.md, "Beyond the
+  # paper: continuous control": mapprop_hopper_t19_learnvar_4envs_offset, mapprop_hopper_t19_learnvar_4envs,
+  # mapprop_hopper_t19_learnvar).
   n_timesteps: !!float 1e6
   policy: MlpPolicy
   normalize: true
@@ -105,6 +107,8 @@ Hopper-v4:
   critic_lr_scales: [0.920291, 0.0285357, 0.0031247]
   policy_kwargs: {net_arch: [64, 32]}
   output_variance_lr_scale: 1.0
+  env_wrapper:
+    - sb3_mapprop.common.wrappers.RewardOffset: {offset: -1.0}
 
 Pendulum-v1:
   # Tuned: Hopper-v4's trial 19 (above, its variance fixed, its 2 envs) with the zoo's Pendulum gamma 0.9 and the actor's

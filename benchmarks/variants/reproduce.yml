@@ -858,7 +858,7 @@ mapprop_walker_t25_learnvar_4envs_offset:
   algo: mapprop
   about: "Hopper-v4's trial 25 with the output variance learned and 4 envs, trained with the reward offset by -1"
   entry: {<<: *walker_t25_learnvar_4envs, env_wrapper: [{sb3_mapprop.common.wrappers.RewardOffset: {offset: -1.0}}]}
-  runs: {Walker2d-v4: 1}
+  runs: {Walker2d-v4: 3}
 # Hopper-v4: trained without the alive bonus (as above) and relu hidden units
 mapprop_hopper_offset_relu:
   algo: mapprop
