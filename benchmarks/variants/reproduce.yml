@@ -845,7 +845,7 @@ mapprop_cheetah_refcritic_gamma098_a1x15:
   algo: mapprop
   about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with the actor's first layer at 1.5 times its rate"
   entry: {<<: *cheetah_ref098, actor_lr_scales: [1.5, 0.000131587, 5.52517e-06]}
-  runs: {HalfCheetah-v4: 3}
+  runs: {HalfCheetah-v4: 1}
 # Hopper-v4 and Walker2d-v4: their standing variants trained without the alive bonus (the reward offset by -1,
 # as the zoo's ARS trains there: alive_bonus_offset -1); their returns, and the final evaluation, are the
 # task's own. Hopper-v4's standing variant ends at about 1000, standing still through the episode
@@ -871,7 +871,7 @@ mapprop_hopper_offset_2envs:
   algo: mapprop
   about: "Hopper-v4's trial 19 with the output variance learned, trained with the reward offset by -1 (2 envs)"
   entry: {<<: *hopper_offset, n_envs: 2}
-  runs: {Hopper-v4: 3}
+  runs: {Hopper-v4: 1}
 mapprop_hopper_offset_gamma099:
   algo: mapprop
   about: "Hopper-v4's trial 19 with the output variance learned and 4 envs, trained with the reward offset by -1, gamma 0.99"
@@ -884,3 +884,15 @@ mapprop_norm_4envs_gamma0999:
   about: "the library's defaults with the zoo's normalisation, 4 envs and gamma 0.999"
   entry: {<<: *swimmer_norm_4envs, gamma: 0.999}
   runs: {Swimmer-v4: 3}
+# HalfCheetah-v4: the standing variant (the authors' critic rule, gamma 0.98) with the critic's hidden variances
+# a third or three times the Hopper-v4 trial's (0.0098, 0.093)
+mapprop_cheetah_refcritic_gamma098_cvar03:
+  algo: mapprop
+  about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with the critic's hidden variances a third"
+  entry: {<<: *cheetah_ref098, critic_variances: [0.00325793, 0.0311064, 0.0933193]}
+  runs: {HalfCheetah-v4: 1}
+mapprop_cheetah_refcritic_gamma098_cvar3:
+  algo: mapprop
+  about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with the critic's hidden variances three times"
+  entry: {<<: *cheetah_ref098, critic_variances: [0.0293213, 0.279958, 0.0933193]}
+  runs: {HalfCheetah-v4: 1}
