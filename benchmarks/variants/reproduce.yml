@@ -876,7 +876,7 @@ mapprop_hopper_offset_gamma099:
   algo: mapprop
   about: "Hopper-v4's trial 19 with the output variance learned and 4 envs, trained with the reward offset by -1, gamma 0.99"
   entry: {<<: *hopper_offset, gamma: 0.99}
-  runs: {Hopper-v4: 3}
+  runs: {Hopper-v4: 1}
 # Swimmer-v4: its standing variant with gamma 0.999, between the defaults' 0.98 and the zoo's 0.9999 (whose
 # critic's value runs away)
 mapprop_norm_4envs_gamma0999:
