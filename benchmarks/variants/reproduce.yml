@@ -802,18 +802,6 @@ mapprop_cheetah_refcritic_gamma098_ah1e3:
   about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with the actor's second hidden layer's rate 1.3e-3 of its first layer's"
   entry: {<<: *cheetah_ref098, actor_lr_scales: [1.0, 0.00131587, 5.52517e-06]}
   runs: {HalfCheetah-v4: 1}
-# Walker2d-v4 and Swimmer-v4: their standing variants with relu hidden units (on HalfCheetah-v4:
-# 4238.1, 3886.2 and 384.5 on seeds 0-2, against softplus's 3907.7, 3940.4 and 3128.8)
-mapprop_walker_t25_learnvar_4envs_relu:
-  algo: mapprop
-  about: "Hopper-v4's trial 25 with the output variance learned, 4 envs and relu hidden units"
-  entry: {<<: *walker_t25_learnvar_4envs, policy_kwargs: {net_arch: [64, 32], activation_fn: relu}}
-  runs: {Walker2d-v4: 3}
-mapprop_norm_4envs_relu:
-  algo: mapprop
-  about: "the library's defaults with the zoo's normalisation, 4 envs and relu hidden units"
-  entry: {<<: *swimmer_norm_4envs, policy_kwargs: {activation_fn: relu}}
-  runs: {Swimmer-v4: 3}
 # HalfCheetah-v4: the standing variant (the authors' critic rule, gamma 0.98) with the actor's hidden variances
 # a third or three times the Hopper-v4 trial's (0.0047, 0.0087)
 mapprop_cheetah_refcritic_gamma098_hvar03:
@@ -864,7 +852,7 @@ mapprop_hopper_offset_relu:
   algo: mapprop
   about: "Hopper-v4's trial 19 with the output variance learned and 4 envs, trained with the reward offset by -1, and relu hidden units"
   entry: {<<: *hopper_offset, policy_kwargs: {net_arch: [64, 32], activation_fn: relu}}
-  runs: {Hopper-v4: 3}
+  runs: {Hopper-v4: 1}
 # Hopper-v4: trained without the alive bonus, with trial 19's own 2 envs (seed 0 gave 2003.2 there with the
 # alive bonus), or with gamma 0.99
 mapprop_hopper_offset_2envs:
@@ -883,7 +871,7 @@ mapprop_norm_4envs_gamma0999:
   algo: mapprop
   about: "the library's defaults with the zoo's normalisation, 4 envs and gamma 0.999"
   entry: {<<: *swimmer_norm_4envs, gamma: 0.999}
-  runs: {Swimmer-v4: 3}
+  runs: {Swimmer-v4: 1}
 # HalfCheetah-v4: the standing variant (the authors' critic rule, gamma 0.98) with the critic's hidden variances
 # a third or three times the Hopper-v4 trial's (0.0098, 0.093)
 mapprop_cheetah_refcritic_gamma098_cvar03:
