@@ -58,8 +58,11 @@ def test_the_zoos_env_wrapper_puts_it_outside_the_monitor(tmp_path):
         config=str(HYPERPARAMS), hyperparams={"env_wrapper": [OFFSET], "n_envs": 1},
     )  # fmt: skip
     model, _ = manager.setup_experiment()
-    wrapped = model.get_env().envs[0]
-    assert isinstance(wrapped, RewardOffset) and wrapped.offset == -1.0
-    assert type(wrapped.env).__name__ == "Monitor"
-    model.learn(64)
-    assert np.all(model.rollout_buffer.rewards == 0.0)
+    try:
+        wrapped = model.get_env().envs[0]
+        assert isinstance(wrapped, RewardOffset) and wrapped.offset == -1.0
+        assert type(wrapped.env).__name__ == "Monitor"
+        model.learn(64)
+        assert np.all(model.rollout_buffer.rewards == 0.0)
+    finally:
+        model.get_env().close()  # the Monitor's CSV file
