@@ -65,12 +65,14 @@ def test_make_backend_picks_the_kernel_where_it_applies():
     slow.use_fast_kernel = False
     assert isinstance(make_backend(slow), TorchBackend)
     assert isinstance(make_policy(spaces.MultiBinary(3)).backend, TorchBackend)
+    assert isinstance(make_policy(ACTION_SPACES["box"], net_arch=()).backend, KernelBackend)  # a linear network
 
 
 @pytest.mark.parametrize("head", sorted(ACTION_SPACES))
 @pytest.mark.parametrize("batch", [1, 7])
-def test_same_samples_from_the_same_draws(head, batch):
-    policy = make_policy(ACTION_SPACES[head])
+@pytest.mark.parametrize("net_arch", [(6, 5), ()])
+def test_same_samples_from_the_same_draws(head, batch, net_arch):
+    policy = make_policy(ACTION_SPACES[head], net_arch)
     kb, tb = both(policy)
     obs = np.random.default_rng(0).uniform(-2, 2, (batch, 4)).astype(np.float32)
     start = copy.deepcopy(policy._rng.bit_generator.state)
@@ -141,7 +143,9 @@ def test_a_generator_stand_in_gives_the_compiled_draws(head):
 @pytest.mark.parametrize("head", sorted(ACTION_SPACES))
 @pytest.mark.parametrize("batch", [1, 5])
 @pytest.mark.parametrize("settle_noise", [0.0, 0.02])
-@pytest.mark.parametrize("net_arch, activation_fn", [((6, 5), "softplus"), ((7,), "relu"), ((5, 4, 3), "softplus")])
+@pytest.mark.parametrize(
+    "net_arch, activation_fn", [((6, 5), "softplus"), ((7,), "relu"), ((5, 4, 3), "softplus"), ((), "softplus")]
+)
 def test_same_settling_traces_and_gradients(head, batch, settle_noise, net_arch, activation_fn):
     """Three online steps through the traces: every trace and gradient agrees to far below the size of one update."""
     policy = make_policy(ACTION_SPACES[head], net_arch, activation_fn)
@@ -188,7 +192,7 @@ def test_same_settling_traces_and_gradients(head, batch, settle_noise, net_arch,
 @pytest.mark.parametrize("head", sorted(ACTION_SPACES))
 @pytest.mark.parametrize("batch", [1, 3])
 @pytest.mark.parametrize("rule", ["paper", "reference"])
-@pytest.mark.parametrize("net_arch", [(6, 5), (7,)])
+@pytest.mark.parametrize("net_arch", [(6, 5), (7,), ()])
 def test_fused_online_update_equals_its_steps(head, batch, rule, net_arch):
     """The kernel's one-call online update (settle both, the critic's factor, both trace steps, norms) is
     the sequence of separate calls it replaces, bit for bit, over steps that carry the traces on."""

@@ -6,8 +6,8 @@ functions run a whole settle, a whole forward sample, or a whole trace update as
 views that share memory with the torch parameters, so the torch optimizer and ``state_dict`` still see the
 same weights.
 
-Only the softplus/relu hidden units with a softmax or linear Gaussian head are compiled; every other
-configuration uses the torch path. ``tests/test_kernel.py`` holds the two implementations equal.
+Only softplus/relu hidden units (or none: a linear network) with a softmax or linear Gaussian head are
+compiled; every other configuration uses the torch path. ``tests/test_kernel.py`` holds the two implementations equal.
 
 Layout: the hidden values of a sample are concatenated, ``h[:, offs[l]:offs[l+1]]`` is ``H^{l+1}``;
 potentials and unit signals of all layers (output last) likewise with ``uoffs``.
@@ -483,7 +483,8 @@ def settle(
     grad = np.empty((n_batch, n_h), dtype=np.float32)
     WTs = _transposed(Ws, True)
     _affine(x, _ZERO, Ws[0], WTs[0], bs[0], pot, _ZERO)
-    _activate(pot, mean, slope, _ZERO, offs[1], act)
+    if n_hidden > 0:  # without hidden layers the potential is the head's (a linear network)
+        _activate(pot, mean, slope, _ZERO, offs[1], act)
     _signals(
         Ws,
         WTs,
@@ -604,7 +605,10 @@ def sample(x, Ws, bs, offs, uoffs, stds, act, head, temperature, out_std, normal
             else:
                 for k in range(offs[layer], offs[layer + 1]):
                     h[n, k] = mean[n, k] + sd * normal[n, k]
-    _affine(h, offs[n_hidden - 1], Ws[n_hidden], WTs[n_hidden], bs[n_hidden], pot, uoffs[n_hidden])
+    if n_hidden == 0:  # a linear network: the head reads the observation
+        _affine(x, _ZERO, Ws[0], WTs[0], bs[0], pot, _ZERO)
+    else:
+        _affine(h, offs[n_hidden - 1], Ws[n_hidden], WTs[n_hidden], bs[n_hidden], pot, uoffs[n_hidden])
     start = uoffs[n_hidden]
     n_out = n_units - start
     out_pot = pot[:, start:].copy()
@@ -854,10 +858,8 @@ class KernelNetwork:
 
         from sb3_mapprop.common.coagent import CategoricalHead, GaussianHead
 
-        return (
-            isinstance(net.head, (CategoricalHead, GaussianHead))
-            and len(net.hidden_sizes) > 0
-            and all(p.device.type == "cpu" and p.dtype == torch.float32 for p in net.parameters())
+        return isinstance(net.head, (CategoricalHead, GaussianHead)) and all(
+            p.device.type == "cpu" and p.dtype == torch.float32 for p in net.parameters()
         )
 
     def is_current(self) -> bool:
