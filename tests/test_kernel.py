@@ -12,9 +12,16 @@ CASES = [
     ("categorical", (7,), "relu"),
     ("gaussian", (64, 32), "softplus"),
     ("gaussian", (5, 4, 3), "softplus"),
+    ("gaussian", (), "softplus"),  # a linear network
+    ("categorical", (), "relu"),
     # 56 and 24 units: the products' blocks of 32, 16 and 8 columns (and 8-wide remainders) all run
     ("categorical", (56, 24), "softplus"),
 ]
+
+
+def side_by_side(hiddens: list[torch.Tensor], like: np.ndarray) -> torch.Tensor:
+    """The hidden layers concatenated, as the kernel lays them out (none: ``like``'s zero columns)."""
+    return torch.cat(hiddens, 1) if hiddens else torch.zeros(like.shape)
 
 
 def make(head: str, hidden, act: str, seed: int = 0):
@@ -39,7 +46,7 @@ def test_settle_matches_torch(head, hidden, act):
             torch.from_numpy(obs), [torch.from_numpy(x.copy()) for x in k.split(h)], torch.from_numpy(out), 20, steps
         )
     pot, sig, residual = k.settle(obs, h, out, 20, steps)
-    np.testing.assert_allclose(h, torch.cat(ref.hiddens, 1).numpy(), atol=1e-5)
+    np.testing.assert_allclose(h, side_by_side(ref.hiddens, h).numpy(), atol=1e-5)
     np.testing.assert_allclose(sig, torch.cat(ref.signals, 1).numpy(), atol=1e-4, rtol=1e-4)
     np.testing.assert_allclose(pot[:, -net.head.n_potentials :], ref.output_potential.numpy(), atol=1e-5)
     np.testing.assert_allclose(residual, ref.residual.numpy(), atol=1e-5, rtol=1e-4)
@@ -53,7 +60,7 @@ def test_sample_matches_torch_given_the_same_noise(head, hidden, act):
     h, out_pot, idx, val = k.sample(obs, rng, deterministic=True)
     with torch.no_grad():
         hs, action, pot = net.sample(torch.from_numpy(obs), deterministic=True)
-    np.testing.assert_allclose(h, torch.cat(hs, 1).numpy(), atol=1e-5)
+    np.testing.assert_allclose(h, side_by_side(hs, h).numpy(), atol=1e-5)
     np.testing.assert_allclose(out_pot, pot.numpy(), atol=1e-5)
     if head == "categorical":
         np.testing.assert_array_equal(idx, action.numpy())
@@ -134,8 +141,8 @@ def test_settle_with_noise_matches_torch_given_the_same_noise(head, hidden, act,
             hiddens = [hh + torch.from_numpy(n) for hh, n in zip(hiddens, k.split(noise[step]), strict=True)]
             signals, means, out_pot = net.unit_signals(x, hiddens, out_t)
         grads = net.hidden_gradient(hiddens, signals, means)
-        ref_residual = torch.sqrt(sum((g**2).sum(-1) for g in grads))
-    np.testing.assert_allclose(h, torch.cat(hiddens, 1).numpy(), atol=1e-5)
+        ref_residual = torch.sqrt(sum(((g**2).sum(-1) for g in grads), torch.zeros(batch)))
+    np.testing.assert_allclose(h, side_by_side(hiddens, h).numpy(), atol=1e-5)
     np.testing.assert_allclose(sig, torch.cat(signals, 1).numpy(), atol=1e-4, rtol=1e-4)
     np.testing.assert_allclose(pot[:, -net.head.n_potentials :], out_pot.numpy(), atol=1e-5)
     np.testing.assert_allclose(residual, ref_residual.numpy(), atol=1e-5, rtol=1e-4)
@@ -157,7 +164,7 @@ def test_stochastic_sample_matches_torch_given_the_same_draws(head, hidden, act,
             x = mean + float(np.sqrt(net.hidden_variances[layer])) * torch.from_numpy(normal[:, a:b])
             hs.append(x)
         pot = net.potential(net.n_layers - 1, x)
-    np.testing.assert_allclose(h, torch.cat(hs, 1).numpy(), atol=1e-5)
+    np.testing.assert_allclose(h, side_by_side(hs, h).numpy(), atol=1e-5)
     np.testing.assert_allclose(out_pot, pot.numpy(), atol=1e-5)
     if head == "categorical":
         probs = net.head.probs(pot).numpy()
@@ -192,7 +199,7 @@ def test_settle_is_float32_at_large_potentials():
         )
     pot, sig, residual = k.settle(obs, h, val, 3, [0.01, 0.05])
     assert pot.dtype == sig.dtype == residual.dtype == h.dtype == np.float32
-    np.testing.assert_allclose(h, torch.cat(ref.hiddens, 1).numpy(), rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(h, side_by_side(ref.hiddens, h).numpy(), rtol=1e-5, atol=1e-4)
     np.testing.assert_allclose(sig, torch.cat(ref.signals, 1).numpy(), rtol=1e-4, atol=1e-3)
 
 
