@@ -168,10 +168,11 @@ HalfCheetah-v4:
 
 Walker2d-v4:
   # Tuned on Hopper-v4, not here: Hopper-v4's trial 25 (as HalfCheetah-v4's entry, but gamma 0.999) with the
-  # Gaussian head's variance learned (output_variance_lr_scale 1) and 4 envs instead of the trial's 2. At 1M env
-  # steps, seeds 0-2: 480.8, 1040.5, 660.3 (mean 727.2; the final model over 10 deterministic episodes;
-  # docs/reproduction.md, mapprop_hopper_t25_learnvar_4envs), against 454.7, 102.7, 250.0 (mean 269.1) with 2 envs
-  # (mapprop_hopper_t25_learnvar); gamma 0.99 gave 463.7 on seed 0 (480.8).
+  # Gaussian head's variance learned (output_variance_lr_scale 1), 4 envs instead of the trial's 2 and relu
+  # hidden units. At 1M env steps, seeds 0-2: 1004.7, 1009.2, 1920.1 (mean 1311.3; the final model over 10
+  # deterministic episodes; docs/reproduction.md, mapprop_walker_relu), against 480.8, 1040.5, 660.3 (mean
+  # 727.2) with softplus (mapprop_hopper_t25_learnvar_4envs) and 454.7, 102.7, 250.0 (mean 269.1) with softplus
+  # and 2 envs (mapprop_hopper_t25_learnvar); gamma 0.99 gave 463.7 on seed 0 with softplus (480.8).
   n_timesteps: !!float 1e6
   policy: MlpPolicy
   normalize: true
@@ -184,5 +185,5 @@ Walker2d-v4:
   critic_variances: [0.00977378, 0.0933193, 0.0933193]
   actor_lr_scales: [1.0, 0.000131587, 5.52517e-06]
   critic_lr_scales: [0.785438, 0.000103354, 4.33968e-06]
-  policy_kwargs: {net_arch: [64, 32]}
+  policy_kwargs: {net_arch: [64, 32], activation_fn: relu}
   output_variance_lr_scale: 1.0

@@ -884,3 +884,57 @@ mapprop_cheetah_refcritic_gamma098_cvar3:
   about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with the critic's hidden variances three times"
   entry: {<<: *cheetah_ref098, critic_variances: [0.0293213, 0.279958, 0.0933193]}
   runs: {HalfCheetah-v4: 1}
+# Hopper-v4: its standing variant (no alive bonus) with N 20, or trained with half the alive bonus (the reward
+# offset by -0.5: standing still pays 0.5 a step instead of 1 or 0)
+mapprop_hopper_offset_n20:
+  algo: mapprop
+  about: "Hopper-v4's trial 19 with the output variance learned and 4 envs, trained with the reward offset by -1, N 20"
+  entry: {<<: *hopper_offset, n_settle_steps: 20}
+  runs: {Hopper-v4: 1}
+mapprop_hopper_offset05:
+  algo: mapprop
+  about: "Hopper-v4's trial 19 with the output variance learned and 4 envs, trained with the reward offset by -0.5"
+  entry: {<<: *hopper_t19_learnvar_4envs, env_wrapper: [{sb3_mapprop.common.wrappers.RewardOffset: {offset: -0.5}}]}
+  runs: {Hopper-v4: 1}
+# HalfCheetah-v4: the standing variant with 8 envs (each update averages 8 envs' steps) or gamma 0.985
+mapprop_cheetah_refcritic_gamma098_8envs:
+  algo: mapprop
+  about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with 8 envs"
+  entry: {<<: *cheetah_ref098, n_envs: 8}
+  runs: {HalfCheetah-v4: 1}
+mapprop_cheetah_refcritic_gamma0985:
+  algo: mapprop
+  about: "HalfCheetah-v4's standing variant (the authors' critic rule) with gamma 0.985"
+  entry: {<<: *cheetah_ref, gamma: 0.985}
+  runs: {HalfCheetah-v4: 1}
+# Walker2d-v4: its standing variant with relu hidden units
+mapprop_walker_relu:
+  algo: mapprop
+  about: "Hopper-v4's trial 25 with the output variance learned and 4 envs, relu hidden units"
+  entry: {<<: *walker_t25_learnvar_4envs, policy_kwargs: {net_arch: [64, 32], activation_fn: relu}}
+  runs: {Walker2d-v4: 3}
+# Swimmer-v4 and Hopper-v4: a linear actor (no hidden layers: REINFORCE on one Gaussian layer, ARS's policy
+# there), the critic as in the standing variants; Hopper-v4's one layer learns at the first layer's rate
+mapprop_swimmer_linear:
+  algo: mapprop
+  about: "the library's defaults with the zoo's normalisation, 4 envs and a linear actor (net_arch pi [])"
+  entry: &swimmer_linear {<<: *swimmer_norm_4envs, policy_kwargs: {net_arch: {pi: [], vf: [64, 32]}}}
+  runs: {Swimmer-v4: 1}
+mapprop_hopper_offset_linear:
+  algo: mapprop
+  about: "Hopper-v4's trial 19 with the output variance learned and 4 envs, trained with the reward offset by -1, a linear actor"
+  entry: &hopper_linear {<<: *hopper_offset, policy_kwargs: {net_arch: {pi: [], vf: [64, 32]}}, actor_variances: [0.522339], actor_lr_scales: [1.0]}
+  runs: {Hopper-v4: 1}
+# Hopper-v4: the linear actor's layer at three times the rate (its training returns rose steadily to 1M steps)
+mapprop_hopper_offset_linear_lr3:
+  algo: mapprop
+  about: "Hopper-v4's trial 19 with the output variance learned and 4 envs, trained with the reward offset by -1, a linear actor at 3 times the rate"
+  entry: {<<: *hopper_linear, actor_lr_scales: [3.0]}
+  runs: {Hopper-v4: 1}
+# Swimmer-v4: its standing variant with the authors' critic rule (semi-gradient TD on the output mean, as A2C's
+# and PPO's critics learn) at the zoo's Swimmer gamma 0.9999 (with eq. 17's rule the critic's value runs away)
+mapprop_norm_4envs_refcritic_gamma09999:
+  algo: mapprop
+  about: "the library's defaults with the zoo's normalisation, 4 envs, critic_rule reference and gamma 0.9999"
+  entry: {<<: *swimmer_norm_4envs, critic_rule: reference, gamma: 0.9999}
+  runs: {Swimmer-v4: 1}
