@@ -938,3 +938,11 @@ mapprop_norm_4envs_refcritic_gamma09999:
   about: "the library's defaults with the zoo's normalisation, 4 envs, critic_rule reference and gamma 0.9999"
   entry: {<<: *swimmer_norm_4envs, critic_rule: reference, gamma: 0.9999}
   runs: {Swimmer-v4: 1}
+# Walker2d-v4: the standing variant (relu) trained with half the alive bonus (the reward offset by -0.5): its
+# seeds 0 and 1 stand still through the episode (956.7-1081.2 over their evaluation episodes), and without
+# the bonus (the offset -1) softplus units learned to fall at once
+mapprop_walker_relu_offset05:
+  algo: mapprop
+  about: "Hopper-v4's trial 25 with the output variance learned and 4 envs, relu hidden units, trained with the reward offset by -0.5"
+  entry: {<<: *walker_t25_learnvar_4envs, policy_kwargs: {net_arch: [64, 32], activation_fn: relu}, env_wrapper: [{sb3_mapprop.common.wrappers.RewardOffset: {offset: -0.5}}]}
+  runs: {Walker2d-v4: 2}
