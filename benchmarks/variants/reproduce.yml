@@ -895,7 +895,7 @@ mapprop_hopper_offset05:
   algo: mapprop
   about: "Hopper-v4's trial 19 with the output variance learned and 4 envs, trained with the reward offset by -0.5"
   entry: {<<: *hopper_t19_learnvar_4envs, env_wrapper: [{sb3_mapprop.common.wrappers.RewardOffset: {offset: -0.5}}]}
-  runs: {Hopper-v4: 1}
+  runs: {Hopper-v4: 3}
 # HalfCheetah-v4: the standing variant with 8 envs (each update averages 8 envs' steps) or gamma 0.985
 mapprop_cheetah_refcritic_gamma098_8envs:
   algo: mapprop
@@ -946,3 +946,16 @@ mapprop_walker_relu_offset05:
   about: "Hopper-v4's trial 25 with the output variance learned and 4 envs, relu hidden units, trained with the reward offset by -0.5"
   entry: {<<: *walker_t25_learnvar_4envs, policy_kwargs: {net_arch: [64, 32], activation_fn: relu}, env_wrapper: [{sb3_mapprop.common.wrappers.RewardOffset: {offset: -0.5}}]}
   runs: {Walker2d-v4: 2}
+# Walker2d-v4: the standing variant (relu) with the learned head's variance started at 0.5 (Hopper-v4's trial
+# 19's 0.52) instead of 0.13: more exploration against standing still; Swimmer-v4: its standing variant with
+# relu hidden units
+mapprop_walker_relu_outvar05:
+  algo: mapprop
+  about: "Hopper-v4's trial 25 with the output variance learned from 0.5 and 4 envs, relu hidden units"
+  entry: {<<: *walker_t25_learnvar_4envs, policy_kwargs: {net_arch: [64, 32], activation_fn: relu}, actor_variances: [0.00470144, 0.00869859, 0.5]}
+  runs: {Walker2d-v4: 1}
+mapprop_swimmer_relu:
+  algo: mapprop
+  about: "the library's defaults with the zoo's normalisation, 4 envs and relu hidden units"
+  entry: {<<: *swimmer_norm_4envs, policy_kwargs: {net_arch: [64, 32], activation_fn: relu}}
+  runs: {Swimmer-v4: 1}
