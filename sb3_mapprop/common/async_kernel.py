@@ -99,7 +99,7 @@ def _sample_output(pot, p0, probs, val, g, n_h, gaussian, deterministic, draws, 
     n_pot = probs.shape[0]
     if gaussian:
         for k in range(n_pot):
-            new = pot[p0 + k] if deterministic else pot[p0 + k] + std * draws[tick, e, k]
+            new = pot[p0 + k] if deterministic else pot[p0 + k] + std[k] * draws[tick, e, k]
             g[n_h + k] = beta * g[n_h + k] + keep * (new - val[k])
             val[k] = new
         return
@@ -128,7 +128,7 @@ def _output_signal(pot, p0, probs, val, gaussian, inv_t, inv_var, sig):
     n_pot = probs.shape[0]
     if gaussian:
         for k in range(n_pot):
-            sig[p0 + k] = (val[k] - pot[p0 + k]) * inv_var
+            sig[p0 + k] = (val[k] - pot[p0 + k]) * inv_var[k]
     else:
         a = np.int64(val[0])
         for k in range(n_pot):
@@ -249,7 +249,7 @@ def async_phase(x, network, units, phase, draws, learning):
     n_pot = uoffs[n_hidden + 1] - p0
     f_beta, f_keep = np.float32(beta), np.float32(1.0 - beta)
     f_alpha, f_eps, f_decay = np.float32(alpha), np.float32(eps), np.float32(decay)
-    f_inv_t, f_inv_var, f_std = np.float32(inv_t), np.float32(inv_out_var), np.float32(out_std)
+    f_inv_t, f_inv_var, f_std = np.float32(inv_t), inv_out_var, out_std  # per output unit
     gaussian = head != HEAD_CATEGORICAL
     WTs = _transposed(Ws, True)
     pot = np.zeros(p0 + n_pot, dtype=np.float32)

@@ -11,7 +11,8 @@ Every rule the algorithm needs is written here with the number of the paper's eq
   built from :meth:`CoagentNetwork.unit_signals` (``d log pi_l / d potential``) and the layer's input;
 * the settling step, MAP gradient ascent on the hidden values with the output clamped (eq. 7, 8, 9);
 * the critic's signal, eq. 16/17 ``(A* - A_bar)(A - A_bar)``, and the reference code's variant;
-* eq. 3's factor for a Gaussian head's log variance, when it is learned (:func:`log_variance_score`).
+* eq. 3's factor for a Gaussian head's log variance, when it is learned (:func:`log_variance_score`), one
+  shared by the head's units or one per unit.
 
 Convention: ``potential`` is ``H^{l-1} W^l + b^l``; a layer's *unit signal* is the derivative of
 ``log pi_l`` with respect to its potential, so that ``grad_W log pi_l = (H^{l-1})^T signal`` and
@@ -198,46 +199,65 @@ class GaussianHead(OutputHead):
     Linear Gaussian units with a fixed variance: ``A ~ N(potential, sigma_L^2)`` (Box actions, the critic).
 
     :param dim: number of units
-    :param variance: sigma_L^2 > 0
+    :param variance: sigma_L^2 > 0, one shared by the units or one per unit (a float32 array of ``dim``)
     """
 
-    def __init__(self, dim: int, variance: float) -> None:
+    def __init__(self, dim: int, variance: float | np.ndarray) -> None:
         super().__init__(dim)
         self.variance = variance
+
+    def _variance_like(self, potential: torch.Tensor) -> float | torch.Tensor:
+        if isinstance(self.variance, np.ndarray):
+            return torch.as_tensor(self.variance, dtype=potential.dtype, device=potential.device)
+        return self.variance
 
     def sample(
         self, potential: torch.Tensor, normal: torch.Tensor | None = None, uniform: torch.Tensor | None = None
     ) -> torch.Tensor:
         noise = torch.randn_like(potential) if normal is None else normal.reshape(potential.shape)
-        return potential + math.sqrt(self.variance) * noise
+        variance = self._variance_like(potential)
+        std = math.sqrt(variance) if isinstance(variance, float) else variance.sqrt()
+        return potential + std * noise
 
     def mode(self, potential: torch.Tensor) -> torch.Tensor:
         return potential
 
     def signal(self, potential: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        return (action.reshape(potential.shape).to(potential.dtype) - potential) / self.variance
+        return (action.reshape(potential.shape).to(potential.dtype) - potential) / self._variance_like(potential)
 
     def log_prob(self, potential: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         return gaussian_log_prob(action.reshape(potential.shape), potential, self.variance)
 
 
-def gaussian_log_prob(value: torch.Tensor, mean: torch.Tensor, variance: float) -> torch.Tensor:
-    """``log N(value; mean, variance)`` summed over the last dimension (torch tensors or numpy arrays)."""
-    return (-0.5 * (value - mean) ** 2 / variance - 0.5 * math.log(2 * math.pi * variance)).sum(-1)
+def gaussian_log_prob(value: torch.Tensor, mean: torch.Tensor, variance: float | np.ndarray) -> torch.Tensor:
+    """``log N(value; mean, variance)`` summed over the last dimension (torch tensors or numpy arrays); the
+    variance is one for every dimension or one per dimension."""
+    if isinstance(variance, float | int):
+        return (-0.5 * (value - mean) ** 2 / variance - 0.5 * math.log(2 * math.pi * variance)).sum(-1)
+    per_unit = np.asarray(variance, dtype=np.float32)
+    norm = (0.5 * np.log(2 * np.pi * per_unit.astype(np.float64))).astype(np.float32)
+    if isinstance(value, torch.Tensor):
+        var_t, norm_t = (torch.as_tensor(a, dtype=value.dtype, device=value.device) for a in (per_unit, norm))
+        return (-0.5 * (value - mean) ** 2 / var_t - norm_t).sum(-1)
+    return (-0.5 * (value - mean) ** 2 / per_unit - norm).sum(-1)
 
 
-def log_variance_score(log_probs: np.ndarray, variance: float | np.ndarray, dim: int) -> np.ndarray:
+def log_variance_score(
+    actions: np.ndarray, means: np.ndarray, variance: float | np.ndarray, per_unit: bool = False
+) -> np.ndarray:
     """
-    ``d log N(A; mean, sigma^2) / d log sigma^2`` of a ``dim``-unit Gaussian head with one shared variance,
-    from the stored ``log pi_L`` alone: eq. 3's REINFORCE factor for the head's (learned) variance,
-    ``0.5 * (sum_j (A_j - mean_j)^2 / sigma^2 - dim)``.
+    ``d log N(A; mean, sigma^2) / d log sigma^2`` of a Gaussian head: eq. 3's REINFORCE factor for its
+    (learned) log variance, ``0.5 * ((A_j - mean_j)^2 / sigma_j^2 - 1)`` for each unit ``j``.
 
-    :param log_probs: ``log pi_L(A | H^{L-1})`` of each sample, drawn with ``variance``
-    :param variance: sigma^2 the samples were drawn with (broadcast against ``log_probs``)
-    :param dim: number of output units
+    :param actions: the sampled actions ``A``, ``(..., units)``
+    :param means: the head's means (its potentials) they were drawn around, of the same shape
+    :param variance: sigma^2 they were drawn with, one shared or one per unit
+    :param per_unit: one factor per unit (a variance each), else their sum (one shared variance)
+    :return: ``(..., units)`` per unit, else ``(..., 1)``
     """
-    squared = -2.0 * np.asarray(log_probs, dtype=np.float64) - dim * np.log(2 * np.pi * np.asarray(variance))
-    return 0.5 * (squared - dim)
+    deviation = np.asarray(actions, dtype=np.float64) - np.asarray(means, dtype=np.float64)
+    score = 0.5 * (deviation**2 / np.asarray(variance, dtype=np.float64) - 1.0)
+    return score if per_unit else score.sum(-1, keepdims=True)
 
 
 @dataclass

@@ -433,7 +433,7 @@ def _signals(
     else:
         for n in range(n_batch):
             for k in range(start, stop):
-                sig[n, k] = (action_val[n, k - start] - pot[n, k]) * inv_out_var
+                sig[n, k] = (action_val[n, k - start] - pot[n, k]) * inv_out_var[k - start]
 
 
 @_kernel(inline="always")
@@ -471,7 +471,9 @@ def settle(
     n_units = uoffs[n_layers]
     n_h = offs[n_hidden]
     inv_t = _F1 / np.float32(temperature)
-    inv_out_var = _F1 / np.float32(out_var)
+    inv_out_var = np.empty(out_var.shape[0], dtype=np.float32)  # per output unit (a softmax head's unread)
+    for k in range(out_var.shape[0]):
+        inv_out_var[k] = _F1 / np.float32(out_var[k])
     inv_var = np.empty(n_hidden, dtype=np.float32)
     for layer in range(n_hidden):
         inv_var[layer] = _F1 / np.float32(variances[layer])
@@ -619,10 +621,9 @@ def sample(x, Ws, bs, offs, uoffs, stds, act, head, temperature, out_std, normal
         _head_probs(pot, start, n_units, _F1 / np.float32(temperature), probs)
         _choose(probs, out_pot, uniform, deterministic, action_idx, action_val)
     else:
-        osd = np.float32(out_std)
         for n in range(n_batch):
             for k in range(n_out):
-                action_val[n, k] = out_pot[n, k] if deterministic else out_pot[n, k] + osd * normal[n, n_h + k]
+                action_val[n, k] = out_pot[n, k] if deterministic else out_pot[n, k] + out_std[k] * normal[n, n_h + k]
     return h, out_pot, action_idx, action_val
 
 
@@ -750,8 +751,9 @@ def sample_pair(
     from them: ``log pi(A | H^{L-1})`` of the sampled action and the critic's output potential (the value).
     One call instead of two, and no numpy reductions on one-sample arrays, per env step.
 
-    :param a_out_var: the actor's output variance (a Gaussian head's; unused by a softmax head)
-    :param c_out_std: the critic's output standard deviation
+    :param a_out_std: the actor's output standard deviations, one per output unit (unused by a softmax head)
+    :param a_out_var: their squares
+    :param c_out_std: the critic's output standard deviation (one unit)
     :param c_uniform: the critic's uniform draws (drawn for the generator's order, unused: its head is Gaussian)
     :return: ``(actor h, actor output potential, action indices, action values, log-probabilities,
         critic h, values, critic output)``
@@ -768,13 +770,15 @@ def sample_pair(
         for n in range(n_batch):
             log_probs[n] = np.log(a_val[n, a_idx[n]] + np.float32(1e-30))
     else:  # coagent.gaussian_log_prob's float32 arithmetic
-        var = np.float32(a_out_var)
-        norm = np.float32(0.5 * np.log(2.0 * np.pi * a_out_var))
+        n_out = a_val.shape[1]
+        norm = np.empty(n_out, dtype=np.float32)
+        for k in range(n_out):
+            norm[k] = np.float32(0.5 * np.log(2.0 * np.pi * np.float64(a_out_var[k])))
         for n in range(n_batch):
             total = _F0
-            for k in range(a_val.shape[1]):
+            for k in range(n_out):
                 d = a_val[n, k] - a_pot[n, k]
-                total += (-_HALF * (d * d)) / var - norm
+                total += (-_HALF * (d * d)) / a_out_var[k] - norm[k]
             log_probs[n] = total
     values = np.empty(n_batch, dtype=np.float32)
     critic_output = np.empty(n_batch, dtype=np.float32)
@@ -792,7 +796,7 @@ def sample_pair_into(bundle, x, out):
     draws. The draws are made in the order and with the methods of ``KernelBackend``'s Python (actor normal,
     actor uniform, critic normal, critic uniform; float32), from the same generator state, so the values are
     the same. The results go into ``out``: ``(actor h, action indices, action values, log-probabilities,
-    critic h, values, critic output)`` (the actor's output potential is not kept).
+    critic h, values, critic output, actor output potential)``.
     """
     rng = bundle.items[0]
     a_Ws, a_bs, a_offs, a_uoffs, a_stds, a_act, a_head, a_temp, a_out_std, a_out_var = bundle.items[1:11]
@@ -802,7 +806,7 @@ def sample_pair_into(bundle, x, out):
     a_uniform = rng.random(n, np.float32)
     c_normal = rng.standard_normal((n, c_uoffs[len(c_uoffs) - 1]), np.float32)
     c_uniform = rng.random(n, np.float32)
-    a_h, _, a_idx, a_val, log_probs, c_h, values, critic_output = sample_pair(
+    a_h, a_pot, a_idx, a_val, log_probs, c_h, values, critic_output = sample_pair(
         x, a_Ws, a_bs, a_offs, a_uoffs, a_stds, a_act, a_head, a_temp, a_out_std, a_out_var, a_normal, a_uniform,
         c_Ws, c_bs, c_offs, c_uoffs, c_stds, c_act, c_out_std, c_normal, c_uniform,
     )  # fmt: skip
@@ -813,6 +817,12 @@ def sample_pair_into(bundle, x, out):
     out[4][:] = c_h
     out[5][:] = values
     out[6][:] = critic_output
+    out[7][:] = a_pot
+
+
+def output_variances(variance, n_out: int) -> np.ndarray:
+    """A Gaussian head's variance (one shared, or one per unit) as the kernels' float32 array, one per unit."""
+    return np.ascontiguousarray(np.broadcast_to(np.asarray(variance, dtype=np.float32), (n_out,)))
 
 
 class KernelNetwork:
@@ -838,13 +848,14 @@ class KernelNetwork:
         self.stds = np.sqrt(self.variances)
         self.act = ACT_SOFTPLUS if net.activation_fn == "softplus" else ACT_RELU
         if isinstance(net.head, CategoricalHead):
-            self.head, self.temperature, self.out_var = HEAD_CATEGORICAL, float(net.head.temperature), 1.0
+            self.head, self.temperature, self.out_var = HEAD_CATEGORICAL, float(net.head.temperature), np.ones(1, np.float32)
         else:
-            self.head, self.temperature, self.out_var = HEAD_GAUSSIAN, 1.0, float(net.head.variance)
+            self.head, self.temperature = HEAD_GAUSSIAN, 1.0
+            self.out_var = output_variances(net.head.variance, net.head.n_potentials)
         self._first = net.weights[0]  # held: checked every step, without ParameterList indexing
         self._ptr = self._first.data_ptr()
         # per-call constants, made once (at batch 1 a numpy call is of the size of a kernel's arithmetic)
-        self._out_std = float(np.sqrt(self.out_var))
+        self._out_std = np.sqrt(self.out_var)
         self._no_noise = np.zeros((0, 1, 1), dtype=np.float32)
         self._dummy_val = np.zeros((1, 1), dtype=np.float32)
         self._dummy_idx: dict[int, np.ndarray] = {}

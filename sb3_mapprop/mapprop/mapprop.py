@@ -57,12 +57,13 @@ def check_mode(owner: str, mode: object, allowed: str) -> None:
 class LearnedVariance(th.nn.Module):
     """The log of a learned output variance, a module so that SB3's parameters (save, load, checkpoints) hold it.
 
-    :param variance: the starting variance
+    :param variance: the starting variance (its mean, where one was learned per unit)
+    :param n: how many are learned: 1 (shared by the head's units) or one per unit
     """
 
-    def __init__(self, variance: float) -> None:
+    def __init__(self, variance: float, n: int = 1) -> None:
         super().__init__()
-        self.log_variance = th.nn.Parameter(th.tensor([np.log(variance)], dtype=th.float32))
+        self.log_variance = th.nn.Parameter(th.full((n,), float(np.log(variance)), dtype=th.float32))
 
 
 class MAPProp(BaseMAPProp):
@@ -117,6 +118,8 @@ class MAPProp(BaseMAPProp):
         :func:`~sb3_mapprop.common.coagent.log_variance_score`), with Adam at ``learning_rate`` times this scale,
         starting from the last entry of ``actor_variances`` and kept in ``OUTPUT_VARIANCE_RANGE``; 0 (the paper's)
         keeps it fixed
+    :param output_variance_per_action: learn one variance per action dimension (as SB3's diagonal Gaussian
+        learns a ``log_std`` per dimension) instead of one shared by them; needs ``output_variance_lr_scale > 0``
     :param critic_rule: ``"paper"`` (eq. 17, the gradient times ``A - A_bar``; the default) or
         ``"reference"`` (the authors' code: semi-gradient TD on the output mean)
     :param stats_window_size: window of the rollout statistics
@@ -131,7 +134,8 @@ class MAPProp(BaseMAPProp):
     # the forward sample of the next observation: Algorithm 2 takes the next step with it
     _pending: tuple[VecEnvObs, PolicySample] | None
     _run_attributes: ClassVar[tuple[str, ...]] = (
-        *BaseMAPProp._run_attributes, "_online_sums", "_residual_sums", "_online_settings", "_rollout_first_variance"
+        *BaseMAPProp._run_attributes, "_online_sums", "_residual_sums", "_online_settings", "_rollout_first_variance",
+        "_variance_scores",
     )  # fmt: skip
 
     def __init__(
@@ -156,6 +160,7 @@ class MAPProp(BaseMAPProp):
         critic_lr_scales_end: Sequence[float] | None = None,
         lr_anneal_steps: int = 0,
         output_variance_lr_scale: float = 0.0,
+        output_variance_per_action: bool = False,
         critic_rule: str = "paper",
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -178,6 +183,7 @@ class MAPProp(BaseMAPProp):
         self.noise_sample_freq = noise_sample_freq
         self.critic_rule = critic_rule
         self.output_variance_lr_scale = output_variance_lr_scale
+        self.output_variance_per_action = output_variance_per_action
         if _init_setup_model:
             self._setup_model()
 
@@ -197,15 +203,17 @@ class MAPProp(BaseMAPProp):
         if not self.output_variance_lr_scale > 0:
             return
         variance = self.policy.actor.head.variance  # type: ignore[attr-defined]
-        self.output_variance = LearnedVariance(variance)
+        n_learned = int(np.prod(self.action_space.shape)) if self.output_variance_per_action else 1  # type: ignore[arg-type]
+        self.output_variance = LearnedVariance(float(np.mean(variance)), n_learned)
         self.output_variance_optimizer = th.optim.Adam(self.output_variance.parameters(), lr=self.lr_schedule(1.0))
         trace = getattr(self, "output_variance_trace", None)
-        if not (isinstance(trace, np.ndarray) and trace.shape == (self.n_envs,)):
-            self.output_variance_trace = np.zeros(self.n_envs)
+        if not (isinstance(trace, np.ndarray) and trace.shape == (self.n_envs, n_learned)):
+            self.output_variance_trace = np.zeros((self.n_envs, n_learned))
+        self._variance_scores = np.zeros((self.n_steps, self.n_envs, n_learned))
         if self._pending is None or not hasattr(self, "_pending_variance"):
             self._pending_variance = variance
 
-    def _first_sample_variance(self, obs: VecEnvObs) -> float:
+    def _first_sample_variance(self, obs: VecEnvObs) -> float | np.ndarray:
         """The variance the rollout's first sample is drawn with: the pending sample's, drawn before the last
         variance step, where it is reused."""
         if self._pending is not None and self._pending[0] is obs:
@@ -223,6 +231,14 @@ class MAPProp(BaseMAPProp):
             raise ValueError(
                 "output_variance_lr_scale > 0 learns a Gaussian head's variance: it needs a Box action space, "
                 f"got {self.action_space} (leave it at 0)"
+            )
+        if not isinstance(self.output_variance_per_action, bool | np.bool_):
+            raise TypeError(f"output_variance_per_action must be True or False, got {self.output_variance_per_action!r}")
+        self.output_variance_per_action = bool(self.output_variance_per_action)
+        if self.output_variance_per_action and not self.output_variance_lr_scale > 0:
+            raise ValueError(
+                "output_variance_per_action=True learns a variance per action dimension: it needs "
+                f"output_variance_lr_scale > 0, got {self.output_variance_lr_scale}"
             )
 
     def _policy_kwargs(self) -> dict[str, Any]:
@@ -289,9 +305,11 @@ class MAPProp(BaseMAPProp):
         if self.output_variance_lr_scale > 0:
             self._rollout_first_variance = self._first_sample_variance(obs)
         try:
-            for _ in range(n_rollout_steps):
+            for step in range(n_rollout_steps):
                 sample = self._sample_for(obs)
                 actions = sample.actions
+                if self.output_variance_lr_scale > 0:
+                    self._store_variance_score(step, sample)
                 new_obs, rewards, dones, infos = env.step(actions if bounds is None else np.clip(actions, *bounds))
                 check_env_output(new_obs, rewards)
                 self.num_timesteps += env.num_envs
@@ -335,26 +353,31 @@ class MAPProp(BaseMAPProp):
         if self._online_sums["n_updates"] >= RESIDUAL_WINDOW:
             self._fold_sums()
 
+    def _store_variance_score(self, step: int, sample: PolicySample) -> None:
+        """The rollout step's factor for the learned log variance(s), with the variance its sample was drawn with."""
+        drawn_with = self._rollout_first_variance if step == 0 else self.policy.actor.head.variance  # type: ignore[attr-defined]
+        means = sample.output_mean
+        assert means is not None, "the backend keeps the actor's output mean"
+        per_unit = self.output_variance_per_action
+        self._variance_scores[step] = log_variance_score(sample.actions.reshape(means.shape), means, drawn_with, per_unit)
+
     def _learn_output_variance(self) -> None:
-        """One Adam step on the head's log variance from the rollout: ``delta_t * z_t`` averaged over steps and
+        """One Adam step on the head's log variance(s) from the rollout: ``delta_t * z_t`` averaged over steps and
         envs, ``z_t = gamma * lambda * z_{t-1} + score_t`` (cleared at episode starts), as Algorithm 2's traces."""
         buf = self.rollout_buffer
         variance = self.policy.actor.head.variance  # type: ignore[attr-defined]
-        drawn_with = np.full((buf.buffer_size, 1), variance)
-        drawn_with[0] = self._rollout_first_variance
-        dim = int(np.prod(self.action_space.shape))  # type: ignore[arg-type]
-        scores = log_variance_score(buf.log_probs, drawn_with, dim)
-        trace, decay, ascent = self.output_variance_trace, self.gamma * self.gae_lambda, 0.0
+        trace, decay = self.output_variance_trace, self.gamma * self.gae_lambda
+        ascent = np.zeros(trace.shape[1])
         for step in range(buf.buffer_size):
-            trace = decay * trace * (1.0 - buf.episode_starts[step]) + scores[step]
-            ascent += float(np.mean(buf.advantages[step] * trace))
-        if not np.isfinite(ascent):  # the weights' own step guard refuses such an update too: keep the variance
+            trace = decay * trace * (1.0 - buf.episode_starts[step])[:, None] + self._variance_scores[step]
+            ascent += np.mean(buf.advantages[step][:, None] * trace, axis=0)
+        if not np.all(np.isfinite(ascent)):  # the weights' own step guard refuses such an update too: keep the variance
             return
         self.output_variance_trace = trace
         optimizer = self.output_variance_optimizer
         for group in optimizer.param_groups:
             group["lr"] = self.lr_schedule(self._current_progress_remaining) * self.output_variance_lr_scale
-        self.output_variance.log_variance.grad = th.tensor([-ascent / buf.buffer_size], dtype=th.float32)
+        self.output_variance.log_variance.grad = th.as_tensor(-ascent / buf.buffer_size, dtype=th.float32)
         optimizer.step()
         self._pending_variance = variance  # the next rollout's first sample is drawn already
         self._use_output_variance()
@@ -365,8 +388,9 @@ class MAPProp(BaseMAPProp):
         log_variance = self.output_variance.log_variance
         with th.no_grad():
             log_variance.clamp_(float(low), float(high))
-        variance = float(th.exp(log_variance).item())
-        self.actor_variances[-1] = variance  # type: ignore[index]  # the policy's list too
+        learned = th.exp(log_variance).detach().numpy()
+        variance: float | np.ndarray = learned.astype(np.float32) if self.output_variance_per_action else float(learned[0])
+        self.actor_variances[-1] = float(np.mean(variance))  # type: ignore[index]  # the policy's list too (the mean, per unit)
         self.policy.backend.set_output_variance(variance)
 
     def set_parameters(
@@ -387,7 +411,7 @@ class MAPProp(BaseMAPProp):
         self._train_log["train/explained_variance"] = self._explained_variance.value
         self._train_log["train/mean_advantage"] = advantages / n_updates
         if self.output_variance_lr_scale > 0:
-            self._train_log["train/output_variance"] = self.policy.actor.head.variance  # type: ignore[attr-defined]
+            self._train_log["train/output_variance"] = float(np.mean(self.policy.actor.head.variance))  # type: ignore[attr-defined]
         self._watch_residual(sums["settle_residual_actor"], sums["settle_residual_critic"], n_updates)
 
     def _watch_residual(self, actor_sum: float, critic_sum: float, n_updates: int) -> None:

@@ -64,6 +64,7 @@ class PolicySample:
     critic_hidden: np.ndarray
     critic_output: np.ndarray
     features: np.ndarray | None = None  # the networks' input, where the backend computed it as numpy
+    output_mean: np.ndarray | None = None  # the actor's output potential (a Gaussian head's mean), where kept
 
 
 @dataclass
@@ -382,14 +383,14 @@ class Backend(ABC):
         learner.begin(rates)
         return learner
 
-    def set_output_variance(self, variance: float) -> None:
+    def set_output_variance(self, variance: float | np.ndarray) -> None:
         """Give the actor's Gaussian head a new variance (a learned one), seen by every later sample and update.
 
-        :param variance: sigma_L^2 > 0
+        :param variance: sigma_L^2 > 0, one shared by the head's units or one per unit
         """
         head = self.policy.actor.head
         assert isinstance(head, GaussianHead), "only a Gaussian head has a variance"
-        head.variance = float(variance)
+        head.variance = float(variance) if np.ndim(variance) == 0 else np.asarray(variance, dtype=np.float32).copy()
 
     @abstractmethod
     def zero_gradients(self) -> None:

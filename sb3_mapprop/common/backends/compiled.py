@@ -88,7 +88,7 @@ class KernelBackend(Backend):
         return (
             np.empty((n, int(a.offs[-1])), np.float32), np.empty(n, np.int64), np.empty((n, n_out), np.float32),
             np.empty(n, np.float32), np.empty((n, int(c.offs[-1])), np.float32), np.empty(n, np.float32),
-            np.empty(n, np.float32),
+            np.empty(n, np.float32), np.empty((n, n_out), np.float32),
         )  # fmt: skip
 
     def _sample_into(self, x: np.ndarray, outputs: tuple[np.ndarray, ...]) -> PolicySample:
@@ -119,10 +119,10 @@ class KernelBackend(Backend):
         rng.standard_normal(None, f32, draws[2])
         rng.random(None, f32, draws[3])
         actor, critic = self._sample_constants()
-        a_h, _, a_idx, a_val, log_probs, c_h, values, critic_output = kernel.sample_pair(
+        a_h, a_pot, a_idx, a_val, log_probs, c_h, values, critic_output = kernel.sample_pair(
             x, *actor, draws[0], draws[1], *critic, draws[2], draws[3]
         )
-        for out, value in zip(outputs, (a_h, a_idx, a_val, log_probs, c_h, values, critic_output), strict=True):
+        for out, value in zip(outputs, (a_h, a_idx, a_val, log_probs, c_h, values, critic_output, a_pot), strict=True):
             out[...] = value
 
     def _sample_constants(self) -> tuple[tuple, tuple]:
@@ -135,13 +135,13 @@ class KernelBackend(Backend):
         )
 
     def _policy_sample(self, x: np.ndarray, outputs: tuple[np.ndarray, ...]) -> PolicySample:
-        a_h, a_idx, a_val, log_probs, c_h, values, critic_output = outputs
+        a_h, a_idx, a_val, log_probs, c_h, values, critic_output, a_pot = outputs
         a = self.kernels["actor"]
         if a.head == kernel.HEAD_CATEGORICAL:
             actions = a_idx
         else:
             actions = a_val.reshape((-1, *self.policy.action_space.shape))  # type: ignore[arg-type, misc]
-        return PolicySample(actions, values, log_probs, a_h, c_h, critic_output, x)
+        return PolicySample(actions, values, log_probs, a_h, c_h, critic_output, x, a_pot)
 
     def settle(
         self,
@@ -199,7 +199,7 @@ class KernelBackend(Backend):
                 (1.0 / k.variances).astype(np.float32),
                 np.asarray(step_sizes, dtype=np.float32).reshape(-1),
                 1.0 / k.temperature,
-                1.0 / k.out_var,
+                (1.0 / k.out_var).astype(np.float32),
             )
         return constants
 
@@ -277,11 +277,11 @@ class KernelBackend(Backend):
             return super().online_update(x, batch, n_steps, step_sizes, critic_rule, traces, noise_std)
         return OnlineResult(*kernel.online_update(*self._online_args(x, batch, n_steps, step_sizes, critic_rule, traces)))
 
-    def set_output_variance(self, variance: float) -> None:
+    def set_output_variance(self, variance: float | np.ndarray) -> None:
         super().set_output_variance(variance)
         actor = self.kernels["actor"]
-        actor.out_var = float(variance)
-        actor._out_std = float(np.sqrt(actor.out_var))
+        actor.out_var = kernel.output_variances(variance, actor.out_var.shape[0])
+        actor._out_std = np.sqrt(actor.out_var)
         # the compiled calls' argument bundles hold the old variance: gathered again on their next use
         self._sample_bundle = None
         self._learner = None

@@ -63,6 +63,7 @@ class TorchBackend(Backend):
             concat(a_hs, n),
             concat(c_hs, n),
             c_out[:, 0].cpu().numpy(),
+            output_mean=a_pot.cpu().numpy().astype(np.float32),
         )
 
     @th.no_grad()
