@@ -135,7 +135,7 @@ class MAPProp(BaseMAPProp):
     _pending: tuple[VecEnvObs, PolicySample] | None
     _run_attributes: ClassVar[tuple[str, ...]] = (
         *BaseMAPProp._run_attributes, "_online_sums", "_residual_sums", "_online_settings", "_rollout_first_variance",
-        "_variance_scores",
+        "_output_means",
     )  # fmt: skip
 
     def __init__(
@@ -209,7 +209,8 @@ class MAPProp(BaseMAPProp):
         trace = getattr(self, "output_variance_trace", None)
         if not (isinstance(trace, np.ndarray) and trace.shape == (self.n_envs, n_learned)):
             self.output_variance_trace = np.zeros((self.n_envs, n_learned))
-        self._variance_scores = np.zeros((self.n_steps, self.n_envs, n_learned))
+        n_units = int(np.prod(self.action_space.shape))  # type: ignore[arg-type]
+        self._output_means = np.zeros((self.n_steps, self.n_envs, n_units), dtype=np.float32)
         if self._pending is None or not hasattr(self, "_pending_variance"):
             self._pending_variance = variance
 
@@ -309,7 +310,7 @@ class MAPProp(BaseMAPProp):
                 sample = self._sample_for(obs)
                 actions = sample.actions
                 if self.output_variance_lr_scale > 0:
-                    self._store_variance_score(step, sample)
+                    self._output_means[step] = sample.output_mean  # what the variance's factor needs, with the action
                 new_obs, rewards, dones, infos = env.step(actions if bounds is None else np.clip(actions, *bounds))
                 check_env_output(new_obs, rewards)
                 self.num_timesteps += env.num_envs
@@ -353,23 +354,19 @@ class MAPProp(BaseMAPProp):
         if self._online_sums["n_updates"] >= RESIDUAL_WINDOW:
             self._fold_sums()
 
-    def _store_variance_score(self, step: int, sample: PolicySample) -> None:
-        """The rollout step's factor for the learned log variance(s), with the variance its sample was drawn with."""
-        drawn_with = self._rollout_first_variance if step == 0 else self.policy.actor.head.variance  # type: ignore[attr-defined]
-        means = sample.output_mean
-        assert means is not None, "the backend keeps the actor's output mean"
-        per_unit = self.output_variance_per_action
-        self._variance_scores[step] = log_variance_score(sample.actions.reshape(means.shape), means, drawn_with, per_unit)
-
     def _learn_output_variance(self) -> None:
         """One Adam step on the head's log variance(s) from the rollout: ``delta_t * z_t`` averaged over steps and
         envs, ``z_t = gamma * lambda * z_{t-1} + score_t`` (cleared at episode starts), as Algorithm 2's traces."""
         buf = self.rollout_buffer
         variance = self.policy.actor.head.variance  # type: ignore[attr-defined]
+        drawn_with = np.broadcast_to(variance, (buf.buffer_size, 1, self._output_means.shape[2])).copy()
+        drawn_with[0] = self._rollout_first_variance
+        actions = buf.actions.reshape(self._output_means.shape)
+        scores = log_variance_score(actions, self._output_means, drawn_with, self.output_variance_per_action)
         trace, decay = self.output_variance_trace, self.gamma * self.gae_lambda
         ascent = np.zeros(trace.shape[1])
         for step in range(buf.buffer_size):
-            trace = decay * trace * (1.0 - buf.episode_starts[step])[:, None] + self._variance_scores[step]
+            trace = decay * trace * (1.0 - buf.episode_starts[step])[:, None] + scores[step]
             ascent += np.mean(buf.advantages[step][:, None] * trace, axis=0)
         if not np.all(np.isfinite(ascent)):  # the weights' own step guard refuses such an update too: keep the variance
             return
