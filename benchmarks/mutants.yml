@@ -5,8 +5,8 @@
   new: sd = np.float32(stds[0])
 - description: kernel Gaussian output noise std set to the variance
   path: sb3_mapprop/common/kernel.py
-  old: self._out_std = float(np.sqrt(self.out_var))
-  new: self._out_std = float(self.out_var)
+  old: self._out_std = np.sqrt(self.out_var)
+  new: self._out_std = self.out_var.copy()
 - description: kernel trace step drops the mean over envs
   path: sb3_mapprop/common/kernel.py
   old: inv_env = _F1 / np.float32(n_env)
@@ -139,3 +139,7 @@
   path: sb3_mapprop/regression.py
   old: reward = -((output - target) ** 2)
   new: reward = (output - target) ** 2
+- description: kernel Gaussian head's signal reads the first unit's variance for every unit
+  path: sb3_mapprop/common/kernel.py
+  old: sig[n, k] = (action_val[n, k - start] - pot[n, k]) * inv_out_var[k - start]
+  new: sig[n, k] = (action_val[n, k - start] - pot[n, k]) * inv_out_var[0]

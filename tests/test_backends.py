@@ -29,7 +29,12 @@ from sb3_mapprop.common.optim import KernelAdam
 from sb3_mapprop.common.policies import MAPPropPolicy
 from sb3_mapprop.common.traces import EligibilityTraces
 
-ACTION_SPACES = {"discrete": spaces.Discrete(3), "box": spaces.Box(-1, 1, (2,), np.float32)}
+ACTION_SPACES = {
+    "discrete": spaces.Discrete(3),
+    "box": spaces.Box(-1, 1, (2,), np.float32),
+    "box_per_unit": spaces.Box(-1, 1, (2,), np.float32),  # its Gaussian head has a variance per unit
+}
+PER_UNIT_VARIANCE = np.array([0.05, 1.2], dtype=np.float32)
 
 
 def make_policy(action_space, net_arch=(6, 5), activation_fn="softplus") -> MAPPropPolicy:
@@ -46,6 +51,8 @@ def make_policy(action_space, net_arch=(6, 5), activation_fn="softplus") -> MAPP
     )
     for b in [*policy.actor.biases, *policy.critic.biases]:
         b.data.normal_(0, 0.3)
+    if action_space is ACTION_SPACES["box_per_unit"]:
+        policy.backend.set_output_variance(PER_UNIT_VARIANCE)
     policy.reseed(5)
     return policy
 
@@ -81,7 +88,7 @@ def test_same_samples_from_the_same_draws(head, batch, net_arch):
     policy._rng.bit_generator.state = start
     b = tb.sample(obs)
     assert policy._rng.bit_generator.state == after_kernel  # the same number of draws, in the same layout
-    for field in ("actions", "values", "log_probs", "actor_hidden", "critic_hidden", "critic_output"):
+    for field in ("actions", "values", "log_probs", "actor_hidden", "critic_hidden", "critic_output", "output_mean"):
         np.testing.assert_allclose(getattr(a, field), getattr(b, field), rtol=1e-5, atol=1e-5, err_msg=field)
     assert a.actions.shape == b.actions.shape
 

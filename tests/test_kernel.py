@@ -16,7 +16,11 @@ CASES = [
     ("categorical", (), "relu"),
     # 56 and 24 units: the products' blocks of 32, 16 and 8 columns (and 8-wide remainders) all run
     ("categorical", (56, 24), "softplus"),
+    # a Gaussian head with a variance per unit (a learned one per action dimension)
+    ("gaussian_per_unit", (64, 32), "softplus"),
+    ("gaussian_per_unit", (), "relu"),
 ]
+PER_UNIT_VARIANCE = np.array([0.15, 1.5], dtype=np.float32)
 
 
 def side_by_side(hiddens: list[torch.Tensor], like: np.ndarray) -> torch.Tensor:
@@ -26,7 +30,10 @@ def side_by_side(hiddens: list[torch.Tensor], like: np.ndarray) -> torch.Tensor:
 
 def make(head: str, hidden, act: str, seed: int = 0):
     torch.manual_seed(seed)
-    h = CategoricalHead(3, 1.7) if head == "categorical" else GaussianHead(2, 0.2)
+    if head == "categorical":
+        h = CategoricalHead(3, 1.7)
+    else:
+        h = GaussianHead(2, PER_UNIT_VARIANCE.copy() if head == "gaussian_per_unit" else 0.2)
     net = CoagentNetwork(5, list(hidden), h, [0.03, 0.1, 0.2][: len(hidden)], act)
     for b in net.biases:
         b.data.normal_(0, 0.2)

@@ -959,3 +959,48 @@ mapprop_swimmer_relu:
   about: "the library's defaults with the zoo's normalisation, 4 envs and relu hidden units"
   entry: {<<: *swimmer_norm_4envs, policy_kwargs: {net_arch: [64, 32], activation_fn: relu}}
   runs: {Swimmer-v4: 1}
+# HalfCheetah-v4, Hopper-v4 and Walker2d-v4: their standing variants with lambda 0.98 (the zoo's PPO Swimmer
+# lambda; 0.9 did worse than 0.95 on HalfCheetah-v4), and the critic's rates apart from the actor's: three times
+# the standing variants' on Hopper-v4 and Walker2d-v4 (a critic that follows the returns faster)
+mapprop_cheetah_lambda098:
+  algo: mapprop
+  about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with lambda 0.98"
+  entry: {<<: *cheetah_ref098, gae_lambda: 0.98}
+  runs: {HalfCheetah-v4: 1}
+mapprop_hopper_offset_lambda098:
+  algo: mapprop
+  about: "Hopper-v4's trial 19 with the output variance learned and 4 envs, trained with the reward offset by -1, lambda 0.98"
+  entry: {<<: *hopper_offset, gae_lambda: 0.98}
+  runs: {Hopper-v4: 1}
+mapprop_hopper_offset_critic3x:
+  algo: mapprop
+  about: "Hopper-v4's trial 19 with the output variance learned and 4 envs, trained with the reward offset by -1, the critic's rates three times"
+  entry: {<<: *hopper_offset, critic_lr_scales: [2.760873, 0.0856071, 0.0093741]}
+  runs: {Hopper-v4: 1}
+mapprop_walker_relu_critic3x:
+  algo: mapprop
+  about: "Hopper-v4's trial 25 with the output variance learned and 4 envs, relu hidden units, the critic's rates three times"
+  entry: {<<: *walker_t25_learnvar_4envs, policy_kwargs: {net_arch: [64, 32], activation_fn: relu}, critic_lr_scales: [2.356314, 0.000310062, 1.301904e-05]}
+  runs: {Walker2d-v4: 1}
+mapprop_walker_relu_lambda098:
+  algo: mapprop
+  about: "Hopper-v4's trial 25 with the output variance learned and 4 envs, relu hidden units, lambda 0.98"
+  entry: {<<: *walker_t25_learnvar_4envs, policy_kwargs: {net_arch: [64, 32], activation_fn: relu}, gae_lambda: 0.98}
+  runs: {Walker2d-v4: 1}
+# HalfCheetah-v4, Walker2d-v4 and Hopper-v4: their standing variants with a variance learned per action
+# dimension (output_variance_per_action, as SB3's diagonal Gaussian) instead of one shared by them
+mapprop_cheetah_var_per_action:
+  algo: mapprop
+  about: "HalfCheetah-v4's standing variant (the authors' critic rule, gamma 0.98) with a variance learned per action dimension"
+  entry: {<<: *cheetah_ref098, output_variance_lr_scale: 1.0, output_variance_per_action: true}
+  runs: {HalfCheetah-v4: 1}
+mapprop_walker_relu_var_per_action:
+  algo: mapprop
+  about: "Hopper-v4's trial 25 with 4 envs, relu hidden units and a variance learned per action dimension"
+  entry: {<<: *walker_t25_learnvar_4envs, policy_kwargs: {net_arch: [64, 32], activation_fn: relu}, output_variance_per_action: true}
+  runs: {Walker2d-v4: 3}
+mapprop_hopper_offset_var_per_action:
+  algo: mapprop
+  about: "Hopper-v4's trial 19 with 4 envs, trained with the reward offset by -1, and a variance learned per action dimension"
+  entry: {<<: *hopper_offset, output_variance_per_action: true}
+  runs: {Hopper-v4: 1}
