@@ -57,8 +57,8 @@
   new: return mean_before - output
 - description: the pending forward sample H_t is not reused
   path: sb3_mapprop/mapprop/mapprop.py
-  old: 'if self._pending is not None and self._pending[0] is obs:'
-  new: 'if False:'
+  old: 'return self._pending[1]'
+  new: 'return self.policy.sample(obs)'
 - description: truncated episodes not bootstrapped
   path: sb3_mapprop/common/base_class.py
   old: rewards[idx] += self.gamma * self.policy.sample(terminal_obs).values[0]

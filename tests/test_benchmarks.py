@@ -285,13 +285,14 @@ def test_speed_with_zoo_settings_times_each_variant_and_the_ratio_to_the_first(t
 
 
 def test_every_mutant_applies_to_the_current_code():
-    """benchmarks.mutants' file names text that is in the code (a stale mutant measures nothing)."""
+    """benchmarks.mutants' file names text that is in the code, once (a stale mutant measures nothing)."""
     from benchmarks.mutants import ROOT, load_mutants
 
     mutants = load_mutants()
     assert len(mutants) >= 30
     for mutant in mutants:
-        assert mutant.old in (ROOT / mutant.path).read_text(), mutant.description
+        # once: the tool replaces the first occurrence, which must be the code the mutant names
+        assert (ROOT / mutant.path).read_text().count(mutant.old) == 1, mutant.description
         assert mutant.old != mutant.new
 
 
