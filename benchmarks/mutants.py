@@ -1,7 +1,7 @@
 """Does the test suite catch bugs? Apply small deliberate bugs (mutants), one at a time, to a scratch copy
 of the repository and run the tests on it; a mutant the tests let through is a gap in the suite.
 
-    python -m benchmarks.mutants                    # every mutant, the whole suite (-x), ~15 min on 2 cores
+    python -m benchmarks.mutants                    # every mutant, the whole suite (-x), about an hour on 2 cores
     python -m benchmarks.mutants --only 3 7         # some of them
     python -m benchmarks.mutants --tests tests/test_algorithm.py
 
