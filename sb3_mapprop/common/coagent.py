@@ -216,7 +216,7 @@ class GaussianHead(OutputHead):
     ) -> torch.Tensor:
         noise = torch.randn_like(potential) if normal is None else normal.reshape(potential.shape)
         variance = self._variance_like(potential)
-        std = math.sqrt(variance) if isinstance(variance, float) else variance.sqrt()
+        std = variance.sqrt() if isinstance(variance, torch.Tensor) else math.sqrt(variance)
         return potential + std * noise
 
     def mode(self, potential: torch.Tensor) -> torch.Tensor:
